@@ -153,6 +153,7 @@ class RobosuiteEnv(EnvBase):
         obs = self._env.reset()
         self._make_specs(obs)
         self._q_ref = self._joint_pos()
+        self.last_suite_obs = obs
         self._step_count = 0
 
     # ----------------------------------------------------------------- setup
@@ -208,6 +209,11 @@ class RobosuiteEnv(EnvBase):
 
     # ---------------------------------------------------------------- access
     @property
+    def step_count(self) -> int:
+        """Steps taken since the last reset."""
+        return self._step_count
+
+    @property
     def suite_env(self):
         """The wrapped robosuite environment (its ``sim`` is what the experts read)."""
         return self._env
@@ -241,6 +247,7 @@ class RobosuiteEnv(EnvBase):
     # ------------------------------------------------------------- dynamics
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         obs = self._env.reset()
+        self.last_suite_obs = obs
         self._q_ref = self._joint_pos()
         self._step_count = 0
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
@@ -276,6 +283,7 @@ class RobosuiteEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy()
         obs, reward, _, _ = self._env.step(self.to_suite_action(action))
+        self.last_suite_obs = obs
         self._step_count += 1
         out = self._observation(obs)
         success = bool(out["success"])

@@ -1,0 +1,132 @@
+"""Waypoint plans of the scripted experts, one builder per task family (see :mod:`tasks`).
+
+A plan is a list of :class:`~tvirl.envs.experts.Phase` whose targets are closures over the
+live simulator state, plus the initial grip orientation target (fingers closing across the
+object's narrow side, gripper pointing down as at reset).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tvirl.envs.experts import CLOSE, OPEN, Phase, WaypointExpert, _rot_z, _wrap
+
+# closing direction in the object's frame (local axis angle) and its symmetry period
+_GRASP_AXES = {
+    "cube": (0.0, np.pi / 2),
+    "Bread": (np.pi / 2, np.pi),
+    "Can": (None, None),
+    "Cereal": (np.pi / 2, np.pi),
+    "Milk": (0.0, np.pi / 2),
+}
+
+
+def _yaw(rot: np.ndarray, local_angle: float = 0.0) -> float:
+    """World yaw of the object's local horizontal direction at ``local_angle``."""
+    d = rot @ np.array([np.cos(local_angle), np.sin(local_angle), 0.0])
+    return float(np.arctan2(d[1], d[0]))
+
+
+def _grasp_rotation(expert: WaypointExpert, body: str, name: str) -> np.ndarray:
+    angle, period = _GRASP_AXES[name]
+    if angle is None:  # rotationally symmetric: keep the reset orientation
+        return expert.grip_rot()
+    return expert.aligned_rotation(_yaw(expert.body_rot(body), angle), period)
+
+
+def _lift_plan(expert: WaypointExpert):
+    env = expert.env.suite_env
+    cube = env.cube.root_body
+    start = expert.body_pos(cube)
+    obj = lambda: expert.body_pos(cube)
+    plan = [
+        Phase("reach", lambda: obj() + [0, 0, 0.10], OPEN, 0.30, tol=0.012, min_steps=8),
+        Phase("descend", lambda: obj() + [0, 0, -0.005], OPEN, 0.12, tol=0.008),
+        Phase("grasp", lambda: obj() + [0, 0, -0.005], CLOSE, 0.05, tol=1.0, min_steps=10),
+        Phase("lift", lambda: start + [0, 0, 0.15], CLOSE, 0.20, tol=0.015),
+    ]
+    return plan, _grasp_rotation(expert, cube, "cube")
+
+
+def _carry(expert: WaypointExpert, obj, goal):
+    """Grip target that brings the object's reference point ``obj()`` to ``goal()`` (closed loop)."""
+    return lambda: expert.grip_pos() + (goal() - obj())
+
+
+def _pick_place_plan(expert: WaypointExpert):
+    env = expert.env.suite_env
+    item = env.objects[env.object_id]
+    body = item.root_body
+    top, bottom = float(item.top_offset[2]), float(-item.bottom_offset[2])
+    obj = lambda: expert.body_pos(body)
+    grasp_dz = max(0.0, top - 0.035)
+    goal_xy = np.asarray(env.target_bin_placements[env.object_id][:2])
+    safe_z = env.bin2_pos[2] + 0.25
+    drop_z = env.bin2_pos[2] + bottom + 0.04
+    hold = {}
+
+    def grasp_point():
+        return obj() + [0, 0, grasp_dz]
+
+    def lift_target():
+        hold.setdefault("xy", expert.grip_pos()[:2])
+        return np.array([*hold["xy"], safe_z])
+
+    plan = [
+        Phase("reach", lambda: obj() + [0, 0, top + 0.08], OPEN, 0.30, tol=0.012, min_steps=8),
+        Phase("descend", grasp_point, OPEN, 0.12, tol=0.008),
+        Phase("grasp", grasp_point, CLOSE, 0.05, tol=1.0, min_steps=10),
+        Phase("lift", lift_target, CLOSE, 0.25, tol=0.02),
+        Phase("transport", _carry(expert, obj, lambda: np.array([*goal_xy, obj()[2]])), CLOSE,
+              0.30, tol=0.015),
+        Phase("place", _carry(expert, obj, lambda: np.array([*goal_xy, drop_z])), CLOSE, 0.12,
+              tol=0.015, max_steps=60),
+        Phase("release", lambda: hold.setdefault("release", expert.grip_pos()), OPEN, 0.05,
+              tol=1.0, min_steps=8),
+        Phase("retreat", lambda: hold["release"] + [0, 0, 0.12], OPEN, 0.25, tol=0.02),
+    ]
+    return plan, _grasp_rotation(expert, body, item.name)
+
+
+def _nut_plan(expert: WaypointExpert):
+    env = expert.env.suite_env
+    name = env.nuts[env.nut_id].name
+    peg = "peg1" if env.nut_id == 0 else "peg2"
+    center = lambda: expert.site_pos(f"{name}_center_site")
+    handle = lambda: expert.site_pos(f"{name}_handle_site")
+    peg_xy = expert.body_pos(peg)[:2]
+    table_z = float(env.table_offset[2])
+    lift_z = table_z + 0.22
+    d = handle() - center()
+    close_yaw = float(np.arctan2(d[1], d[0])) + np.pi / 2
+    hold = {}
+
+    def align_to_peg():
+        if name.startswith("Round"):
+            return expert.target_rot
+        nut_yaw = _yaw(expert.body_rot(f"{name}_main"))
+        return _rot_z(_wrap(-nut_yaw, np.pi / 2)) @ expert.target_rot
+
+    plan = [
+        Phase("reach", lambda: handle() + [0, 0, 0.10], OPEN, 0.30, tol=0.012, min_steps=8),
+        Phase("descend", lambda: handle() + [0, 0, 0.0], OPEN, 0.12, tol=0.008),
+        Phase("grasp", lambda: handle() + [0, 0, 0.0], CLOSE, 0.05, tol=1.0, min_steps=10),
+        Phase("lift", _carry(expert, center, lambda: np.array([*center()[:2], lift_z])), CLOSE,
+              0.25, tol=0.015),
+        Phase("transport", _carry(expert, center, lambda: np.array([*peg_xy, lift_z])), CLOSE,
+              0.25, tol=0.006, max_steps=120, rotation=align_to_peg),
+        Phase("place", _carry(expert, center, lambda: np.array([*peg_xy, table_z + 0.02])),
+              CLOSE, 0.10, tol=0.012, max_steps=60),
+        Phase("release", lambda: hold.setdefault("release", expert.grip_pos()), OPEN, 0.05,
+              tol=1.0, min_steps=8),
+        Phase("retreat", lambda: hold["release"] + [0, 0, 0.12], OPEN, 0.25, tol=0.02),
+    ]
+    return plan, expert.aligned_rotation(close_yaw, np.pi)
+
+
+_BUILDERS = {"lift": _lift_plan, "pick_place": _pick_place_plan, "nut": _nut_plan}
+
+
+def make_plan(expert: WaypointExpert):
+    """The phases and initial orientation target for the expert's task."""
+    return _BUILDERS[expert.env.task_spec.kind](expert)
