@@ -7,18 +7,13 @@ object's narrow side, gripper pointing down as at reset).
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from tvirl.envs.experts import CLOSE, OPEN, Phase, WaypointExpert, _rot_z, _wrap
 
-# closing direction in the object's frame (local axis angle) and its symmetry period
-_GRASP_AXES = {
-    "cube": (0.0, np.pi / 2),
-    "Bread": (np.pi / 2, np.pi),
-    "Can": (None, None),
-    "Cereal": (np.pi / 2, np.pi),
-    "Milk": (0.0, np.pi / 2),
-}
+
+_MAX_GRASP_WIDTH = 0.065  # m; the Sawyer gripper opens to about 9.6 cm between fingertips
 
 
 def _yaw(rot: np.ndarray, local_angle: float = 0.0) -> float:
@@ -27,11 +22,40 @@ def _yaw(rot: np.ndarray, local_angle: float = 0.0) -> float:
     return float(np.arctan2(d[1], d[0]))
 
 
-def _grasp_rotation(expert: WaypointExpert, body: str, name: str) -> np.ndarray:
-    angle, period = _GRASP_AXES[name]
-    if angle is None:  # rotationally symmetric: keep the reset orientation
-        return expert.grip_rot()
-    return expert.aligned_rotation(_yaw(expert.body_rot(body), angle), period)
+def _extent(expert: WaypointExpert, body: str) -> tuple[np.ndarray, np.ndarray]:
+    """Low/high corners, in the body frame, of the body's collision geoms (from their AABBs).
+
+    robosuite's ``top_offset``/``bottom_offset`` are coarse (Cereal's top is off by 4.5 cm),
+    so the experts measure the actual geometry.
+    """
+    model = expert._model
+    bid = expert._sim.model.body_name2id(body)
+    corners = []
+    for g in np.flatnonzero((model.geom_bodyid == bid) & (model.geom_contype != 0)):
+        center, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+        signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+        local = center + signs * half
+        corners.append(local @ rot.reshape(3, 3).T + model.geom_pos[g])
+    pts = np.concatenate(corners)
+    return pts.min(0), pts.max(0)
+
+
+def _grasp_rotation(expert: WaypointExpert, body: str, lo: np.ndarray, hi: np.ndarray):
+    """Fingers closing across the wider horizontal side that fits the open gripper.
+
+    The wider side gives the fingers a longer squeeze stroke (closing across Bread's 4 cm side
+    let it slip out in transport, across its 4.8 cm side held); a side over ``_MAX_GRASP_WIDTH``
+    (Cereal's 10 cm) does not fit, so the narrower one is used. Near-square objects may be
+    taken across either face (period pi/2), the closest one is chosen.
+    """
+    size = hi - lo
+    square = abs(size[0] - size[1]) < 0.1 * max(size[0], size[1])
+    wide = 0.0 if size[0] >= size[1] else np.pi / 2
+    local = wide if max(size[0], size[1]) <= _MAX_GRASP_WIDTH else wide + np.pi / 2
+    period = np.pi / 2 if square else np.pi
+    return expert.aligned_rotation(_yaw(expert.body_rot(body), local), period)
 
 
 def _lift_plan(expert: WaypointExpert):
@@ -45,7 +69,7 @@ def _lift_plan(expert: WaypointExpert):
         Phase("grasp", lambda: obj() + [0, 0, -0.005], CLOSE, 0.05, tol=1.0, min_steps=10),
         Phase("lift", lambda: start + [0, 0, 0.15], CLOSE, 0.20, tol=0.015),
     ]
-    return plan, _grasp_rotation(expert, cube, "cube")
+    return plan, _grasp_rotation(expert, cube, *_extent(expert, cube))
 
 
 def _carry(expert: WaypointExpert, obj, goal):
@@ -57,9 +81,10 @@ def _pick_place_plan(expert: WaypointExpert):
     env = expert.env.suite_env
     item = env.objects[env.object_id]
     body = item.root_body
-    top, bottom = float(item.top_offset[2]), float(-item.bottom_offset[2])
+    lo, hi = _extent(expert, body)
+    top, bottom = float(hi[2]), float(-lo[2])
     obj = lambda: expert.body_pos(body)
-    grasp_dz = max(0.0, top - 0.035)
+    grasp_dz = max(0.0, top - 0.04)
     goal_xy = np.asarray(env.target_bin_placements[env.object_id][:2])
     safe_z = env.bin2_pos[2] + 0.25
     drop_z = env.bin2_pos[2] + bottom + 0.04
@@ -85,7 +110,7 @@ def _pick_place_plan(expert: WaypointExpert):
               tol=1.0, min_steps=8),
         Phase("retreat", lambda: hold["release"] + [0, 0, 0.12], OPEN, 0.25, tol=0.02),
     ]
-    return plan, _grasp_rotation(expert, body, item.name)
+    return plan, _grasp_rotation(expert, body, lo, hi)
 
 
 def _nut_plan(expert: WaypointExpert):
