@@ -1,0 +1,21 @@
+# python recipes/collect_demos.py task=<Task> num_demos=N out=<path.hdf5> [num_workers=2] [seed=0]
+task: Lift                 # Lift, PickPlace{Bread,Can,Cereal,Milk}, NutAssembly{Round,Square}
+robot: Sawyer
+num_demos: 10              # successful episodes to keep
+out: ???                   # output .hdf5 (robomimic layout + skill_id / task)
+overwrite: false           # true: replace an existing file (still written atomically)
+seed: 0                    # episode i uses seed + i; failures are skipped, not retried
+num_workers: 1             # processes, one env each
+max_attempts: null         # default 2 * num_demos + 10
+progress: true
+env:                       # RobosuiteEnv options
+  max_steps: 500           # a timeout truncates (and the episode counts as failed)
+  reward_shaping: true
+  max_joint_velocity: 1.0  # rad/s at action 1
+  control_freq: 20
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
