@@ -38,8 +38,9 @@ class Trajectory:
     ``observation`` holds the states s_1..s_T. ``action`` holds a_1..a_{T-1} (one fewer than
     the states: the transition s_t -> s_{t+1}) or ``None``, in which case a preprocessing
     transform (:class:`tvirl.data.transforms.StateDifferenceActions`) must derive it.
-    Per-step optional fields (``reward``, ``context``, ``skill_id``) have T rows, aligned
-    with ``observation``. ``source`` names the file/demo for error messages.
+    ``reward`` is per transition like ``action`` (T-1 rows); ``context`` and ``skill_id``
+    are per state (T rows, aligned with ``observation``). ``source`` names the file/demo
+    for error messages.
     """
 
     observation: np.ndarray
@@ -95,14 +96,17 @@ def validate_trajectory(traj: Trajectory, require_action: bool = True) -> None:
                 f"[{n - 1}, D] (one action per transition of the {n} states)"
             )
         _check_finite(traj, "action", traj.action)
-    for name in ("reward", "context", "skill_id"):
+    for name, rows, what in (
+        ("reward", n - 1, "one per transition, like 'action'"),
+        ("context", n, "one per state, like 'observation'"),
+        ("skill_id", n, "one per state, like 'observation'"),
+    ):
         value = getattr(traj, name)
         if value is None:
             continue
-        if value.shape[0] != n:
+        if value.shape[0] != rows:
             raise DataValidationError(
-                f"{traj.source}: field '{name}' has {value.shape[0]} rows; expected {n} "
-                "(one per state, like 'observation')"
+                f"{traj.source}: field '{name}' has {value.shape[0]} rows; expected {rows} ({what})"
             )
         if name != "skill_id":
             _check_finite(traj, name, value)
