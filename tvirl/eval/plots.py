@@ -1,0 +1,96 @@
+"""PNG figures of evaluation results: option embeddings and reconstruction overlays."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from sklearn.decomposition import PCA  # noqa: E402
+from sklearn.manifold import TSNE  # noqa: E402
+
+
+def embed_2d(z: np.ndarray, seed: int = 0) -> np.ndarray:
+    """t-SNE of the options' z (PCA when there are too few points for t-SNE)."""
+    if len(z) < 10:
+        return PCA(n_components=2).fit_transform(z) if len(z) > 2 else np.pad(z[:, :2], ((0, 0), (0, max(0, 2 - z.shape[1]))))
+    perplexity = float(min(30.0, (len(z) - 1) / 3))
+    return TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(z)
+
+
+def plot_option_embedding(
+    z: np.ndarray,
+    labels: np.ndarray | None,
+    path: str | Path,
+    label_names: Sequence[str] | None = None,
+    max_points: int = 2000,
+    seed: int = 0,
+) -> Path:
+    """Scatter a 2-D embedding of one z per option, coloured by its true skill where known."""
+    rng = np.random.default_rng(seed)
+    keep = rng.permutation(len(z))[:max_points]
+    z, labels = z[keep], (None if labels is None else labels[keep])
+    xy = embed_2d(z.astype(np.float64), seed)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    if labels is None:
+        ax.scatter(xy[:, 0], xy[:, 1], s=6, alpha=0.7)
+    else:
+        for label in np.unique(labels):
+            pick = labels == label
+            name = label_names[label] if label_names is not None and label < len(label_names) else str(label)
+            ax.scatter(xy[pick, 0], xy[pick, 1], s=6, alpha=0.7, label=name)
+        ax.legend(fontsize=7, markerscale=2)
+    ax.set_title(f"options' z ({'t-SNE' if len(z) >= 10 else 'PCA'}, {len(z)} options)")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return _save(fig, path)
+
+
+def plot_reconstructions(
+    true_states: Sequence[np.ndarray],
+    predicted_states: Sequence[np.ndarray],
+    predicted_boundaries: Sequence[np.ndarray],
+    true_boundaries: Sequence[np.ndarray] | None,
+    path: str | Path,
+    dims: int = 4,
+) -> Path:
+    """True (solid) vs reconstructed (dashed) states of a few trajectories, with boundaries."""
+    rows = len(true_states)
+    fig, axes = plt.subplots(rows, 1, figsize=(10, 2.4 * rows), squeeze=False)
+    for k, ax in enumerate(axes[:, 0]):
+        for d in range(min(dims, true_states[k].shape[1])):
+            (line,) = ax.plot(true_states[k][:, d], lw=1.2)
+            ax.plot(predicted_states[k][:, d], lw=1.2, ls="--", color=line.get_color())
+        for t in predicted_boundaries[k]:
+            ax.axvline(t, color="tab:red", lw=0.9, alpha=0.8)
+        if true_boundaries is not None:
+            for t in true_boundaries[k]:
+                ax.axvline(t, color="k", lw=0.9, ls=":")
+        ax.set_ylabel(f"traj {k}")
+    axes[0, 0].set_title("solid: true, dashed: open-loop reconstruction; red: predicted, dotted: true boundaries")
+    axes[-1, 0].set_xlabel("step")
+    return _save(fig, path)
+
+
+def plot_curves(history: dict[str, Sequence[float]], path: str | Path, title: str = "") -> Path:
+    """One panel per logged series (e.g. training losses per step)."""
+    names = list(history)
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.2 * len(names)), squeeze=False)
+    for name, ax in zip(names, axes[:, 0]):
+        ax.plot(history[name], lw=1.0)
+        ax.set_ylabel(name, fontsize=8)
+    axes[0, 0].set_title(title)
+    return _save(fig, path)
+
+
+def _save(fig: plt.Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
