@@ -1,0 +1,41 @@
+# python recipes/tvi_offline.py [data=<name>] [train=smoke] [key=value ...]
+defaults:
+  - data: synthetic
+  - train: default
+  - _self_
+
+model:                       # paper: 8-layer LSTMs, 128 hidden units, z of 64 dims
+  hidden_size: 128
+  num_layers: 8
+  z_dim: 64
+  option_length: [10, 26]    # [min, max] option length in stored steps; a data config may set its own
+loss:
+  kl_weight: 0.01            # weight of the -log q term (beta-VAE style)
+  option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
+  option_warmup_epochs: 5
+  pretrain_kl_weight: 0.01
+exploration:                 # epsilon-greedy on b, epsilon-scaled z noise, linear decay
+  start: 0.3
+  end: 0.05
+  epochs: 30
+optim:
+  lr: 1.0e-4
+  grad_clip: 10.0
+logger:
+  backend: csv               # csv | tensorboard | wandb
+  project: tvirl
+eval:
+  num_plot: 4                # trajectories in the reconstruction overlay
+  max_trajectories: null     # cap on held-out trajectories scored (null: all)
+  max_embedding_points: 2000
+seed: 0
+device: auto                 # auto: CUDA when present
+threads: null                # torch.set_num_threads; null leaves torch's default
+resume: false                # continue the run in run_dir from its last checkpoint
+checkpoint: null             # evaluate this checkpoint (file or run dir) instead of training
+run_dir: outputs/tvi_offline/${now:%Y-%m-%d_%H-%M-%S}
+hydra:
+  run:
+    dir: ${run_dir}
+  job:
+    chdir: false
