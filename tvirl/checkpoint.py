@@ -36,3 +36,20 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     return torch.load(path, map_location=map_location, weights_only=True)
+
+
+def load_tvi_modules(path: str | Path, map_location: str | torch.device = "cpu"):
+    """Rebuild (q, π, η) from a TVI checkpoint (file or run dir); returns them and the checkpoint.
+
+    The checkpoint's ``config["model"]`` holds the keyword arguments of
+    :func:`tvirl.modules.make_tvi_modules` (dims, sizes, option-length bounds).
+    """
+    from tvirl.modules import make_tvi_modules
+
+    state = load_checkpoint(path, map_location)
+    if "modules" not in state or "model" not in state.get("config", {}):
+        raise ValueError(f"{path} is not a TVI checkpoint (expected 'modules' and config['model'])")
+    modules = make_tvi_modules(**state["config"]["model"])
+    for name, module in zip(("q", "pi", "eta"), modules):
+        module.load_state_dict(state["modules"][name])
+    return modules, state

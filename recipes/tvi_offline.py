@@ -1,0 +1,66 @@
+"""Learn skills offline with TVI: pretrain π as a segment VAE, train q, π, η jointly, evaluate.
+
+    python recipes/tvi_offline.py                          # synthetic benchmark, paper sizes
+    python recipes/tvi_offline.py train=smoke              # the whole pipeline in a minute
+    python recipes/tvi_offline.py data=roboturk data.path=/data/demo.hdf5
+    python recipes/tvi_offline.py run_dir=outputs/x resume=true   # continue an interrupted run
+    python recipes/tvi_offline.py checkpoint=outputs/x     # evaluate a saved run only
+
+Results (held-out split): ``<run_dir>/metrics.json`` and PNG plots; the checkpoint is
+``<run_dir>/checkpoint.pt``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from tvi_utils import make_dataset, make_device, make_trainer  # noqa: E402
+
+from tvirl.checkpoint import load_tvi_modules  # noqa: E402
+from tvirl.eval.tvi import evaluate  # noqa: E402
+from tvirl.trainers import NonFiniteLossError  # noqa: E402
+
+
+@hydra.main(config_path="conf", config_name="tvi_offline", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = make_device(cfg.device)
+    run_dir = Path(cfg.run_dir)
+    dataset = make_dataset(cfg)
+    print(f"data: {dataset.dataset_id} ({dataset.metadata['num_trajectories']} trajectories, "
+          f"{dataset.metadata['num_transitions']} transitions) at {dataset.data_path}; device: {device}")
+    if cfg.checkpoint:
+        (q, pi, _), _ = load_tvi_modules(cfg.checkpoint, map_location=device)
+        q, pi = q.to(device), pi.to(device)
+    else:
+        trainer, (q, pi, _) = make_trainer(cfg, dataset, run_dir, device)
+        if cfg.resume:
+            if not trainer.resume():
+                sys.exit(f"resume=true but {trainer.checkpoint_path} does not exist")
+            print(f"resumed from {trainer.checkpoint_path} at epoch {trainer.epoch}, update {trainer.update}")
+        elif trainer.checkpoint_path.exists():
+            sys.exit(f"{trainer.checkpoint_path} exists: pass resume=true to continue, or another run_dir")
+        try:
+            trainer.fit()
+        except NonFiniteLossError as err:
+            sys.exit(f"error: {err}")
+        print(f"trained {trainer.epoch} epochs, {trainer.update} updates; checkpoint {trainer.checkpoint_path}")
+    metrics = evaluate(q, pi, dataset, run_dir, max_trajectories=cfg.eval.max_trajectories,
+                       num_plot=cfg.eval.num_plot, max_embedding_points=cfg.eval.max_embedding_points,
+                       device=device, seed=cfg.seed)
+    print(json.dumps(metrics, indent=1))
+    print(f"results in {run_dir}")
+
+
+if __name__ == "__main__":
+    main()

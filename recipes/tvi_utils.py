@@ -1,0 +1,82 @@
+"""Factories of the tvi_offline recipe: device, dataset, modules, losses, logger, trainer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.record.loggers import get_logger
+
+from tvirl.data.sampler import TrajectoryBatcher
+from tvirl.data.storage import DemonstrationDataset, load_dataset
+from tvirl.modules import EpsilonSchedule, WarmupSchedule, make_tvi_modules
+from tvirl.objectives import SkillVAELoss, TVILoss
+from tvirl.trainers import TVITrainer
+
+
+def make_device(name: str) -> torch.device:
+    """``auto``: CUDA when present, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def make_dataset(cfg: DictConfig) -> DemonstrationDataset:
+    return load_dataset(OmegaConf.to_container(cfg.data, resolve=True))
+
+
+def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
+    """Keyword arguments of make_tvi_modules, from the data's dims and the model config."""
+    meta = dataset.metadata
+    min_length, max_length = cfg.data.get("option_length") or cfg.model.option_length
+    return {
+        "state_dim": meta["observation_dim"],
+        "action_dim": meta["action_dim"],
+        "hidden": cfg.model.hidden_size,
+        "layers": cfg.model.num_layers,
+        "z_dim": cfg.model.z_dim,
+        "context_dim": meta["context_dim"],
+        "num_tasks": meta["num_tasks"] if meta["num_tasks"] > 1 else 0,
+        "min_length": int(min_length),
+        "max_length": None if max_length is None else int(max_length),
+    }
+
+
+def make_losses(cfg: DictConfig, q, pi, eta) -> tuple[SkillVAELoss, TVILoss]:
+    pretrain = SkillVAELoss(q, pi, kl_weight=cfg.loss.pretrain_kl_weight)
+    joint = TVILoss(q, pi, eta, kl_weight=cfg.loss.kl_weight, option_weight=cfg.loss.option_weight[0])
+    return pretrain, joint
+
+
+def make_logger(cfg: DictConfig, run_dir: Path):
+    if not cfg.logger.backend:
+        return None
+    return get_logger(cfg.logger.backend, logger_name=str(run_dir / "logs"), experiment_name="tvi_offline",
+                      **({"project": cfg.logger.project} if cfg.logger.backend == "wandb" else {}))
+
+
+def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device):
+    """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta))."""
+    model = model_config(cfg, dataset)
+    q, pi, eta = (m.to(device) for m in make_tvi_modules(**model))
+    pretrain, joint = make_losses(cfg, q, pi, eta)
+    batcher = TrajectoryBatcher(dataset, "train", cfg.train.batch_size, cfg.train.max_length,
+                                seed=cfg.seed, device=device)
+    config = {"model": model, "recipe": OmegaConf.to_container(cfg, resolve=True),
+              "dataset": {"name": dataset.dataset_id, "request": dataset.metadata["request"]}}
+    trainer = TVITrainer(
+        pretrain, joint, batcher, run_dir, {"q": q, "pi": pi, "eta": eta}, config,
+        pretrain_epochs=cfg.train.pretrain_epochs,
+        joint_epochs=cfg.train.joint_epochs,
+        lr=cfg.optim.lr,
+        grad_clip=cfg.optim.grad_clip,
+        epsilon=EpsilonSchedule(cfg.exploration.start, cfg.exploration.end, cfg.exploration.epochs),
+        option_weight=WarmupSchedule(*cfg.loss.option_weight, cfg.loss.option_warmup_epochs),
+        batches_per_epoch=cfg.train.get("batches_per_epoch"),
+        checkpoint_every=cfg.train.checkpoint_every,
+        log_every=cfg.train.log_every,
+        max_minutes=cfg.train.max_minutes,
+        logger=make_logger(cfg, run_dir),
+    )
+    return trainer, (q, pi, eta)

@@ -1,0 +1,108 @@
+"""Held-out evaluation of a trained TVI model: reconstruction, segmentation, embedding, plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tvirl.data import contract as C
+from tvirl.data.sampler import TrajectoryBatcher
+from tvirl.data.storage import DemonstrationDataset
+from tvirl.eval.plots import plot_option_embedding, plot_reconstructions
+from tvirl.eval.reconstruction import infer_options, open_loop_rollout, reconstruction_errors
+from tvirl.eval.segmentation import (
+    boundaries_from_flags,
+    boundary_scores_many,
+    cluster_scores,
+    cluster_segments,
+)
+from tvirl.modules import LowLevelPolicy, VariationalNetwork
+
+
+def actions_are_state_differences(dataset: DemonstrationDataset) -> bool:
+    """Whether s_{t+1} = s_t + a_t holds in the stored data (the open-loop rollout needs it)."""
+    steps = dataset.metadata["preprocessing"]
+    return bool(steps) and steps[-1]["name"] == "state_difference_actions"
+
+
+def evaluate(
+    variational: VariationalNetwork,
+    low_level: LowLevelPolicy,
+    dataset: DemonstrationDataset,
+    out_dir: str | Path,
+    *,
+    split: str = "test",
+    batch_size: int = 64,
+    max_trajectories: int | None = None,
+    tolerance: int = 2,
+    num_plot: int = 4,
+    max_embedding_points: int = 2000,
+    device: torch.device | str = "cpu",
+    seed: int = 0,
+) -> dict:
+    """Score q and π on ``split`` and write ``metrics.json`` and PNG plots into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    variational.eval(), low_level.eval()
+    batcher = TrajectoryBatcher(dataset, split, batch_size, max_length=None, shuffle=False, device=device)
+    integrate = actions_are_state_differences(dataset)
+    has_skills = dataset.metadata["has_skills"]
+    errors, lengths, pred_bounds, true_bounds, codes, true_ids, plots = [], [], [], [], [], [], []
+    seen = 0
+    for batch in batcher:
+        if max_trajectories is not None and seen >= max_trajectories:
+            break
+        batch = batch[: max_trajectories - seen] if max_trajectories is not None else batch
+        seen += batch.shape[0]
+        options = infer_options(variational, batch)
+        b, z = options.get(variational.option_b_key), options.get(variational.option_z_key)
+        if integrate:
+            predicted = open_loop_rollout(low_level, batch.get(C.OBSERVATION)[:, 0], z)
+            errors.append(reconstruction_errors(predicted, batch).cpu())
+        mask = batch.get(C.MASK)
+        for row in range(batch.shape[0]):
+            n = int(mask[row].sum())
+            flags = b[row, :n].cpu().numpy()
+            lengths.append(n)
+            pred_bounds.append(boundaries_from_flags(flags))
+            codes.append(z[row, :n][torch.as_tensor(flags, device=z.device)].cpu().numpy())
+            if has_skills:
+                true_bounds.append(boundaries_from_flags(batch.get(C.SKILL_BOUNDARY)[row, :n].cpu().numpy()))
+                true_ids.append(batch.get(C.SKILL_ID)[row, :n].cpu().numpy())
+            if integrate and len(plots) < num_plot:
+                states = torch.cat([batch.get(C.OBSERVATION)[row, :n], batch.get((C.NEXT, C.OBSERVATION))[row, n - 1 : n]])
+                plots.append((states.cpu().numpy(), predicted[row, : n + 1].cpu().numpy(), pred_bounds[-1],
+                              true_bounds[-1] if has_skills else None))
+    metrics: dict = {
+        "split": split,
+        "num_trajectories": len(lengths),
+        "mean_option_length": float(np.sum(lengths) / sum(len(c) for c in codes)),
+        "options_per_trajectory": float(np.mean([len(c) for c in codes])),
+    }
+    if integrate:
+        per_trajectory = torch.cat(errors).numpy()
+        metrics["reconstruction_mse"] = float(per_trajectory.mean())
+        metrics["reconstruction_mse_median"] = float(np.median(per_trajectory))
+    skill_names = dataset.metadata["source_info"].get("skills")
+    option_labels = None
+    if has_skills:
+        scores = boundary_scores_many(pred_bounds, true_bounds, tolerance, lengths)
+        metrics.update({f"boundary_{k}": v for k, v in scores.as_dict().items()})
+        metrics["boundary_tolerance"] = tolerance
+        num_skills = int(len(np.unique(np.concatenate(true_ids))))
+        clusters = cluster_segments(pred_bounds, codes, lengths, min(num_skills, sum(len(c) for c in codes)), seed)
+        metrics.update(cluster_scores(clusters, true_ids).as_dict())
+        starts = [np.concatenate([[0], p]).astype(int) for p in pred_bounds]
+        option_labels = np.concatenate([ids[s] for ids, s in zip(true_ids, starts)])
+    plot_option_embedding(np.concatenate(codes), option_labels, out_dir / "option_embedding.png",
+                          skill_names, max_embedding_points, seed)
+    if plots:
+        states, predicted, pred_b, true_b = zip(*plots)
+        plot_reconstructions(states, predicted, pred_b, true_b if has_skills else None,
+                             out_dir / "reconstructions.png")
+    with open(out_dir / "metrics.json", "w") as f:
+        json.dump(metrics, f, indent=1, sort_keys=True)
+    return metrics

@@ -1,0 +1,5 @@
+"""Training loops built from tvirl's data, modules and objectives."""
+
+from tvirl.trainers.tvi import NonFiniteLossError, TVITrainer
+
+__all__ = ["NonFiniteLossError", "TVITrainer"]

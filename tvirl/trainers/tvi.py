@@ -1,0 +1,174 @@
+"""The TVI training loop: π pretrained as a segment VAE, then q, π and η jointly.
+
+The loop owns what a long run needs: the ε and option-weight schedules, gradient clipping,
+logging, atomic checkpoints every few epochs, resuming from the last one (same epoch, update
+count and data order), a wall-clock budget, and a stop with a clear message when a loss
+becomes NaN/inf (the last good checkpoint is kept untouched).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.objectives import LossModule
+from tqdm import tqdm
+
+from tvirl.checkpoint import load_checkpoint, save_checkpoint
+from tvirl.data.sampler import TrajectoryBatcher
+from tvirl.modules import EpsilonSchedule, WarmupSchedule
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss became NaN or infinite; training stopped."""
+
+
+class TVITrainer:
+    """Runs ``pretrain_epochs`` of ``pretrain_loss`` then ``joint_epochs`` of ``joint_loss``.
+
+    Args:
+        pretrain_loss: a :class:`~tvirl.objectives.SkillVAELoss` (π and q's z path).
+        joint_loss: a :class:`~tvirl.objectives.TVILoss` over q, π and η.
+        batcher: training batches ([B, T] with a mask), already on the training device.
+        run_dir: where ``checkpoint.pt`` is written.
+        modules: the networks to checkpoint, by name (``{"q": q, "pi": pi, "eta": eta}``).
+        config: a plain dict stored in every checkpoint (how to rebuild the modules).
+        logger: a torchrl logger, or ``None``.
+    """
+
+    def __init__(
+        self,
+        pretrain_loss: LossModule,
+        joint_loss: LossModule,
+        batcher: TrajectoryBatcher,
+        run_dir: str | Path,
+        modules: dict[str, torch.nn.Module],
+        config: dict,
+        *,
+        pretrain_epochs: int,
+        joint_epochs: int,
+        lr: float = 1e-4,
+        grad_clip: float | None = 10.0,
+        epsilon: EpsilonSchedule | None = None,
+        option_weight: WarmupSchedule | None = None,
+        batches_per_epoch: int | None = None,
+        checkpoint_every: int = 1,
+        log_every: int = 10,
+        max_minutes: float | None = None,
+        logger=None,
+        progress: bool = True,
+    ) -> None:
+        self.pretrain_loss, self.joint_loss, self.batcher = pretrain_loss, joint_loss, batcher
+        self.run_dir, self.modules, self.config = Path(run_dir), modules, config
+        self.pretrain_epochs, self.joint_epochs = pretrain_epochs, joint_epochs
+        self.grad_clip, self.batches_per_epoch = grad_clip, batches_per_epoch
+        self.epsilon = epsilon or EpsilonSchedule()
+        self.option_weight = option_weight or WarmupSchedule()
+        self.checkpoint_every, self.log_every = checkpoint_every, log_every
+        self.max_minutes, self.logger, self.progress = max_minutes, logger, progress
+        params = {id(p): p for loss in (pretrain_loss, joint_loss) for p in loss.parameters()}
+        self.optimizer = torch.optim.Adam(params.values(), lr=lr)
+        self.epoch, self.update = 0, 0
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / CHECKPOINT_NAME
+
+    @property
+    def total_epochs(self) -> int:
+        return self.pretrain_epochs + self.joint_epochs
+
+    def state_dict(self) -> dict:
+        return {
+            "config": self.config,
+            "modules": {name: m.state_dict() for name, m in self.modules.items()},
+            "baseline": self.joint_loss.baseline.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "progress": {"epoch": self.epoch, "update": self.update},
+            "rng": torch.get_rng_state(),
+        }
+
+    def save(self) -> Path:
+        return save_checkpoint(self.state_dict(), self.checkpoint_path)
+
+    def resume(self) -> bool:
+        """Load the run's last checkpoint if there is one; True when resumed."""
+        if not self.checkpoint_path.is_file():
+            return False
+        state = load_checkpoint(self.checkpoint_path)
+        for name, module in self.modules.items():
+            module.load_state_dict(state["modules"][name])
+        self.joint_loss.baseline.load_state_dict(state["baseline"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.epoch, self.update = state["progress"]["epoch"], state["progress"]["update"]
+        torch.set_rng_state(state["rng"])
+        return True
+
+    def _step(self, loss_module: LossModule, batch: TensorDictBase) -> dict[str, float]:
+        losses = loss_module(batch)
+        terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
+        total = sum(terms.values())
+        for name, value in {**terms, "loss": total}.items():
+            if not torch.isfinite(value):
+                raise NonFiniteLossError(
+                    f"{name} became {value.item()} at epoch {self.epoch}, update {self.update}; "
+                    f"training stopped, the last good checkpoint is {self.checkpoint_path}"
+                    + ("" if self.checkpoint_path.is_file() else " (none written yet)")
+                )
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        if self.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(
+                [p for g in self.optimizer.param_groups for p in g["params"]], self.grad_clip
+            )
+        self.optimizer.step()
+        self.update += 1
+        return {k: float(v) for k, v in losses.items() if v.numel() == 1}
+
+    def _set_schedules(self) -> None:
+        joint_epoch = self.epoch - self.pretrain_epochs
+        self.modules["q"].epsilon = self.epsilon(max(joint_epoch, 0))
+        self.joint_loss.option_weight = self.option_weight(max(joint_epoch, 0))
+
+    def fit(self) -> dict[str, float]:
+        """Train until the last epoch (or the time budget); returns the last logged values."""
+        start, last = time.monotonic(), {}
+        self.batcher.epoch = self.epoch  # the same data order as an uninterrupted run
+        for module in self.modules.values():
+            module.train()
+        while self.epoch < self.total_epochs:
+            phase = "pretrain" if self.epoch < self.pretrain_epochs else "joint"
+            loss_module = self.pretrain_loss if phase == "pretrain" else self.joint_loss
+            self._set_schedules()
+            batches = len(self.batcher) if self.batches_per_epoch is None else min(len(self.batcher), self.batches_per_epoch)
+            bar = tqdm(total=batches, desc=f"{phase} epoch {self.epoch + 1}/{self.total_epochs}",
+                       disable=not self.progress, leave=False)
+            sums: dict[str, float] = {}
+            for k, batch in enumerate(self.batcher):
+                if k == batches:
+                    break
+                values = self._step(loss_module, batch)
+                for key, value in values.items():
+                    sums[key] = sums.get(key, 0.0) + value
+                if self.logger is not None and self.update % self.log_every == 0:
+                    for key, value in values.items():
+                        self.logger.log_scalar(f"{phase}/{key}", value, step=self.update)
+                bar.set_postfix({k: f"{v:.3g}" for k, v in values.items() if k.startswith("loss_")})
+                bar.update()
+            bar.close()
+            last = {f"{phase}/{k}": v / max(batches, 1) for k, v in sums.items()}
+            self.epoch += 1
+            if self.logger is not None:
+                for key, value in last.items():
+                    self.logger.log_scalar(f"epoch/{key}", value, step=self.epoch)
+            out_of_time = self.max_minutes is not None and (time.monotonic() - start) / 60 > self.max_minutes
+            if self.epoch % self.checkpoint_every == 0 or self.epoch == self.total_epochs or out_of_time:
+                self.save()
+            if out_of_time:
+                break
+        return {k: v for k, v in last.items() if math.isfinite(v)}
