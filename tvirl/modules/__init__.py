@@ -1,0 +1,86 @@
+"""q, π and η as TensorDict modules, the option distributions and the hierarchical policy."""
+
+from __future__ import annotations
+
+from tvirl.modules import keys
+from tvirl.modules.distributions import ConstrainedBernoulli, DiagonalNormal, OptionNormal, OptionTermination
+from tvirl.modules.hierarchical import CarryOptionState, HierarchicalPolicy, PreviousStepInputs, shift_in_time
+from tvirl.modules.high_level import HighLevelPolicy
+from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.options import (
+    EpsilonSchedule,
+    LinearSchedule,
+    WarmupSchedule,
+    constrained_starts,
+    hold,
+    option_index,
+    start_positions,
+    steps_in_option,
+    termination_force,
+)
+from tvirl.modules.recurrent import BidirectionalEncoder, RecurrentCore, SplitHead
+from tvirl.modules.variational import VariationalNetwork
+
+
+def make_tvi_modules(
+    state_dim: int,
+    action_dim: int,
+    *,
+    hidden: int = 128,
+    layers: int = 8,
+    z_dim: int = 64,
+    context_dim: int = 0,
+    num_tasks: int = 0,
+    task_embedding_dim: int = 16,
+    min_length: int = 12,
+    max_length: int | None = 16,
+    epsilon: float = 0.0,
+    min_scale: float = 1e-3,
+    **key_overrides,
+) -> tuple[VariationalNetwork, LowLevelPolicy, HighLevelPolicy]:
+    """Build (q, π, η) with the paper's sizes by default (8-layer LSTMs, 128 units, z of 64).
+
+    ``key_overrides`` renames tensordict keys: ``observation_key``, ``action_key``,
+    ``mask_key``, ``task_key``, ``context_key``, ``prev_action_key``, ``option_b_key``,
+    ``option_z_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``; each is passed to
+    the modules that read or write it.
+    """
+    known = {
+        "observation_key", "action_key", "mask_key", "task_key", "context_key", "prev_action_key",
+        "option_b_key", "option_z_key", "prev_b_key", "prev_z_key", "option_steps_key",
+    }
+    unknown = set(key_overrides) - known
+    if unknown:
+        raise TypeError(f"make_tvi_modules got unknown key arguments {sorted(unknown)}; expected some of {sorted(known)}")
+
+    def pick(*names: str) -> dict:
+        return {n: key_overrides[n] for n in names if n in key_overrides}
+
+    sizes = dict(hidden_size=hidden, num_layers=layers, z_dim=z_dim, min_scale=min_scale)
+    lengths = dict(min_length=min_length, max_length=max_length)
+    q = VariationalNetwork(
+        state_dim, action_dim, **sizes, **lengths, epsilon=epsilon,
+        **pick("observation_key", "action_key", "mask_key", "option_b_key", "option_z_key"),
+    )
+    pi = LowLevelPolicy(
+        state_dim, action_dim, **sizes,
+        **pick("observation_key", "action_key", "prev_action_key", "option_z_key", "mask_key"),
+    )
+    eta = HighLevelPolicy(
+        state_dim, action_dim, **sizes, **lengths, context_dim=context_dim, num_tasks=num_tasks,
+        task_embedding_dim=task_embedding_dim,
+        **pick(
+            "observation_key", "prev_action_key", "prev_z_key", "prev_b_key", "option_steps_key",
+            "option_b_key", "option_z_key", "task_key", "context_key", "mask_key",
+        ),
+    )
+    return q, pi, eta
+
+
+__all__ = [
+    "BidirectionalEncoder", "CarryOptionState", "ConstrainedBernoulli", "DiagonalNormal",
+    "EpsilonSchedule", "HierarchicalPolicy", "HighLevelPolicy", "LinearSchedule", "LowLevelPolicy",
+    "OptionNormal", "OptionTermination", "PreviousStepInputs", "RecurrentCore", "SplitHead",
+    "VariationalNetwork", "WarmupSchedule", "constrained_starts", "hold", "keys", "make_tvi_modules",
+    "option_index", "shift_in_time", "start_positions", "steps_in_option", "termination_force",
+]

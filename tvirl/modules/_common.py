@@ -1,0 +1,56 @@
+"""Shared behaviour of the probabilistic option networks (q, π, η)."""
+
+from __future__ import annotations
+
+from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential, TensorDictSequential
+
+
+class OptionNetwork(ProbabilisticTensorDictSequential):
+    """A :class:`ProbabilisticTensorDictSequential` whose deterministic part computes
+    distribution parameters and whose trailing probabilistic modules sample (b, z) or actions.
+
+    Adds the ε exploration knob (forwarded to every distribution that takes ``epsilon``),
+    :meth:`params` (run only the deterministic part, e.g. to score given samples) and
+    :meth:`log_probs` (per-step log-probs of the values already in the tensordict).
+    """
+
+    @property
+    def probabilistic_modules(self) -> list[ProbabilisticTensorDictModule]:
+        return [m for m in self.module if isinstance(m, ProbabilisticTensorDictModule)]
+
+    @property
+    def params_module(self) -> TensorDictSequential:
+        """The deterministic part (encoder/LSTM + heads): writes distribution parameters."""
+        return TensorDictSequential(
+            *[m for m in self.module if not isinstance(m, ProbabilisticTensorDictModule)]
+        )
+
+    @property
+    def epsilon(self) -> float:
+        for m in self.probabilistic_modules:
+            if "epsilon" in m.distribution_kwargs:
+                return float(m.distribution_kwargs["epsilon"])
+        return 0.0
+
+    @epsilon.setter
+    def epsilon(self, value: float) -> None:
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {value}")
+        for m in self.probabilistic_modules:
+            if "epsilon" in m.distribution_kwargs:
+                m.distribution_kwargs["epsilon"] = float(value)
+
+    def log_probs(self, tensordict: TensorDictBase, params: bool = True) -> list:
+        """Per-step log-probs of the probabilistic modules' out values already present in
+        ``tensordict`` (e.g. q's samples scored by η); ``params=False`` reuses parameters
+        already written."""
+        if params:
+            for m in self.module:
+                if not isinstance(m, ProbabilisticTensorDictModule):
+                    tensordict = m(tensordict)
+        out = []
+        for m in self.probabilistic_modules:
+            dist = m.get_dist(tensordict)
+            out.append(dist.log_prob(tensordict.get(m.out_keys[0])))
+        return out

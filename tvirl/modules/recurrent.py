@@ -1,0 +1,191 @@
+"""Shared recurrent building blocks: a causal LSTM for π/η and a bidirectional, mask-exact LSTM
+for q, both TensorDict modules over the concatenation of several keys, and a fused linear head.
+
+Why not torchrl's :class:`~torchrl.modules.LSTMModule`: it takes a single input key, needs
+``is_init`` in training batches, writes ``[B, T, layers, hidden]`` placeholder states in
+recurrent mode and has no mask (right padding leaks into a bidirectional pass). These modules
+follow its conventions instead: ``torchrl.modules.set_recurrent_mode(True)`` selects the
+whole-sequence path (time = last batch dim), otherwise one step is run, reading the LSTM state
+from the tensordict and writing the new one under ``"next"``; ``make_tensordict_primer()``
+registers the state with the environment, and ``is_init`` (when present) resets it.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
+from torchrl.data import Unbounded
+from torchrl.envs import TensorDictPrimer
+from torchrl.modules import recurrent_mode
+
+
+def concat_inputs(tensordict: TensorDictBase, keys: Sequence[NestedKey]) -> torch.Tensor:
+    """Concatenate entries along the feature dim; entries without one (b, counters) become
+    one float feature."""
+    parts = []
+    for key in keys:
+        value = tensordict.get(key)
+        if value.dim() == tensordict.batch_dims:
+            value = value.unsqueeze(-1)
+        parts.append(value.to(torch.get_default_dtype()) if not value.is_floating_point() else value)
+    return torch.cat(parts, -1)
+
+
+def _lengths(tensordict: TensorDictBase, mask_key: NestedKey | None) -> torch.Tensor | None:
+    if mask_key is None or mask_key not in tensordict.keys(True):
+        return None
+    mask = tensordict.get(mask_key)
+    if not bool(mask[..., 0].all()):
+        raise ValueError(f"'{mask_key}': the first step of every row must be valid (True)")
+    return mask.sum(-1)
+
+
+def run_packed(lstm: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor | None) -> torch.Tensor:
+    """Run ``lstm`` on ``[B, T, D]``; with ``lengths``, over packed sequences (padding is never
+    read, outputs there are 0)."""
+    if lengths is None:
+        return lstm(x)[0]
+    T = x.shape[1]
+    packed = pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+    return pad_packed_sequence(lstm(packed)[0], batch_first=True, total_length=T)[0]
+
+
+class RecurrentCore(TensorDictModuleBase):
+    """Causal multi-layer LSTM over ``concat(in_keys)`` writing ``out_key`` features.
+
+    Step mode reads/writes the state at ``hidden_keys`` (``[..., layers, hidden]``; absent or
+    ``is_init`` → zeros) and writes the new state at ``("next", key)``. Recurrent mode runs whole
+    ``[B, T]`` sequences from a zero state (each row starts a trajectory), packed by
+    ``mask_key`` when present so padding costs nothing.
+    """
+
+    def __init__(
+        self,
+        in_keys: Sequence[NestedKey],
+        input_size: int,
+        out_key: NestedKey,
+        hidden_keys: tuple[NestedKey, NestedKey],
+        *,
+        hidden_size: int = 128,
+        num_layers: int = 8,
+        mask_key: NestedKey | None = ("collector", "mask"),
+        pack: bool = True,
+    ) -> None:
+        super().__init__()
+        self.input_keys = list(in_keys)
+        self.hidden_keys = tuple(hidden_keys)
+        self.mask_key = mask_key
+        self.pack = pack
+        self.in_keys = [*self.input_keys, *self.hidden_keys, "is_init"]
+        self.out_keys = [out_key, *(("next", *_tuple(k)) for k in self.hidden_keys)]
+        self.lstm = nn.LSTM(input_size, hidden_size, num_layers, batch_first=True)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x = concat_inputs(tensordict, self.input_keys)
+        if recurrent_mode():
+            lead = x.shape[:-2]
+            x = x.reshape(-1, *x.shape[-2:])
+            lengths = _lengths(tensordict, self.mask_key) if self.pack else None
+            if lengths is not None:
+                lengths = lengths.reshape(-1)
+            y = run_packed(self.lstm, x, lengths)
+            tensordict.set(self.out_keys[0], y.reshape(*lead, *y.shape[-2:]))
+            return tensordict
+        lead = x.shape[:-1]
+        h, c = self._state(tensordict, lead, x)
+        y, (h, c) = self.lstm(x.reshape(-1, 1, x.shape[-1]), (h, c))
+        tensordict.set(self.out_keys[0], y.reshape(*lead, -1))
+        shape = (self.lstm.num_layers, self.lstm.hidden_size)
+        for key, value in zip(self.out_keys[1:], (h, c)):
+            tensordict.set(key, value.transpose(0, 1).reshape(*lead, *shape))
+        return tensordict
+
+    def _state(self, tensordict: TensorDictBase, lead: torch.Size, x: torch.Tensor):
+        shape = (self.lstm.num_layers, self.lstm.hidden_size)
+        state = []
+        for key in self.hidden_keys:
+            value = tensordict.get(key, None)
+            if value is None:
+                value = x.new_zeros(*lead, *shape)
+            state.append(value)
+        is_init = tensordict.get("is_init", None)
+        if is_init is not None:
+            keep = ~is_init.reshape(*lead, 1, 1)
+            state = [s * keep for s in state]
+        return tuple(s.reshape(-1, *shape).transpose(0, 1).contiguous() for s in state)
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The primer that registers (and resets to zero) this core's LSTM state in an env."""
+        shape = (self.lstm.num_layers, self.lstm.hidden_size)
+        return TensorDictPrimer(
+            {key: Unbounded(shape=shape) for key in self.hidden_keys}, expand_specs=True
+        )
+
+
+class BidirectionalEncoder(TensorDictModuleBase):
+    """Bidirectional multi-layer LSTM over ``concat(in_keys)`` of ``[B, T]`` sequences, packed by
+    ``mask_key``: a padded batch gives exactly the outputs of the unpadded trajectories."""
+
+    def __init__(
+        self,
+        in_keys: Sequence[NestedKey],
+        input_size: int,
+        out_key: NestedKey,
+        *,
+        hidden_size: int = 128,
+        num_layers: int = 8,
+        mask_key: NestedKey | None = ("collector", "mask"),
+    ) -> None:
+        super().__init__()
+        self.input_keys = list(in_keys)
+        self.mask_key = mask_key
+        self.in_keys = self.input_keys + ([mask_key] if mask_key is not None else [])
+        self.out_keys = [out_key]
+        self.lstm = nn.LSTM(input_size, hidden_size, num_layers, batch_first=True, bidirectional=True)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims < 1:
+            raise ValueError("BidirectionalEncoder needs a [..., T] tensordict (time = last batch dim)")
+        x = concat_inputs(tensordict, self.input_keys)
+        lead = x.shape[:-2]
+        lengths = _lengths(tensordict, self.mask_key)
+        y = run_packed(
+            self.lstm,
+            x.reshape(-1, *x.shape[-2:]),
+            None if lengths is None else lengths.reshape(-1),
+        )
+        tensordict.set(self.out_keys[0], y.reshape(*lead, *y.shape[-2:]))
+        return tensordict
+
+
+class SplitHead(nn.Module):
+    """One fused linear layer split into parts; ``"logit"`` parts are squeezed to ``[...]``,
+    ``"loc"`` parts are returned as is, ``"scale"`` parts go through softplus + ``min_scale``."""
+
+    def __init__(self, in_features: int, parts: Sequence[tuple[str, int]], min_scale: float = 1e-3) -> None:
+        super().__init__()
+        self.kinds = [kind for kind, _ in parts]
+        self.sizes = [size for _, size in parts]
+        self.min_scale = min_scale
+        self.linear = nn.Linear(in_features, sum(self.sizes))
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out = []
+        for kind, part in zip(self.kinds, self.linear(features).split(self.sizes, -1)):
+            if kind == "logit":
+                part = part.squeeze(-1)
+            elif kind == "scale":
+                part = F.softplus(part) + self.min_scale
+            out.append(part)
+        return tuple(out)
+
+
+def _tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
