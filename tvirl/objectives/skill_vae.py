@@ -1,0 +1,150 @@
+"""SkillVAELoss: pretraining π as the decoder of a segment VAE (the paper's π pre-training)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.distributions as D
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import set_recurrent_mode
+from torchrl.objectives import LossModule
+
+from tvirl.modules import keys as K
+from tvirl.modules.hierarchical import shift_in_time
+from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.variational import VariationalNetwork
+from tvirl.objectives.utils import external_in_keys, masked_sum
+
+
+def random_segment_starts(
+    shape: torch.Size, min_length: int, max_length: int, device: torch.device | None = None
+) -> torch.Tensor:
+    """Start flags ``[B, T]`` of back-to-back segments with lengths uniform in
+    ``[min_length, max_length]`` (vectorised: cumulative sums of sampled lengths)."""
+    B, T = shape
+    count = -(-T // min_length) + 1
+    lengths = torch.randint(min_length, max_length + 1, (B, count), device=device)
+    starts_at = lengths.cumsum(-1) - lengths
+    flags = torch.zeros(B, T + 1, dtype=torch.bool, device=device)
+    flags.scatter_(-1, starts_at.clamp(max=T), True)
+    return flags[:, :T]
+
+
+class SkillVAELoss(LossModule):
+    """−Σ log π(a_t | s, a_<t, z_seg(t)) + β Σ_segments KL(q(z | segment) ‖ N(0, I)), per valid step.
+
+    Each trajectory is cut into back-to-back segments — random lengths in ``segment_length``
+    or, when ``segmentation`` names a key, the starts stored there (e.g. ground truth). Each
+    segment is encoded **on its own** by q's encoder and z head (q sees only that segment; the
+    segment's z is q's z distribution at its first step, as in TVI's z-hold), z is drawn with
+    ``rsample``, and π decodes the whole trajectory with z held per segment (π's LSTM runs
+    across segments, as in joint training). Trains π plus q's encoder and z head.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys (``.set_keys``): ``observation``, ``action``, ``mask``; ``option_z`` and
+        ``prev_action`` are written for π; ``segmentation`` holds given segment starts."""
+
+        observation: NestedKey = K.OBSERVATION
+        action: NestedKey = K.ACTION
+        mask: NestedKey = K.MASK
+        option_z: NestedKey = K.OPTION_Z
+        prev_action: NestedKey = K.PREV_ACTION
+        segmentation: NestedKey = ("skill", "boundary")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    deterministic_sampling_mode = ExplorationType.RANDOM
+    out_keys = ["loss_low_level", "loss_kl", "log_prob_low_level", "kl", "mean_segment_length"]
+
+    def __init__(
+        self,
+        variational: VariationalNetwork,
+        low_level: LowLevelPolicy,
+        *,
+        kl_weight: float = 0.01,
+        segment_length: tuple[int, int] | None = None,
+        use_segmentation: bool = False,
+    ) -> None:
+        super().__init__()
+        self.variational, self.low_level = variational, low_level
+        self.kl_weight = float(kl_weight)
+        if segment_length is None:
+            lo = variational.min_length
+            segment_length = (lo, variational.max_length or 2 * lo)
+        if not 1 <= segment_length[0] <= segment_length[1]:
+            raise ValueError(f"segment_length must satisfy 1 <= min <= max, got {segment_length}")
+        self.segment_length = tuple(segment_length)
+        self.use_segmentation = use_segmentation
+
+    @property
+    def in_keys(self) -> list:
+        """Batch keys the loss needs: observation, action, mask (and the segmentation if used)."""
+        k = self.tensor_keys
+        keys = [k.observation, k.action, k.mask]
+        return keys + ([k.segmentation] if self.use_segmentation else [])
+
+    def _starts(self, td: TensorDictBase) -> torch.Tensor:
+        if self.use_segmentation:
+            key = self.tensor_keys.segmentation
+            if key not in td.keys(True):
+                raise KeyError(f"SkillVAELoss(use_segmentation=True) needs the key {key!r} in the batch")
+            starts = td.get(key).bool().clone()
+            starts[..., 0] = True
+            return starts
+        return random_segment_starts(td.shape, *self.segment_length, device=td.device)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k, q = self.tensor_keys, self.variational
+        if tensordict.batch_dims != 2:
+            raise ValueError(f"SkillVAELoss expects a [B, T] batch, got batch_size {tuple(tensordict.shape)}")
+        td = tensordict.copy()
+        B, T = td.shape
+        mask = td.get(k.mask, None)
+        if mask is None:
+            mask = torch.ones(B, T, dtype=torch.bool, device=td.device)
+        starts = self._starts(td) & mask
+        seg_id = (starts.flatten().cumsum(0) - 1).view(B, T)  # global segment index per step
+        rows, first = starts.nonzero(as_tuple=True)
+        lengths = torch.bincount(seg_id[mask], minlength=rows.numel())
+        width = int(lengths.max())
+        offsets = torch.arange(width, device=td.device)
+        cols = (first.unsqueeze(-1) + offsets).clamp(max=T - 1)
+        seg_mask = offsets < lengths.unsqueeze(-1)
+        enc = q.encoder
+        segments = TensorDict(
+            {key: td.get(src)[rows.unsqueeze(-1), cols] for key, src in zip(enc.input_keys, (k.observation, k.action))},
+            batch_size=[rows.numel(), width],
+        )
+        if enc.mask_key is not None:
+            segments.set(enc.mask_key, seg_mask)
+        segments = q.params_module(segments)
+        loc = segments.get(q.z_loc_key)[:, 0]
+        scale = segments.get(q.z_scale_key)[:, 0]
+        posterior = D.Normal(loc, scale)
+        z_seg = posterior.rsample()
+        kl = D.kl_divergence(posterior, D.Normal(torch.zeros_like(loc), torch.ones_like(scale))).sum(-1)
+
+        td.set(k.option_z, z_seg[seg_id.clamp(min=0)])
+        td.set(k.prev_action, shift_in_time(td.get(k.action), 1))
+        with set_recurrent_mode(True):
+            lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
+        n = mask.sum().clamp(min=1)
+        loss_low_level = -masked_sum(lp_pi, mask) / n
+        loss_kl = self.kl_weight * kl.sum() / n
+        return TensorDict(
+            {
+                "loss_low_level": loss_low_level,
+                "loss_kl": loss_kl,
+                "log_prob_low_level": (-loss_low_level).detach(),
+                "kl": kl.mean().detach(),
+                "mean_segment_length": (n / rows.numel()).detach().float(),
+            },
+            batch_size=[],
+        )

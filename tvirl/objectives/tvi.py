@@ -1,0 +1,204 @@
+"""TVILoss: the Temporal Variational Inference objective (Shankar & Gupta 2020, eq. 3)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import set_recurrent_mode
+from torchrl.objectives import LossModule
+
+from tvirl.modules import keys as K
+from tvirl.modules.hierarchical import PreviousStepInputs
+from tvirl.modules.high_level import HighLevelPolicy
+from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.variational import VariationalNetwork
+from tvirl.objectives.utils import (
+    LearnedBaseline,
+    RunningBaseline,
+    external_in_keys,
+    masked_sum,
+    reinforce_loss,
+)
+
+
+class TVILoss(LossModule):
+    """Maximises E_{ζ~q}[Σ_t log π(a_t|·) + w Σ_t log η(ζ_t|·) − β log q(ζ|τ)] on ``[B, T]`` batches.
+
+    Per step, ``log η(ζ_t) = log η(b_t) + b_t log η(z_t)`` and ``log q(ζ_t)`` likewise (forced
+    b steps count 0). Every term is summed over valid steps (``mask``) and divided by their
+    number. Gradients: z is reparameterised, so ``loss_low_level``, ``loss_high_level`` and
+    ``loss_kl`` reach q's z path; b is discrete, so q's termination head learns from
+    ``loss_reinforce`` = −Σ_i (R_i − baseline_i) log q(b_i) / N, with R_i the detached
+    objective of trajectory i. ``loss_kl``'s value is β·log q(ζ), but only its z part carries
+    gradient (the b part's pathwise gradient has zero mean; its real effect is through R).
+
+    Args:
+        variational, low_level, high_level: q, π and η (see :func:`tvirl.modules.make_tvi_modules`).
+        kl_weight: β, the weight of the −log q term (paper: 0.01).
+        option_weight: w, the weight of the η terms (paper: 0.01 early, then 1; set
+            ``loss.option_weight`` from a :class:`~tvirl.modules.WarmupSchedule`).
+        baseline: ``"running"`` (EMA of the per-step return × length) or ``"learned"``
+            (an MLP on q's pooled features, trained by ``loss_baseline``).
+        baseline_decay: EMA decay of the running baseline.
+        normalize_advantage: divide advantages by their batch std (lower variance, rescales
+            the termination head's step size).
+
+    Sampling: ``deterministic_sampling_mode`` is RANDOM — the loss always samples ζ from q
+    (ε exploration as set on q, ``q.epsilon``).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read or written by the loss (set with ``.set_keys(name=key)``).
+
+        Attributes:
+            action: the demonstrated action a_t scored by π. Defaults to ``"action"``.
+            mask: valid steps, [B, T] bool. Defaults to ``("collector", "mask")``.
+            option_b / option_z: q's samples (as written by q). Defaults ``("option", "b")``
+                / ``("option", "z")``; ``option_b_log_prob`` / ``option_z_log_prob`` their
+                log-probs (``<key>_log_prob``).
+            prev_action, prev_b, prev_z, option_steps: the shifted inputs the loss writes for
+                π and η (must match the modules' in_keys).
+        """
+
+        action: NestedKey = K.ACTION
+        mask: NestedKey = K.MASK
+        option_b: NestedKey = K.OPTION_B
+        option_z: NestedKey = K.OPTION_Z
+        option_b_log_prob: NestedKey = ("option", "b_log_prob")
+        option_z_log_prob: NestedKey = ("option", "z_log_prob")
+        prev_action: NestedKey = K.PREV_ACTION
+        prev_b: NestedKey = K.PREV_B
+        prev_z: NestedKey = K.PREV_Z
+        option_steps: NestedKey = K.OPTION_STEPS
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    deterministic_sampling_mode = ExplorationType.RANDOM
+    out_keys = [
+        "loss_low_level", "loss_high_level", "loss_kl", "loss_reinforce", "mean_option_length",
+        "termination_rate", "log_prob_low_level", "log_prob_high_level", "log_prob_variational",
+        "objective", "baseline", "advantage_std",
+    ]
+
+    def __init__(
+        self,
+        variational: VariationalNetwork,
+        low_level: LowLevelPolicy,
+        high_level: HighLevelPolicy,
+        *,
+        kl_weight: float = 0.01,
+        option_weight: float = 1.0,
+        baseline: str = "running",
+        baseline_decay: float = 0.9,
+        normalize_advantage: bool = False,
+    ) -> None:
+        super().__init__()
+        self.variational, self.low_level, self.high_level = variational, low_level, high_level
+        self.kl_weight, self.option_weight = float(kl_weight), float(option_weight)
+        self.normalize_advantage = normalize_advantage
+        if baseline == "running":
+            self.baseline = RunningBaseline(baseline_decay)
+        elif baseline == "learned":
+            self.baseline = LearnedBaseline(variational.encoder.lstm.hidden_size * 2)
+            self.out_keys = [*self.out_keys, "loss_baseline"]
+        else:
+            raise ValueError(f"baseline must be 'running' or 'learned', got {baseline!r}")
+        self._previous = self._make_previous()
+
+    def _make_previous(self) -> PreviousStepInputs:
+        k = self.tensor_keys
+        return PreviousStepInputs(k.action, k.option_b, k.option_z, k.prev_action, k.prev_b, k.prev_z, k.option_steps)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._previous = self._make_previous()
+
+    @property
+    def in_keys(self) -> list:
+        """Batch keys the loss needs (observation, action, mask, task/context if η uses them)."""
+        k = self.tensor_keys
+        hidden = [*self.low_level.core.hidden_keys, *self.high_level.core.hidden_keys]
+        produced = [*self._previous.out_keys, *hidden]
+        return external_in_keys([self.variational, self.low_level, self.high_level], produced) + (
+            [k.mask] if k.mask not in self.variational.encoder.in_keys else []
+        )
+
+    def _check_keys(self) -> None:
+        k, q, pi, eta = self.tensor_keys, self.variational, self.low_level, self.high_level
+        pairs = [
+            ("action", k.action, "low_level.action_key", pi.action_key),
+            ("option_b", k.option_b, "variational.option_b_key", q.option_b_key),
+            ("option_z", k.option_z, "variational.option_z_key", q.option_z_key),
+            ("option_b", k.option_b, "high_level.option_b_key", eta.option_b_key),
+            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
+            ("prev_z", k.prev_z, "high_level.prev_z_key", eta.prev_z_key),
+            ("prev_b", k.prev_b, "high_level.prev_b_key", eta.prev_b_key),
+            ("option_steps", k.option_steps, "high_level.option_steps_key", eta.option_steps_key),
+        ]
+        for name, loss_key, module_attr, module_key in pairs:
+            if loss_key != module_key:
+                raise KeyError(
+                    f"TVILoss key '{name}' is {loss_key!r} but {module_attr} is {module_key!r}; "
+                    f"call loss.set_keys({name}={module_key!r}) or build the modules with matching keys"
+                )
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Sample ζ ~ q on the ``[B, T]`` batch, score it under π and η; return the losses."""
+        self._check_keys()
+        k = self.tensor_keys
+        td = tensordict.copy()
+        mask = td.get(k.mask, None)
+        if mask is None:
+            mask = torch.ones(td.shape, dtype=torch.bool, device=td.device)
+        with set_exploration_type(ExplorationType.RANDOM), set_recurrent_mode(True):
+            td = self.variational(td)
+            td = self._previous(td)
+            lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
+            lp_eta_b, lp_eta_z = self.high_level.log_probs(td)
+        lp_q_b, lp_q_z = td.get(k.option_b_log_prob), td.get(k.option_z_log_prob)
+        lp_eta = lp_eta_b + lp_eta_z
+        n = mask.sum().clamp(min=1)
+        w, beta = self.option_weight, self.kl_weight
+
+        loss_low_level = -masked_sum(lp_pi, mask) / n
+        loss_high_level = -w * masked_sum(lp_eta, mask) / n
+        loss_kl = beta * masked_sum(lp_q_z + lp_q_b.detach(), mask) / n
+
+        step_return = torch.where(mask, (lp_pi + w * lp_eta - beta * (lp_q_b + lp_q_z)).detach(), 0.0)
+        returns, lengths = step_return.sum(-1), mask.sum(-1)
+        out = {}
+        if isinstance(self.baseline, LearnedBaseline):
+            per_step = self.baseline(td.get(self.variational.encoder.out_keys[0]), mask)
+            baseline = per_step.detach() * lengths
+            out["loss_baseline"] = (per_step - returns / lengths.clamp(min=1)).pow(2).mean()
+        else:
+            baseline = self.baseline(returns, lengths)
+        advantage = returns - baseline
+        if self.normalize_advantage and advantage.numel() > 1:
+            advantage = advantage / advantage.std().clamp(min=1e-6)
+        log_q_b = torch.where(mask, lp_q_b, 0.0).sum(-1)
+        loss_reinforce = reinforce_loss(log_q_b, advantage, n)
+
+        b = td.get(k.option_b).bool() & mask
+        starts = b.sum().clamp(min=1)
+        out.update(
+            loss_low_level=loss_low_level,
+            loss_high_level=loss_high_level,
+            loss_kl=loss_kl,
+            loss_reinforce=loss_reinforce,
+            mean_option_length=(n / starts).detach().float(),
+            termination_rate=(starts / n).detach().float(),
+            log_prob_low_level=(-loss_low_level).detach(),
+            log_prob_high_level=(masked_sum(lp_eta, mask) / n).detach(),
+            log_prob_variational=(masked_sum(lp_q_b + lp_q_z, mask) / n).detach(),
+            objective=(returns.sum() / n).detach(),
+            baseline=(baseline.sum() / n).detach(),
+            advantage_std=advantage.detach().std() if advantage.numel() > 1 else advantage.detach().abs().sum(),
+        )
+        return TensorDict(out, batch_size=[])

@@ -1,0 +1,72 @@
+"""Estimator pieces shared by the TVI losses: masked means, the REINFORCE term, baselines."""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import Tensor, nn
+
+
+def external_in_keys(modules: Iterable[TensorDictModuleBase], produced: Iterable[NestedKey] = ()) -> list:
+    """Keys the modules read that none of them (nor ``produced``) writes: a loss's ``in_keys``."""
+    reads, writes = set(), {unravel_key(k) for k in produced}
+    for module in modules:
+        for sub in module.modules():
+            if isinstance(sub, TensorDictModuleBase):
+                reads.update(unravel_key(k) for k in sub.in_keys)
+                writes.update(unravel_key(k) for k in sub.out_keys)
+    writes.add("is_init")
+    return sorted(reads - writes, key=str)
+
+
+def masked_sum(value: Tensor, mask: Tensor) -> Tensor:
+    """Sum of ``value`` over valid steps (``mask`` True), zeros elsewhere (NaN-safe)."""
+    return torch.where(mask, value, torch.zeros_like(value)).sum()
+
+
+def reinforce_loss(log_prob: Tensor, advantage: Tensor, normaliser: Tensor | float) -> Tensor:
+    """Score-function surrogate ``-Σ_i A_i log q(b_i) / normaliser`` (A detached): its gradient
+    is the REINFORCE estimate of ∇ E_q[R] (scaled like the rest of the objective)."""
+    return -(advantage.detach() * log_prob).sum() / normaliser
+
+
+class RunningBaseline(nn.Module):
+    """Exponential running mean of the per-step return; a trajectory's baseline is that mean
+    times its number of valid steps (returns are sums over steps, so they scale with length)."""
+
+    def __init__(self, decay: float = 0.9) -> None:
+        super().__init__()
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"baseline decay must be in [0, 1), got {decay}")
+        self.decay = decay
+        self.register_buffer("mean", torch.zeros(()))
+        self.register_buffer("initialised", torch.zeros((), dtype=torch.bool))
+
+    def forward(self, returns: Tensor, lengths: Tensor) -> Tensor:
+        """Baseline per trajectory (from past batches; the first batch initialises it)."""
+        per_step = returns.detach().sum() / lengths.sum().clamp(min=1)
+        if not bool(self.initialised):
+            self.mean.copy_(per_step)
+            self.initialised.fill_(True)
+        baseline = self.mean * lengths
+        if self.training:
+            self.mean.mul_(self.decay).add_((1 - self.decay) * per_step)
+        return baseline
+
+
+class LearnedBaseline(nn.Module):
+    """A per-trajectory baseline: an MLP on the mean-pooled (detached) q features predicts the
+    per-step return; trained by squared error (``loss_baseline``)."""
+
+    def __init__(self, in_features: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_features, hidden), nn.Tanh(), nn.Linear(hidden, 1))
+
+    def forward(self, features: Tensor, mask: Tensor) -> Tensor:
+        """Predicted per-step return of each trajectory (``[B]``) from ``features`` [B, T, F]."""
+        m = mask.unsqueeze(-1).to(features.dtype)
+        pooled = (features.detach() * m).sum(-2) / m.sum(-2).clamp(min=1)
+        return self.net(pooled).squeeze(-1)
