@@ -1,0 +1,189 @@
+"""Segmentation metrics against ground truth: boundary precision/recall/F1 and NMI/ARI.
+
+Boundaries are step indices where a segment starts. The trajectory start (step 0) is a
+segment start for every method and every ground truth, so it is never counted. A predicted
+boundary is a true positive when it is matched one-to-one to a true boundary at most
+``tolerance`` steps away. The matching is a maximum-cardinality assignment (Hungarian
+algorithm, ``scipy.optimize.linear_sum_assignment``), with ties broken by the smallest total
+distance. Greedy nearest-first matching can miss matches: for pred [5, 8], true [3, 6] and
+tolerance 2 it pairs 5-6 first and leaves 8 and 3 unmatched; the assignment finds 5-3, 8-6.
+
+Empty cases follow F1 = 2 TP / (2 TP + FP + FN) with 0 / 0 read as 1: no predictions and no
+true boundaries is a perfect score; precision is 1 when nothing was predicted, recall 1
+when there was nothing to find. Over many trajectories the scores are micro-averaged
+(TP, FP and FN summed before the ratios), so long trajectories weigh more than short ones.
+
+Clustering: per-step labels (the cluster id of the option active at each step, e.g. from
+:func:`cluster_options` on the options' z) against the true skill ids, scored with
+scikit-learn's normalized mutual information (arithmetic normalisation) and adjusted Rand
+index, both invariant to relabelling.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from sklearn.cluster import KMeans
+from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+__all__ = [
+    "BoundaryScores",
+    "ClusterScores",
+    "aggregate_boundary_scores",
+    "boundaries_from_flags",
+    "boundaries_from_labels",
+    "boundary_scores",
+    "cluster_options",
+    "cluster_scores",
+    "labels_from_boundaries",
+    "segments_from_boundaries",
+]
+
+
+def _ratio(num: int, den: int) -> float:
+    return 1.0 if den == 0 else num / den
+
+
+@dataclass(frozen=True)
+class BoundaryScores:
+    """Counts of matched (TP), spurious (FP) and missed (FN) boundaries, and their ratios."""
+
+    tp: int
+    fp: int
+    fn: int
+
+    @property
+    def precision(self) -> float:
+        return _ratio(self.tp, self.tp + self.fp)
+
+    @property
+    def recall(self) -> float:
+        return _ratio(self.tp, self.tp + self.fn)
+
+    @property
+    def f1(self) -> float:
+        return _ratio(2 * self.tp, 2 * self.tp + self.fp + self.fn)
+
+    def as_dict(self) -> dict[str, float]:
+        return {
+            "tp": self.tp, "fp": self.fp, "fn": self.fn,
+            "precision": self.precision, "recall": self.recall, "f1": self.f1,
+        }
+
+
+@dataclass(frozen=True)
+class ClusterScores:
+    nmi: float
+    ari: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"nmi": self.nmi, "ari": self.ari}
+
+
+def _clean_boundaries(boundaries, what: str, length: int | None) -> np.ndarray:
+    """Sorted unique interior boundaries; step 0 dropped; out-of-range steps are errors."""
+    b = np.asarray(boundaries if boundaries is not None else [], dtype=np.float64).ravel()
+    if b.size and not np.all(np.isfinite(b) & (b == np.round(b))):
+        raise ValueError(f"{what} boundaries must be integer step indices; got {b.tolist()}")
+    b = np.unique(b.astype(np.int64))
+    if b.size and b[0] < 0:
+        raise ValueError(f"{what} boundaries must be >= 0; got {b[0]}")
+    if length is not None and b.size and b[-1] >= length:
+        raise ValueError(f"{what} boundary {b[-1]} is outside a trajectory of {length} steps")
+    return b[b > 0]
+
+
+def boundary_scores(
+    pred_boundaries, true_boundaries, tolerance: int = 2, length: int | None = None
+) -> BoundaryScores:
+    """Precision/recall/F1 of predicted against true segment starts of one trajectory.
+
+    ``length`` (the trajectory's number of steps), when given, makes boundaries outside
+    [0, length) an error.
+    """
+    if tolerance < 0:
+        raise ValueError(f"tolerance must be >= 0; got {tolerance}")
+    pred = _clean_boundaries(pred_boundaries, "predicted", length)
+    true = _clean_boundaries(true_boundaries, "true", length)
+    if pred.size == 0 or true.size == 0:
+        return BoundaryScores(tp=0, fp=int(pred.size), fn=int(true.size))
+    dist = np.abs(pred[:, None] - true[None, :])
+    allowed = dist <= tolerance
+    # any unmatched-allowed pair costs more than all allowed distances together
+    big = float(tolerance * min(pred.size, true.size) + 1)
+    rows, cols = linear_sum_assignment(np.where(allowed, dist, big))
+    tp = int(allowed[rows, cols].sum())
+    return BoundaryScores(tp=tp, fp=int(pred.size) - tp, fn=int(true.size) - tp)
+
+
+def aggregate_boundary_scores(scores: Sequence[BoundaryScores]) -> BoundaryScores:
+    """Micro-average: the sums of TP, FP and FN over trajectories."""
+    return BoundaryScores(
+        tp=sum(s.tp for s in scores), fp=sum(s.fp for s in scores), fn=sum(s.fn for s in scores)
+    )
+
+
+def segments_from_boundaries(boundaries, length: int) -> list[tuple[int, int]]:
+    """Half-open spans [start, end) of the segments that the boundaries cut [0, length) into."""
+    b = _clean_boundaries(boundaries, "segment", length)
+    edges = np.concatenate([[0], b, [length]]).astype(int)
+    return [(int(s), int(e)) for s, e in zip(edges[:-1], edges[1:])]
+
+
+def labels_from_boundaries(boundaries, length: int, segment_labels=None) -> np.ndarray:
+    """Per-step labels [length]: the segment index, or ``segment_labels[k]`` for segment k."""
+    b = _clean_boundaries(boundaries, "segment", length)
+    index = np.searchsorted(b, np.arange(length), side="right")
+    if segment_labels is None:
+        return index
+    segment_labels = np.asarray(segment_labels)
+    if segment_labels.shape[0] != b.size + 1:
+        raise ValueError(
+            f"{b.size + 1} segments but {segment_labels.shape[0]} segment labels were given"
+        )
+    return segment_labels[index]
+
+
+def boundaries_from_labels(labels) -> np.ndarray:
+    """Steps where a per-step label sequence changes value (the starts of its runs but 0)."""
+    labels = np.asarray(labels)
+    return (np.flatnonzero(labels[1:] != labels[:-1]) + 1).astype(np.int64)
+
+
+def boundaries_from_flags(flags) -> np.ndarray:
+    """Steps flagged as segment starts (e.g. the ("skill", "boundary") column), step 0 dropped."""
+    idx = np.flatnonzero(np.asarray(flags, dtype=bool)).astype(np.int64)
+    return idx[idx > 0]
+
+
+def cluster_options(z_per_segment: np.ndarray, n_clusters: int, seed: int = 0) -> np.ndarray:
+    """KMeans cluster ids [N] of option latents z [N, Dz] (one row per segment)."""
+    z = np.asarray(z_per_segment, dtype=np.float64)
+    if z.ndim != 2:
+        raise ValueError(f"z_per_segment has shape {z.shape}; expected [N segments, Dz]")
+    if not 1 <= n_clusters <= z.shape[0]:
+        raise ValueError(f"n_clusters must be in [1, {z.shape[0]}] (the number of segments); got {n_clusters}")
+    return KMeans(n_clusters=n_clusters, n_init=10, random_state=seed).fit_predict(z)
+
+
+def cluster_scores(pred_labels, true_labels) -> ClusterScores:
+    """NMI and ARI of per-step predicted against true labels.
+
+    Each argument is one label array or a list of per-trajectory arrays (concatenated).
+    """
+    def flat(x) -> np.ndarray:
+        if isinstance(x, (list, tuple)):
+            x = np.concatenate([np.asarray(a).ravel() for a in x]) if len(x) else np.array([])
+        return np.asarray(x).ravel()
+
+    pred, true = flat(pred_labels), flat(true_labels)
+    if pred.shape != true.shape:
+        raise ValueError(f"{pred.size} predicted labels but {true.size} true labels; they must match")
+    if pred.size == 0:
+        raise ValueError("cluster_scores needs at least one labelled step")
+    return ClusterScores(
+        nmi=float(normalized_mutual_info_score(true, pred)), ari=float(adjusted_rand_score(true, pred))
+    )
