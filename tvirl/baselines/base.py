@@ -57,17 +57,22 @@ class Reconstruction:
 
 
 def check_trajectories(
-    trajectories: Sequence[np.ndarray], what: str, min_length: int = 2, dim: int | None = None
+    trajectories: Sequence[np.ndarray],
+    what: str,
+    min_length: int = 2,
+    dim: int | None = None,
+    first_index: int = 0,
 ) -> list[np.ndarray]:
     """Validate a list of [T, D] state arrays (same D, finite, T >= ``min_length``).
 
-    Returns them as float64 arrays. ``what`` names the list in error messages
-    (e.g. "train trajectory"); ``dim`` is the state dimension they must have, if known.
+    Returns them as float64 arrays. Errors name the item as ``what`` and its index
+    (counted from ``first_index``), e.g. "train trajectory 3"; ``dim`` is the state
+    dimension they must have, if known.
     """
     if len(trajectories) == 0:
         raise ValueError(f"no {what}s given; expected at least one [T, D] array")
     out = []
-    for i, traj in enumerate(trajectories):
+    for i, traj in enumerate(trajectories, start=first_index):
         arr = np.asarray(traj, dtype=np.float64)
         if arr.ndim != 2:
             raise ValueError(f"{what} {i}: has shape {arr.shape}; expected [T, D] states")
@@ -104,10 +109,11 @@ class ReconstructionBaseline(abc.ABC):
         self.state_dim_ = trajs[0].shape[1]
         return self
 
-    def _check_fitted(self, trajectory: np.ndarray, what: str = "trajectory") -> np.ndarray:
+    def _check_fitted(self, trajectory: np.ndarray, index: int = 0) -> np.ndarray:
+        """Validate one trajectory to reconstruct (``index`` names it in errors)."""
         if self.state_dim_ is None:
             raise RuntimeError(f"{type(self).__name__}.reconstruct called before fit()")
-        return check_trajectories([trajectory], what, self.min_length, self.state_dim_)[0]
+        return check_trajectories([trajectory], "trajectory", self.min_length, self.state_dim_, index)[0]
 
     @abc.abstractmethod
     def reconstruct(self, trajectory: np.ndarray) -> Reconstruction:

@@ -59,9 +59,12 @@ class DMP:
         alpha_z: damping D; the stiffness is K = alpha_z * beta_z.
         beta_z: defaults to alpha_z / 4 (critical damping).
         alpha_s: decay of the canonical system; s(1) = exp(-alpha_s) at the demo's end.
-        regression: "ls" (ridge least squares on the normalised basis, the most faithful
-            fit) or "lwr" (Schaal's locally weighted regression, one weight per basis,
-            as in Ijspeert et al. 2013).
+        regression: how the weights are fitted. "ls": ridge least squares of f on the
+            forcing term that the finite-difference velocity/acceleration require (the
+            textbook fit); "lwr": Schaal's locally weighted regression of the same target,
+            one weight per basis (Ijspeert et al. 2013); "rollout": least squares of the
+            rollout itself on the demonstrated states (it is affine in the weights), which
+            removes the finite-difference error on short or coarsely sampled trajectories.
         ridge: ridge strength of "ls", relative to the mean diagonal of the normal matrix.
     """
 
@@ -71,13 +74,13 @@ class DMP:
         alpha_z: float = 25.0,
         beta_z: float | None = None,
         alpha_s: float = 4.0,
-        regression: Literal["ls", "lwr"] = "ls",
+        regression: Literal["ls", "lwr", "rollout"] = "ls",
         ridge: float = 1e-8,
     ) -> None:
         if n_basis < 1:
             raise ValueError(f"n_basis must be >= 1; got {n_basis}")
-        if regression not in ("ls", "lwr"):
-            raise ValueError(f"regression must be 'ls' or 'lwr'; got {regression!r}")
+        if regression not in ("ls", "lwr", "rollout"):
+            raise ValueError(f"regression must be 'ls', 'lwr' or 'rollout'; got {regression!r}")
         self.n_basis = n_basis
         self.alpha_z = float(alpha_z)
         self.beta_z = float(alpha_z / 4.0 if beta_z is None else beta_z)
@@ -133,24 +136,42 @@ class DMP:
             Ydd[:, 1:-1] = (Y[:, 2:] - 2.0 * Y[:, 1:-1] + Y[:, :-2]) / dt**2
             Ydd[:, 0], Ydd[:, -1] = Ydd[:, 1], Ydd[:, -2]
             s = self.phase(np.arange(length) * dt)
+            y0[idx], v0[idx], goal[idx] = Y[:, 0], Yd[:, 0], Y[:, -1]
+            if self.regression == "rollout":
+                weights[idx] = self._fit_rollout(Y, Yd[:, 0])
+                continue
             g, start = Y[:, -1:], Y[:, :1]
             target = (Ydd - self.K * (g - Y) + self.D * Yd) / self.K + (g - start) * s[:, None]
-            weights[idx] = self._regress(s, target)
-            y0[idx], v0[idx], goal[idx] = Y[:, 0], Yd[:, 0], Y[:, -1]
+            if self.regression == "ls":
+                weights[idx] = self._least_squares(self.features(s), target)
+            else:
+                psi = np.exp(-self.widths * (s[:, None] - self.centers) ** 2)  # [L, N]
+                num = np.einsum("ln,l,bld->bdn", psi, s, target)
+                weights[idx] = num / np.maximum(psi.T @ (s**2), 1e-300)
         return DMPParameters(y0=y0, v0=v0, goal=goal, weights=weights, n_steps=lengths)
 
-    def _regress(self, s: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Weights [B, D, N] with f(s_t) ~ target[b, t, d] for phases s [L]."""
-        if self.regression == "ls":
-            X = self.features(s)  # [L, N]
-            gram = X.T @ X
-            gram += self.ridge * np.trace(gram) / self.n_basis * np.eye(self.n_basis)
-            rhs = np.einsum("ln,bld->bnd", X, target)
-            return np.linalg.solve(gram, rhs).transpose(0, 2, 1)
-        psi = np.exp(-self.widths * (s[:, None] - self.centers) ** 2)  # [L, N]
-        num = np.einsum("ln,l,bld->bdn", psi, s, target)
-        den = psi.T @ (s**2)
-        return num / np.maximum(den, 1e-300)
+    def _least_squares(self, X: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Ridge solution W [B, D, N] of X [L, N] @ W[b].T ~ target [B, L, D]."""
+        gram = X.T @ X
+        gram += self.ridge * np.trace(gram) / self.n_basis * np.eye(self.n_basis)
+        rhs = np.einsum("ln,bld->bnd", X, target)
+        return np.linalg.solve(gram, rhs).transpose(0, 2, 1)
+
+    def _fit_rollout(self, Y: np.ndarray, v0: np.ndarray) -> np.ndarray:
+        """Weights whose rollout is closest to the states Y [B, L, D] (least squares).
+
+        The rollout is affine in the weights and its response to weight i is the same for
+        every dim and item of this length, so one rollout of N unit-weight DMPs gives it.
+        """
+        B, L, dim = Y.shape
+        n = np.full(B, L)
+        free = DMPParameters(y0=Y[:, 0], v0=v0, goal=Y[:, -1], weights=np.zeros((B, dim, self.n_basis)), n_steps=n)
+        zeros = np.zeros((self.n_basis, 1))
+        unit = DMPParameters(
+            y0=zeros, v0=zeros, goal=zeros, weights=np.eye(self.n_basis)[:, None, :], n_steps=np.full(self.n_basis, L)
+        )
+        response = np.stack(self.rollout(unit))[:, :, 0].T  # [L, N]
+        return self._least_squares(response, Y - np.stack(self.rollout(free)))
 
     # ------------------------------------------------------------------- integration
     def _transition(self, dt: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -228,6 +249,6 @@ class FlatDMP(ReconstructionBaseline):
         return self.reconstruct_many([trajectory])[0]
 
     def reconstruct_many(self, trajectories: Sequence[np.ndarray]) -> list[Reconstruction]:
-        trajs = [self._check_fitted(t, f"trajectory {i}") for i, t in enumerate(trajectories)]
+        trajs = [self._check_fitted(t, i) for i, t in enumerate(trajectories)]
         states = self.dmp.rollout(self.dmp.fit(trajs))
         return [Reconstruction(states=s) for s in states]

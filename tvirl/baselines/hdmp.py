@@ -145,7 +145,7 @@ class HierarchicalDMP(ReconstructionBaseline):
 
     def reconstruct_many(self, trajectories: Sequence[np.ndarray]) -> list[Reconstruction]:
         """Segment every trajectory, then fit and roll out all segments as one batch."""
-        trajs = [self._check_fitted(t, f"trajectory {i}") for i, t in enumerate(trajectories)]
+        trajs = [self._check_fitted(t, i) for i, t in enumerate(trajectories)]
         bounds = [self.segment(t) for t in trajs]
         pieces, spans = [], []  # spans: (trajectory, start, end) with the end state included
         for i, (traj, b) in enumerate(zip(trajs, bounds)):
