@@ -39,7 +39,9 @@ def piecewise_linear(rng: np.random.Generator, lengths, dim: int = 3):
     return states, np.cumsum(lengths)[:-1]
 
 
-def integrate_dmp_ode(dmp: DMP, p: DMPParameters, t_eval: np.ndarray, tau: float = 1.0) -> np.ndarray:
+def integrate_dmp_ode(
+    dmp: DMP, p: DMPParameters, t_eval: np.ndarray, tau: float = 1.0
+) -> np.ndarray:
     """Reference solution of the DMP equations for item 0 with an adaptive ODE solver."""
 
     def rhs(t, x):
@@ -47,7 +49,10 @@ def integrate_dmp_ode(dmp: DMP, p: DMPParameters, t_eval: np.ndarray, tau: float
         s = dmp.phase(t, tau)
         f = dmp.features(np.array([s]))[0] @ p.weights[0].T
         g, y0 = p.goal[0], p.y0[0]
-        return np.concatenate([v, dmp.K * (g - y) - dmp.D * v - dmp.K * (g - y0) * s + dmp.K * f]) / tau
+        return (
+            np.concatenate([v, dmp.K * (g - y) - dmp.D * v - dmp.K * (g - y0) * s + dmp.K * f])
+            / tau
+        )
 
     x0 = np.concatenate([p.y0[0], p.v0[0]])
     sol = solve_ivp(rhs, (0.0, t_eval[-1]), x0, t_eval=t_eval, rtol=1e-10, atol=1e-12)
@@ -87,14 +92,21 @@ def test_zero_weights_give_zero_forcing_and_a_critically_damped_spring():
     # whose exact solution is y = g + v0 t exp(-sqrt(K) t)
     g, v0 = np.array([0.3, -1.0]), np.array([2.0, -0.5])
     params = DMPParameters(
-        y0=g[None], v0=v0[None], goal=g[None], weights=np.zeros((1, 2, dmp.n_basis)), n_steps=np.array([80])
+        y0=g[None],
+        v0=v0[None],
+        goal=g[None],
+        weights=np.zeros((1, 2, dmp.n_basis)),
+        n_steps=np.array([80]),
     )
     t = np.linspace(0.0, 1.0, 80)[:, None]
     exact = g + v0 * t * np.exp(-np.sqrt(dmp.K) * t)
     np.testing.assert_allclose(dmp.rollout(params)[0], exact, atol=1e-12)
     # from elsewhere, at rest: monotone convergence to the goal, no overshoot
     params = DMPParameters(
-        y0=np.zeros((1, 2)), v0=np.zeros((1, 2)), goal=g[None], weights=np.zeros((1, 2, dmp.n_basis)),
+        y0=np.zeros((1, 2)),
+        v0=np.zeros((1, 2)),
+        goal=g[None],
+        weights=np.zeros((1, 2, dmp.n_basis)),
         n_steps=np.array([500]),
     )
     y = dmp.rollout(params, duration=5.0)[0]  # s(5) = 2e-9: the s-term has decayed
@@ -106,7 +118,9 @@ def test_rollout_solves_the_dmp_equations():
     dmp = DMP()
     rng = np.random.default_rng(1)
     t = np.linspace(0.0, 1.0, 100)
-    wavy = np.stack([np.sin(2 * np.pi * f * t + ph) for f, ph in rng.uniform(0.3, 2.0, (4, 2))], axis=1)
+    wavy = np.stack(
+        [np.sin(2 * np.pi * f * t + ph) for f, ph in rng.uniform(0.3, 2.0, (4, 2))], axis=1
+    )
     params = dmp.fit([wavy])
     reference = integrate_dmp_ode(dmp, params, t)
     # first-order hold of the forcing term between samples: error well below 1% of the unit amplitude
@@ -154,7 +168,10 @@ def test_rollout_regression_interpolates_short_trajectories():
     fd = DMP(regression="ls")
     assert np.abs(fd.rollout(fd.fit([y]))[0] - y).max() > 1e-3
     # on a long trajectory both are accurate, the rollout fit more so
-    errors = {r: np.abs(DMP(regression=r).rollout(DMP(regression=r).fit([MJ]))[0] - MJ).max() for r in ("ls", "rollout")}
+    errors = {
+        r: np.abs(DMP(regression=r).rollout(DMP(regression=r).fit([MJ]))[0] - MJ).max()
+        for r in ("ls", "rollout")
+    }
     assert errors["rollout"] < errors["ls"] < 0.005 * MJ_RANGE.max()
 
 

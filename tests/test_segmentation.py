@@ -57,7 +57,11 @@ def test_empty_cases():
     none_predicted = boundary_scores([], [5, 9])
     assert (none_predicted.precision, none_predicted.recall, none_predicted.f1) == (1.0, 0.0, 0.0)
     nothing_to_find = boundary_scores([5], [])
-    assert (nothing_to_find.precision, nothing_to_find.recall, nothing_to_find.f1) == (0.0, 1.0, 0.0)
+    assert (nothing_to_find.precision, nothing_to_find.recall, nothing_to_find.f1) == (
+        0.0,
+        1.0,
+        0.0,
+    )
     both_empty = boundary_scores(np.array([], dtype=int), None)
     assert (both_empty.precision, both_empty.recall, both_empty.f1) == (1.0, 1.0, 1.0)
 
@@ -90,8 +94,12 @@ def test_segments_and_labels_from_boundaries():
     assert segments_from_boundaries([3, 7], 10) == [(0, 3), (3, 7), (7, 10)]
     assert segments_from_boundaries([], 4) == [(0, 4)]
     assert segments_from_boundaries([0, 2], 4) == [(0, 2), (2, 4)]
-    np.testing.assert_array_equal(labels_from_boundaries([3, 7], 10), [0, 0, 0, 1, 1, 1, 1, 2, 2, 2])
-    np.testing.assert_array_equal(labels_from_boundaries([2], 4, segment_labels=[5, 1]), [5, 5, 1, 1])
+    np.testing.assert_array_equal(
+        labels_from_boundaries([3, 7], 10), [0, 0, 0, 1, 1, 1, 1, 2, 2, 2]
+    )
+    np.testing.assert_array_equal(
+        labels_from_boundaries([2], 4, segment_labels=[5, 1]), [5, 5, 1, 1]
+    )
     with pytest.raises(ValueError, match="2 segments but 3 segment labels"):
         labels_from_boundaries([2], 4, segment_labels=[0, 1, 2])
     labels = np.array([4, 4, 1, 1, 1, 4, 2])
@@ -146,7 +154,13 @@ def test_segment_clusters_to_step_labels_end_to_end():
     true_steps = [np.array([0, 0, 0, 1, 1, 2, 2, 2]), np.array([1, 1, 1, 0, 0, 0])]
     pred_bounds = [np.array([3, 5]), np.array([3])]
     seg_clusters = [np.array([7, 8, 9]), np.array([8, 7])]
-    pred_steps = [labels_from_boundaries(b, len(t), c) for b, c, t in zip(pred_bounds, seg_clusters, true_steps)]
+    pred_steps = [
+        labels_from_boundaries(b, len(t), c)
+        for b, c, t in zip(pred_bounds, seg_clusters, true_steps)
+    ]
     assert cluster_scores(pred_steps, true_steps).nmi == pytest.approx(1.0)
-    scores = [boundary_scores(b, boundaries_from_labels(t), length=len(t)) for b, t in zip(pred_bounds, true_steps)]
+    scores = [
+        boundary_scores(b, boundaries_from_labels(t), length=len(t))
+        for b, t in zip(pred_bounds, true_steps)
+    ]
     assert aggregate_boundary_scores(scores) == BoundaryScores(tp=3, fp=0, fn=0)

@@ -41,7 +41,9 @@ class Reconstruction:
 
     def __post_init__(self) -> None:
         if self.states.ndim != 2:
-            raise ValueError(f"Reconstruction.states has shape {self.states.shape}; expected [T, D]")
+            raise ValueError(
+                f"Reconstruction.states has shape {self.states.shape}; expected [T, D]"
+            )
         if self.boundaries is not None:
             b = np.asarray(self.boundaries)
             length = self.states.shape[0]
@@ -77,7 +79,9 @@ def check_trajectories(
         if arr.ndim != 2:
             raise ValueError(f"{what} {i}: has shape {arr.shape}; expected [T, D] states")
         if arr.shape[0] < min_length:
-            raise ValueError(f"{what} {i}: has {arr.shape[0]} steps; expected at least {min_length}")
+            raise ValueError(
+                f"{what} {i}: has {arr.shape[0]} steps; expected at least {min_length}"
+            )
         if dim is None:
             dim = arr.shape[1]
         elif arr.shape[1] != dim:
@@ -113,7 +117,9 @@ class ReconstructionBaseline(abc.ABC):
         """Validate one trajectory to reconstruct (``index`` names it in errors)."""
         if self.state_dim_ is None:
             raise RuntimeError(f"{type(self).__name__}.reconstruct called before fit()")
-        return check_trajectories([trajectory], "trajectory", self.min_length, self.state_dim_, index)[0]
+        return check_trajectories(
+            [trajectory], "trajectory", self.min_length, self.state_dim_, index
+        )[0]
 
     @abc.abstractmethod
     def reconstruct(self, trajectory: np.ndarray) -> Reconstruction:
@@ -129,7 +135,9 @@ def reconstruction_mse(pred: np.ndarray, target: np.ndarray) -> float:
     pred = np.asarray(pred, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
     if pred.shape != target.shape:
-        raise ValueError(f"prediction has shape {pred.shape}, target {target.shape}; they must match")
+        raise ValueError(
+            f"prediction has shape {pred.shape}, target {target.shape}; they must match"
+        )
     return float(np.mean((pred - target) ** 2))
 
 

@@ -165,10 +165,16 @@ class DMP:
         """
         B, L, dim = Y.shape
         n = np.full(B, L)
-        free = DMPParameters(y0=Y[:, 0], v0=v0, goal=Y[:, -1], weights=np.zeros((B, dim, self.n_basis)), n_steps=n)
+        free = DMPParameters(
+            y0=Y[:, 0], v0=v0, goal=Y[:, -1], weights=np.zeros((B, dim, self.n_basis)), n_steps=n
+        )
         zeros = np.zeros((self.n_basis, 1))
         unit = DMPParameters(
-            y0=zeros, v0=zeros, goal=zeros, weights=np.eye(self.n_basis)[:, None, :], n_steps=np.full(self.n_basis, L)
+            y0=zeros,
+            v0=zeros,
+            goal=zeros,
+            weights=np.eye(self.n_basis)[:, None, :],
+            n_steps=np.full(self.n_basis, L),
         )
         response = np.stack(self.rollout(unit))[:, :, 0].T  # [L, N]
         return self._least_squares(response, Y - np.stack(self.rollout(free)))

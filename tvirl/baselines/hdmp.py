@@ -104,9 +104,13 @@ class HierarchicalDMP(ReconstructionBaseline):
         smooth_sigma: float = 0.0,
     ) -> None:
         if min_segment_length < 2:
-            raise ValueError(f"min_segment_length must be >= 2 (a DMP needs 3 states); got {min_segment_length}")
+            raise ValueError(
+                f"min_segment_length must be >= 2 (a DMP needs 3 states); got {min_segment_length}"
+            )
         if criterion not in ("acceleration", "speed_minima"):
-            raise ValueError(f"criterion must be 'acceleration' or 'speed_minima'; got {criterion!r}")
+            raise ValueError(
+                f"criterion must be 'acceleration' or 'speed_minima'; got {criterion!r}"
+            )
         self.dmp = dmp if dmp is not None else DMP()
         self.criterion: Criterion = criterion
         self.min_segment_length = int(min_segment_length)

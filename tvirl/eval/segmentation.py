@@ -69,8 +69,12 @@ class BoundaryScores:
 
     def as_dict(self) -> dict[str, float]:
         return {
-            "tp": self.tp, "fp": self.fp, "fn": self.fn,
-            "precision": self.precision, "recall": self.recall, "f1": self.f1,
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+            "precision": self.precision,
+            "recall": self.recall,
+            "f1": self.f1,
         }
 
 
@@ -165,7 +169,9 @@ def cluster_options(z_per_segment: np.ndarray, n_clusters: int, seed: int = 0) -
     if z.ndim != 2:
         raise ValueError(f"z_per_segment has shape {z.shape}; expected [N segments, Dz]")
     if not 1 <= n_clusters <= z.shape[0]:
-        raise ValueError(f"n_clusters must be in [1, {z.shape[0]}] (the number of segments); got {n_clusters}")
+        raise ValueError(
+            f"n_clusters must be in [1, {z.shape[0]}] (the number of segments); got {n_clusters}"
+        )
     return KMeans(n_clusters=n_clusters, n_init=10, random_state=seed).fit_predict(z)
 
 
@@ -174,6 +180,7 @@ def cluster_scores(pred_labels, true_labels) -> ClusterScores:
 
     Each argument is one label array or a list of per-trajectory arrays (concatenated).
     """
+
     def flat(x) -> np.ndarray:
         if isinstance(x, (list, tuple)):
             x = np.concatenate([np.asarray(a).ravel() for a in x]) if len(x) else np.array([])
@@ -181,9 +188,12 @@ def cluster_scores(pred_labels, true_labels) -> ClusterScores:
 
     pred, true = flat(pred_labels), flat(true_labels)
     if pred.shape != true.shape:
-        raise ValueError(f"{pred.size} predicted labels but {true.size} true labels; they must match")
+        raise ValueError(
+            f"{pred.size} predicted labels but {true.size} true labels; they must match"
+        )
     if pred.size == 0:
         raise ValueError("cluster_scores needs at least one labelled step")
     return ClusterScores(
-        nmi=float(normalized_mutual_info_score(true, pred)), ari=float(adjusted_rand_score(true, pred))
+        nmi=float(normalized_mutual_info_score(true, pred)),
+        ari=float(adjusted_rand_score(true, pred)),
     )
