@@ -176,8 +176,10 @@ def test_rollout_regression_interpolates_short_trajectories():
 
 
 def test_dmp_rejects_too_short_trajectories():
-    with pytest.raises(ValueError, match="at least 3 states"):
-        DMP().fit([np.zeros((2, 3))])
+    with pytest.raises(ValueError, match=r"trajectory 1: has shape \(2, 3\); a DMP needs \[T >= 3, 3\]"):
+        DMP().fit([np.zeros((5, 3)), np.zeros((2, 3))])
+    with pytest.raises(ValueError, match="trajectory 1: has shape"):
+        DMP().fit([np.zeros((5, 3)), np.zeros((5, 2))])
 
 
 # ---------------------------------------------------------------- common interface
@@ -240,6 +242,10 @@ def test_interface_errors_name_the_problem():
 
 
 def test_reconstruction_validates_boundaries():
+    rec = Reconstruction(states=np.zeros((10, 2)), boundaries=[])
+    assert rec.boundaries.dtype == np.int64 and rec.boundaries.size == 0
+    with pytest.raises(ValueError, match="1-D integer array"):
+        Reconstruction(states=np.zeros((10, 2)), boundaries=np.array([2.5]))
     with pytest.raises(ValueError, match="strictly increasing"):
         Reconstruction(states=np.zeros((10, 2)), boundaries=np.array([5, 3]))
     with pytest.raises(ValueError, match=r"\[1, 9\]"):

@@ -47,15 +47,19 @@ class Reconstruction:
         if self.boundaries is not None:
             b = np.asarray(self.boundaries)
             length = self.states.shape[0]
+            if b.size == 0:
+                b = np.zeros(0, dtype=np.int64)
             if b.ndim != 1 or not np.issubdtype(b.dtype, np.integer):
                 raise ValueError(
-                    f"Reconstruction.boundaries must be a 1-D integer array; got {b.dtype} {b.shape}"
+                    "Reconstruction.boundaries must be a 1-D integer array; "
+                    f"got {b.dtype} {b.shape}"
                 )
             if b.size and (np.any(np.diff(b) <= 0) or b[0] < 1 or b[-1] >= length):
                 raise ValueError(
                     "Reconstruction.boundaries must be strictly increasing step indices in "
                     f"[1, {length - 1}]; got {b.tolist()}"
                 )
+            object.__setattr__(self, "boundaries", b.astype(np.int64))
 
 
 def check_trajectories(

@@ -120,26 +120,31 @@ class DMP:
     def fit(self, trajectories: Sequence[np.ndarray]) -> DMPParameters:
         """Encode each [T, D] trajectory (T >= 3, same D); returns B = len(trajectories)."""
         trajs = [np.asarray(t, dtype=np.float64) for t in trajectories]
-        dim = trajs[0].shape[1]
+        if not trajs:
+            raise ValueError("DMP.fit needs at least one [T, D] trajectory")
+        dim = trajs[0].shape[-1]
+        for i, t in enumerate(trajs):
+            if t.ndim != 2 or t.shape[1] != dim or t.shape[0] < 3:
+                raise ValueError(
+                    f"trajectory {i}: has shape {t.shape}; a DMP needs [T >= 3, {dim}] states"
+                )
         n = len(trajs)
         y0, v0, goal = (np.empty((n, dim)) for _ in range(3))
         weights = np.empty((n, dim, self.n_basis))
         lengths = np.array([t.shape[0] for t in trajs])
-        if lengths.min() < 3:
-            raise ValueError(f"a DMP needs at least 3 states per trajectory; got {lengths.min()}")
         for length in np.unique(lengths):  # same-length items share their regressors
             idx = np.flatnonzero(lengths == length)
             Y = np.stack([trajs[i] for i in idx])  # [B, L, D]
             dt = 1.0 / (length - 1)
             Yd = np.gradient(Y, dt, axis=1, edge_order=2)
-            Ydd = np.empty_like(Y)
-            Ydd[:, 1:-1] = (Y[:, 2:] - 2.0 * Y[:, 1:-1] + Y[:, :-2]) / dt**2
-            Ydd[:, 0], Ydd[:, -1] = Ydd[:, 1], Ydd[:, -2]
-            s = self.phase(np.arange(length) * dt)
             y0[idx], v0[idx], goal[idx] = Y[:, 0], Yd[:, 0], Y[:, -1]
             if self.regression == "rollout":
                 weights[idx] = self._fit_rollout(Y, Yd[:, 0])
                 continue
+            Ydd = np.empty_like(Y)
+            Ydd[:, 1:-1] = (Y[:, 2:] - 2.0 * Y[:, 1:-1] + Y[:, :-2]) / dt**2
+            Ydd[:, 0], Ydd[:, -1] = Ydd[:, 1], Ydd[:, -2]
+            s = self.phase(np.arange(length) * dt)
             g, start = Y[:, -1:], Y[:, :1]
             target = (Ydd - self.K * (g - Y) + self.D * Yd) / self.K + (g - start) * s[:, None]
             if self.regression == "ls":
