@@ -15,7 +15,12 @@ from tvirl.baselines.base import (
 )
 from tvirl.baselines.dmp import DMP, DMPParameters, FlatDMP
 from tvirl.baselines.hdmp import HierarchicalDMP, find_changepoints
-from tvirl.eval.segmentation import aggregate_boundary_scores, boundary_scores
+from tvirl.eval.segmentation import (
+    aggregate_boundary_scores,
+    boundary_scores,
+    cluster_scores,
+    cluster_segments,
+)
 
 
 def min_jerk(start: np.ndarray, goal: np.ndarray, n_steps: int) -> np.ndarray:
@@ -176,7 +181,9 @@ def test_rollout_regression_interpolates_short_trajectories():
 
 
 def test_dmp_rejects_too_short_trajectories():
-    with pytest.raises(ValueError, match=r"trajectory 1: has shape \(2, 3\); a DMP needs \[T >= 3, 3\]"):
+    with pytest.raises(
+        ValueError, match=r"trajectory 1: has shape \(2, 3\); a DMP needs \[T >= 3, 3\]"
+    ):
         DMP().fit([np.zeros((5, 3)), np.zeros((2, 3))])
     with pytest.raises(ValueError, match="trajectory 1: has shape"):
         DMP().fit([np.zeros((5, 3)), np.zeros((5, 2))])
@@ -246,6 +253,11 @@ def test_reconstruction_validates_boundaries():
     assert rec.boundaries.dtype == np.int64 and rec.boundaries.size == 0
     with pytest.raises(ValueError, match="1-D integer array"):
         Reconstruction(states=np.zeros((10, 2)), boundaries=np.array([2.5]))
+    Reconstruction(states=np.zeros((10, 2)), boundaries=[4], segment_codes=np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"expected \[2, C\]"):
+        Reconstruction(states=np.zeros((10, 2)), boundaries=[4], segment_codes=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="needs boundaries"):
+        Reconstruction(states=np.zeros((10, 2)), segment_codes=np.zeros((1, 3)))
     with pytest.raises(ValueError, match="strictly increasing"):
         Reconstruction(states=np.zeros((10, 2)), boundaries=np.array([5, 3]))
     with pytest.raises(ValueError, match=r"\[1, 9\]"):
@@ -321,3 +333,24 @@ def test_hdmp_segments_start_at_their_encoded_state(regression, end_tol):
     # each segment ends at its goal, up to the DMP's fit error at the last sample
     ends = np.array([*true, len(states)]) - 1
     np.testing.assert_allclose(rec.states[ends], states[ends], atol=end_tol)
+
+
+def test_hdmp_segment_codes_cluster_into_the_true_skills():
+    rng = np.random.default_rng(9)
+    skills = rng.normal(size=(3, 4))  # each skill: a rest-to-rest reach by a fixed displacement
+    trajs, true_labels = [], []
+    for _ in range(10):
+        ids = rng.integers(0, 3, size=4)
+        lengths = rng.integers(12, 25, size=4)
+        points = np.cumsum(np.vstack([np.zeros(4), skills[ids]]), axis=0)
+        parts = [min_jerk(points[k], points[k + 1], n + 1)[:-1] for k, n in enumerate(lengths)]
+        trajs.append(np.concatenate(parts + [points[-1:]]))
+        true_labels.append(np.append(np.repeat(ids, lengths), ids[-1]))
+    recs = HierarchicalDMP(criterion="speed_minima").fit(trajs).reconstruct_many(trajs)
+    for rec in recs:
+        assert rec.segment_codes.shape == (rec.boundaries.size + 1, 4 * 15 + 4)
+    pred = cluster_segments(
+        [r.boundaries for r in recs], [r.segment_codes for r in recs], [len(t) for t in trajs], 3
+    )
+    scores = cluster_scores(pred, true_labels)
+    assert scores.nmi > 0.95 and scores.ari > 0.95

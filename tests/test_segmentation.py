@@ -11,7 +11,9 @@ from tvirl.eval.segmentation import (
     boundaries_from_flags,
     boundaries_from_labels,
     boundary_scores,
+    boundary_scores_many,
     cluster_options,
+    cluster_segments,
     cluster_scores,
     labels_from_boundaries,
     segments_from_boundaries,
@@ -164,3 +166,25 @@ def test_segment_clusters_to_step_labels_end_to_end():
         for b, t in zip(pred_bounds, true_steps)
     ]
     assert aggregate_boundary_scores(scores) == BoundaryScores(tp=3, fp=0, fn=0)
+
+
+def test_boundary_scores_many_micro_averages():
+    total = boundary_scores_many([[10, 21, 40], [5]], [[11, 30, 40], []], lengths=[50, 10])
+    assert total == BoundaryScores(tp=2, fp=2, fn=1)
+    with pytest.raises(ValueError, match="2 predicted but 1 true"):
+        boundary_scores_many([[1], [2]], [[1]])
+    with pytest.raises(ValueError, match="outside a trajectory of 10 steps"):
+        boundary_scores_many([[12]], [[3]], lengths=[10])
+
+
+def test_cluster_segments_labels_steps_with_shared_clusters():
+    # two trajectories, three segments in all; codes of segments 0 and 2 coincide
+    codes = [np.array([[0.0, 0.0], [10.0, 10.0]]), np.array([[0.1, 0.0]])]
+    labels = cluster_segments([[3], []], codes, lengths=[5, 4], n_clusters=2, seed=0)
+    assert [len(x) for x in labels] == [5, 4]
+    a, b = labels[0][0], labels[0][3]
+    assert a != b
+    np.testing.assert_array_equal(labels[0], [a, a, a, b, b])
+    np.testing.assert_array_equal(labels[1], [a] * 4)
+    with pytest.raises(ValueError, match="one of each per trajectory"):
+        cluster_segments([[3]], codes, lengths=[5, 4], n_clusters=2)

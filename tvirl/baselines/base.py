@@ -34,10 +34,14 @@ class Reconstruction:
     ``states`` [T, D] are the reconstructed states s_1..s_T. ``boundaries`` holds the sorted
     step indices where the method starts a new segment (the trajectory start, step 0, is
     implicit and never listed), or ``None`` for methods without segments.
+    ``segment_codes`` [len(boundaries) + 1, C], optional, is what the method encodes of each
+    segment (an option's z, a segment DMP's parameters): clustering it gives per-segment
+    skill labels for NMI/ARI (:func:`tvirl.eval.segmentation.cluster_segments`).
     """
 
     states: np.ndarray
     boundaries: np.ndarray | None = None
+    segment_codes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.states.ndim != 2:
@@ -60,6 +64,15 @@ class Reconstruction:
                     f"[1, {length - 1}]; got {b.tolist()}"
                 )
             object.__setattr__(self, "boundaries", b.astype(np.int64))
+        if self.segment_codes is not None:
+            n_seg = None if self.boundaries is None else self.boundaries.size + 1
+            codes = np.asarray(self.segment_codes)
+            if codes.ndim != 2 or n_seg is None or codes.shape[0] != n_seg:
+                raise ValueError(
+                    f"Reconstruction.segment_codes has shape {codes.shape}; expected "
+                    f"[{n_seg if n_seg is not None else 'n_segments'}, C] (one row per segment, "
+                    "which needs boundaries)"
+                )
 
 
 def check_trajectories(

@@ -17,6 +17,9 @@ over the training trajectories, of the score's range, so that one threshold (in 
 units) serves every held-out trajectory and a trajectory without clear changepoints is not
 forced to have some.
 
+Each segment's code (for clustering segments into skills) is its DMP's weights and its
+displacement goal - start.
+
 Chaining: segment k spans the states from its start b_k to the next start b_{k+1} inclusive
 and its DMP encodes that segment's start state, start velocity, goal (= s_{b_{k+1}}) and
 weights, as the paper's H-DMP encodes each segment's start and goal. Each segment is rolled
@@ -157,10 +160,20 @@ class HierarchicalDMP(ReconstructionBaseline):
             for start, end in zip(edges[:-1], edges[1:]):
                 pieces.append(traj[start : end + 1])
                 spans.append((i, int(start), int(end)))
-        rollouts = self.dmp.rollout(self.dmp.fit(pieces))
+        params = self.dmp.fit(pieces)
+        rollouts = self.dmp.rollout(params)
+        # per-segment code: the forcing weights and the displacement, both in state units
+        codes = np.concatenate(
+            [params.weights.reshape(len(params), -1), params.goal - params.y0], axis=1
+        )
         states = [np.empty_like(t) for t in trajs]
-        for (i, start, end), roll in zip(spans, rollouts):
+        seg_codes: list[list[np.ndarray]] = [[] for _ in trajs]
+        for (i, start, end), roll, code in zip(spans, rollouts, codes):
             # a segment's last state is the next one's start; the final segment keeps it
             last = end + 1 if end == trajs[i].shape[0] - 1 else end
             states[i][start:last] = roll[: last - start]
-        return [Reconstruction(states=s, boundaries=b) for s, b in zip(states, bounds)]
+            seg_codes[i].append(code)
+        return [
+            Reconstruction(states=s, boundaries=b, segment_codes=np.stack(c))
+            for s, b, c in zip(states, bounds, seg_codes)
+        ]

@@ -36,7 +36,9 @@ __all__ = [
     "boundaries_from_flags",
     "boundaries_from_labels",
     "boundary_scores",
+    "boundary_scores_many",
     "cluster_options",
+    "cluster_segments",
     "cluster_scores",
     "labels_from_boundaries",
     "segments_from_boundaries",
@@ -130,6 +132,26 @@ def aggregate_boundary_scores(scores: Sequence[BoundaryScores]) -> BoundaryScore
     )
 
 
+def boundary_scores_many(
+    pred_boundaries: Sequence,
+    true_boundaries: Sequence,
+    tolerance: int = 2,
+    lengths: Sequence[int] | None = None,
+) -> BoundaryScores:
+    """Micro-averaged scores over trajectories (one boundary list per trajectory)."""
+    if len(pred_boundaries) != len(true_boundaries):
+        raise ValueError(
+            f"{len(pred_boundaries)} predicted but {len(true_boundaries)} true boundary lists"
+        )
+    lengths = [None] * len(pred_boundaries) if lengths is None else list(lengths)
+    return aggregate_boundary_scores(
+        [
+            boundary_scores(p, t, tolerance, n)
+            for p, t, n in zip(pred_boundaries, true_boundaries, lengths)
+        ]
+    )
+
+
 def segments_from_boundaries(boundaries, length: int) -> list[tuple[int, int]]:
     """Half-open spans [start, end) of the segments that the boundaries cut [0, length) into."""
     b = _clean_boundaries(boundaries, "segment", length)
@@ -173,6 +195,29 @@ def cluster_options(z_per_segment: np.ndarray, n_clusters: int, seed: int = 0) -
             f"n_clusters must be in [1, {z.shape[0]}] (the number of segments); got {n_clusters}"
         )
     return KMeans(n_clusters=n_clusters, n_init=10, random_state=seed).fit_predict(z)
+
+
+def cluster_segments(
+    boundaries: Sequence,
+    segment_codes: Sequence[np.ndarray],
+    lengths: Sequence[int],
+    n_clusters: int,
+    seed: int = 0,
+) -> list[np.ndarray]:
+    """Per-step cluster labels of many trajectories from their segments' codes.
+
+    All segments of all trajectories are clustered together (so a skill gets the same label
+    wherever it occurs); each step then carries its segment's cluster id.
+    """
+    if not len(boundaries) == len(segment_codes) == len(lengths):
+        raise ValueError(
+            f"{len(boundaries)} boundary lists, {len(segment_codes)} code arrays and "
+            f"{len(lengths)} lengths; expected one of each per trajectory"
+        )
+    counts = [np.asarray(c).shape[0] for c in segment_codes]
+    ids = cluster_options(np.concatenate(segment_codes), n_clusters, seed)
+    splits = np.split(ids, np.cumsum(counts)[:-1])
+    return [labels_from_boundaries(b, n, c) for b, n, c in zip(boundaries, lengths, splits)]
 
 
 def cluster_scores(pred_labels, true_labels) -> ClusterScores:
