@@ -310,6 +310,9 @@ def test_hdmp_reconstructs_multi_segment_signals_far_better_than_flat_dmp():
     recs = reconstruct_all(methods, trajs)
     scores = score_methods(methods, trajs, recs)
     assert scores["hdmp"].mean() < 0.1 * scores["flat"].mean()
+    single = methods["hdmp"].reconstruct(trajs[3])  # the batched path gives the same answer
+    np.testing.assert_allclose(single.states, recs["hdmp"][3].states, atol=1e-10)
+    np.testing.assert_array_equal(single.boundaries, recs["hdmp"][3].boundaries)
     for rec, (_, true) in zip(recs["hdmp"], data):
         assert rec.boundaries.shape == true.shape and np.abs(rec.boundaries - true).max() <= 1
 
