@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from torchrl.envs.utils import step_mdp
 
+from tvirl.data.contract import Trajectory
 from tvirl.envs.experts import WaypointExpert
 from tvirl.envs.robosuite_env import ARM_DOF, RobosuiteEnv
 
@@ -84,4 +85,24 @@ def run_episode(
         rewards=np.asarray(rewards, dtype=np.float32),
         skill_id=np.asarray(skills, dtype=np.int64),
         states=np.stack(states),
+    )
+
+
+def to_trajectory(episode: Episode, source: str = "<expert>") -> Trajectory:
+    """The episode as a tvirl :class:`~tvirl.data.contract.Trajectory` (T+1 states, T actions).
+
+    State = joint positions + gripper (the ``observation`` key); context = robot state + object
+    state; per-state rows of reward/skill id repeat the last step for the final state, as the
+    robomimic reader does.
+    """
+    obs = episode.obs
+    return Trajectory(
+        observation=np.concatenate([obs["joint_pos"], obs["gripper"]], axis=1),
+        action=episode.actions,
+        reward=np.append(episode.rewards, episode.rewards[-1]).astype(np.float32),
+        context=np.concatenate([obs["robot_state"], obs["object_state"]], axis=1),
+        skill_id=np.append(episode.skill_id, episode.skill_id[-1]),
+        task=episode.task_id,
+        source=f"{source}: {episode.task} seed {episode.seed}",
+        extras={"seed": episode.seed},
     )
