@@ -7,7 +7,14 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from tvirl.envs import SKILL_IDS, SKILLS, TASK_IDS, RobosuiteEnv, WaypointExpert, run_episode
+from tvirl.envs import (
+    SKILL_IDS,
+    SKILLS,
+    TASK_IDS,
+    RobosuiteEnv,
+    WaypointExpert,
+    run_episode,
+)
 
 
 @pytest.fixture(scope="module")
@@ -133,3 +140,24 @@ def test_pick_place_can_expert_uses_all_phases():
     env.close()
     assert ep.success
     _check_phases(ep.skill_id, list(SKILLS))
+
+
+def test_offscreen_frames_to_gif(tmp_path):
+    try:
+        env = RobosuiteEnv("Lift", offscreen=True, image_size=32)
+        env.reset()
+        frame = env.render_frame()
+    except Exception as err:  # noqa: BLE001 (no EGL/OSMesa on this machine: any GL error)
+        pytest.skip(f"offscreen rendering unavailable: {err}")
+    from tvirl.envs.video import save_gif
+
+    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    env.step(env.reset().set("action", torch.tensor([1.0] * 7 + [1.0])))
+    path = save_gif([frame, env.render_frame()], tmp_path / "clip.gif")
+    env.close()
+    assert path.stat().st_size > 0
+
+
+def test_frames_need_offscreen_renderer(lift_env):
+    with pytest.raises(RuntimeError, match="offscreen=True"):
+        lift_env.render_frame()

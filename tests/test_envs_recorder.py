@@ -8,7 +8,14 @@ import h5py
 import numpy as np
 import pytest
 
-from tvirl.envs import DemoRecorder, RobosuiteEnv, WaypointExpert, collect_demos, env_args, run_episode
+from tvirl.envs import (
+    DemoRecorder,
+    RobosuiteEnv,
+    WaypointExpert,
+    collect_demos,
+    env_args,
+    run_episode,
+)
 from tvirl.envs.rollout import to_trajectory
 
 
@@ -64,10 +71,9 @@ def test_refuses_existing_output_and_overwrites_on_request(tmp_path, episodes):
 
 def test_interrupted_write_leaves_nothing(tmp_path, episodes):
     path = tmp_path / "lift.hdf5"
-    with pytest.raises(KeyboardInterrupt):
-        with DemoRecorder(path, env_args("Lift")) as rec:
-            rec.add(episodes[0])
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), DemoRecorder(path, env_args("Lift")) as rec:
+        rec.add(episodes[0])
+        raise KeyboardInterrupt
     assert list(tmp_path.iterdir()) == []
 
 
@@ -85,8 +91,8 @@ def test_collect_demos_keeps_successes_in_seed_order(tmp_path):
 
 def test_round_trip_to_dataset(tmp_path, episodes):
     pytest.importorskip("tvirl.data.readers.robomimic", reason="robosuite reader not merged yet")
-    from tvirl.data.storage import DemonstrationDataset
     from tvirl.data.sources import read_source
+    from tvirl.data.storage import DemonstrationDataset
 
     path = tmp_path / "lift.hdf5"
     _write(path, episodes)

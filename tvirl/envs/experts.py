@@ -12,48 +12,16 @@ An expert is a TorchRL-style policy: ``expert(tensordict)`` writes ``"action"`` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable
-
 import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from tvirl.envs.plans import Phase, make_plan, rot_z, wrap_angle
 from tvirl.envs.robosuite_env import ARM_DOF, RobosuiteEnv
+from tvirl.envs.tasks import SKILL_IDS
 
-SKILLS = ("reach", "descend", "grasp", "lift", "transport", "place", "release", "retreat")
-SKILL_IDS = {name: i for i, name in enumerate(SKILLS)}
 GRIP_SITE = "gripper0_right_grip_site"
-OPEN, CLOSE = -1.0, 1.0
-
-
-@dataclass
-class Phase:
-    """One waypoint phase: where the grip site goes, the gripper command and when it ends.
-
-    ``target`` is re-evaluated every step (closed loop). The phase ends once the grip site is
-    within ``tol`` of the target and at least ``min_steps`` passed, or after ``max_steps``.
-    """
-
-    skill: str
-    target: Callable[[], np.ndarray]
-    gripper: float
-    speed: float
-    tol: float = 0.01
-    min_steps: int = 1
-    max_steps: int = 100
-    rotation: Callable[[], np.ndarray] | None = None  # new orientation target, set at phase start
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _wrap(angle: float, period: float) -> float:
-    """``angle`` wrapped to [-period/2, period/2)."""
-    return (angle + period / 2) % period - period / 2
 
 
 class WaypointExpert:
@@ -117,14 +85,12 @@ class WaypointExpert:
 
     def aligned_rotation(self, close_yaw: float, period: float) -> np.ndarray:
         """Current grip orientation turned about world z so the fingers close along ``close_yaw``."""
-        turn = _wrap(close_yaw - self.closing_yaw(), period)
-        return _rot_z(turn) @ self.grip_rot()
+        turn = wrap_angle(close_yaw - self.closing_yaw(), period)
+        return rot_z(turn) @ self.grip_rot()
 
     # ---------------------------------------------------------------- control
     def reset(self) -> None:
         """Plan the phases for the current scene (called automatically after an env reset)."""
-        from tvirl.envs.plans import make_plan
-
         self.plan, self.target_rot = make_plan(self)
         self.phase = 0
         self.steps_in_phase = 0

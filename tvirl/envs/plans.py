@@ -7,10 +7,47 @@ object's narrow side, gripper pointing down as at reset).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
 import mujoco
 import numpy as np
 
-from tvirl.envs.experts import CLOSE, OPEN, Phase, WaypointExpert, _rot_z, _wrap
+if TYPE_CHECKING:
+    from tvirl.envs.experts import WaypointExpert
+
+OPEN, CLOSE = -1.0, 1.0  # gripper commands
+
+
+@dataclass
+class Phase:
+    """One waypoint phase: where the grip site goes, the gripper command and when it ends.
+
+    ``target`` is re-evaluated every step (closed loop). The phase ends once the grip site is
+    within ``tol`` of the target and at least ``min_steps`` passed, or after ``max_steps``.
+    ``rotation``, if given, sets a new orientation target when the phase starts.
+    """
+
+    skill: str
+    target: Callable[[], np.ndarray]
+    gripper: float
+    speed: float
+    tol: float = 0.01
+    min_steps: int = 1
+    max_steps: int = 100
+    rotation: Callable[[], np.ndarray] | None = None
+
+
+def rot_z(angle: float) -> np.ndarray:
+    """Rotation matrix about the world z axis."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def wrap_angle(angle: float, period: float) -> float:
+    """``angle`` wrapped to [-period/2, period/2)."""
+    return (angle + period / 2) % period - period / 2
 
 
 _MAX_GRASP_WIDTH = 0.065  # m; the Sawyer gripper opens to about 9.6 cm between fingertips
@@ -130,7 +167,7 @@ def _nut_plan(expert: WaypointExpert):
         if name.startswith("Round"):
             return expert.target_rot
         nut_yaw = _yaw(expert.body_rot(f"{name}_main"))
-        return _rot_z(_wrap(-nut_yaw, np.pi / 2)) @ expert.target_rot
+        return rot_z(wrap_angle(-nut_yaw, np.pi / 2)) @ expert.target_rot
 
     plan = [
         Phase("reach", lambda: handle() + [0, 0, 0.10], OPEN, 0.30, tol=0.012, min_steps=8),
@@ -152,6 +189,6 @@ def _nut_plan(expert: WaypointExpert):
 _BUILDERS = {"lift": _lift_plan, "pick_place": _pick_place_plan, "nut": _nut_plan}
 
 
-def make_plan(expert: WaypointExpert):
+def make_plan(expert: WaypointExpert) -> tuple[list[Phase], np.ndarray]:
     """The phases and initial orientation target for the expert's task."""
     return _BUILDERS[expert.env.task_spec.kind](expert)

@@ -26,10 +26,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from tvirl.envs.experts import SKILLS
 from tvirl.envs.robosuite_env import RobosuiteEnv
 from tvirl.envs.rollout import Episode
-from tvirl.envs.tasks import get_task
+from tvirl.envs.tasks import SKILLS, get_task
 
 
 def env_args(task: str, env_kwargs: dict | None = None) -> dict:
@@ -78,7 +77,7 @@ class DemoRecorder:
         self._tmp: Path | None = None
         self._file: h5py.File | None = None
 
-    def __enter__(self) -> "DemoRecorder":
+    def __enter__(self) -> DemoRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
         os.close(fd)

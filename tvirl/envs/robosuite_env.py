@@ -140,10 +140,10 @@ class RobosuiteEnv(EnvBase):
         self.terminate_on_success = terminate_on_success
         self.camera = camera
         self.image_size = image_size
-        self.env_kwargs = dict(
-            reward_shaping=reward_shaping, control_freq=control_freq, kp=kp,
-            offscreen=offscreen, camera=camera,
-        )
+        self.env_kwargs = {
+            "reward_shaping": reward_shaping, "control_freq": control_freq, "kp": kp,
+            "offscreen": offscreen, "camera": camera,
+        }
         self._env = make_suite_env(self.task_spec, robot, seed=seed, **self.env_kwargs)
         self.dt = float(self._env.control_timestep)
         # velocity feed-forward: the PD steady-state lag of a ramp is kd/kp * v

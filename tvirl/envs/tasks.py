@@ -10,6 +10,10 @@ from dataclasses import dataclass, field
 
 ROBOTS = ("Sawyer",)
 
+# ground-truth skills of the scripted experts (index = skill id, stored as ``skill_id``)
+SKILLS = ("reach", "descend", "grasp", "lift", "transport", "place", "release", "retreat")
+SKILL_IDS = {name: i for i, name in enumerate(SKILLS)}
+
 
 @dataclass(frozen=True)
 class TaskSpec:
