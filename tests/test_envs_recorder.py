@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -111,3 +115,17 @@ def test_round_trip_to_dataset(tmp_path, episodes):
     np.testing.assert_array_equal(
         data["skill", "id"].numpy(), np.concatenate([e.skill_id for e in episodes])
     )
+
+
+def test_collect_demos_recipe(tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "lift.hdf5"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(repo)}
+    cmd = [sys.executable, str(repo / "recipes" / "collect_demos.py"), "task=Lift", "num_demos=1",
+           f"out={out}", "progress=false", "seed=5"]
+    done = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(done.stdout[done.stdout.index("{"):])["num_demos"] == 1
+    with h5py.File(out, "r") as f:
+        assert f["data/demo_0"].attrs["seed"] == 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lift.hdf5"]  # no temp or hydra files
