@@ -82,6 +82,12 @@ def test_set_seed_reproducible(lift_env):
         first.append((td["object_state"].clone(), td["observation"].clone()))
     assert torch.equal(first[0][0], first[1][0]) and torch.equal(first[0][1], first[1][1])
     assert not torch.allclose(first[0][0][:3], first[2][0][:3])  # cube placed elsewhere
+    # another instance (e.g. in a worker process) builds the same model: same seed, same episode
+    other = RobosuiteEnv("Lift", seed=7)
+    td = other.reset()
+    td = other.step(td.set("action", action))["next"]
+    other.close()
+    assert torch.equal(td["object_state"], first[0][0]) and torch.equal(td["observation"], first[0][1])
 
 
 def test_constant_action_moves_joints_at_commanded_rate(lift_env):

@@ -32,6 +32,7 @@ from tvirl.envs.tasks import TASKS, TaskSpec, check_robot, get_task
 
 ARM_DOF = 7
 ACTION_DIM = ARM_DOF + 1
+MODEL_SEED = 0  # robosuite's seed while it builds the model (see make_suite_env)
 
 
 def joint_position_controller_config(robot: str, kp: float) -> dict:
@@ -69,9 +70,13 @@ def make_suite_env(
     kp: float,
     offscreen: bool = False,
     camera: str = "frontview",
-    seed: int | None = None,
 ):
-    """The raw robosuite env tvirl wraps: no renderer unless ``offscreen``, never robosuite's done."""
+    """The raw robosuite env tvirl wraps: no renderer unless ``offscreen``, never robosuite's done.
+
+    robosuite draws some model properties at construction from its ``rng`` (Lift's cube size),
+    so the model is always built with ``seed=MODEL_SEED``: every process and every instance
+    builds the same model. Episodes are seeded afterwards (:meth:`RobosuiteEnv.set_seed`).
+    """
     import robosuite
 
     return robosuite.make(
@@ -87,7 +92,7 @@ def make_suite_env(
         hard_reset=False,
         reward_shaping=reward_shaping,
         control_freq=control_freq,
-        seed=seed,
+        seed=MODEL_SEED,
         **task.env_kwargs,
     )
 
@@ -144,7 +149,7 @@ class RobosuiteEnv(EnvBase):
             "reward_shaping": reward_shaping, "control_freq": control_freq, "kp": kp,
             "offscreen": offscreen, "camera": camera,
         }
-        self._env = make_suite_env(self.task_spec, robot, seed=seed, **self.env_kwargs)
+        self._env = make_suite_env(self.task_spec, robot, **self.env_kwargs)
         self.dt = float(self._env.control_timestep)
         # velocity feed-forward: the PD steady-state lag of a ramp is kd/kp * v
         self._lead = 2.0 / np.sqrt(kp)
@@ -152,6 +157,7 @@ class RobosuiteEnv(EnvBase):
         self._unblock_base_joint()
         obs = self._env.reset()
         self._make_specs(obs)
+        self._set_seed(seed)  # after the spec probe: the first reset is the seed's episode
         self._q_ref = self._joint_pos()
         self.last_suite_obs = obs
         self._step_count = 0
