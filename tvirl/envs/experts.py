@@ -49,14 +49,14 @@ class WaypointExpert:
         self.rot_gain = rot_gain
         self.rot_speed = rot_speed
         suite = env.suite_env
-        self._sim = suite.sim
-        self._model = suite.sim.model._model
+        self.sim = suite.sim
+        self.model = suite.sim.model._model
         self._data = suite.sim.data._data
         self._site = suite.sim.model.site_name2id(GRIP_SITE)
         self._dofs = np.asarray(suite.robots[0]._ref_joint_vel_indexes)
         self._fingers = [suite.sim.model.body_name2id(f"gripper0_right_{s}_finger") for s in "lr"]
-        self._jacp = np.zeros((3, self._model.nv))
-        self._jacr = np.zeros((3, self._model.nv))
+        self._jacp = np.zeros((3, self.model.nv))
+        self._jacr = np.zeros((3, self.model.nv))
         self.plan: list[Phase] = []
         self.phase = 0
         self.steps_in_phase = 0
@@ -70,13 +70,13 @@ class WaypointExpert:
         return self._data.site_xmat[self._site].reshape(3, 3).copy()
 
     def body_pos(self, name: str) -> np.ndarray:
-        return self._sim.data.body_xpos[self._sim.model.body_name2id(name)].copy()
+        return self.sim.data.body_xpos[self.sim.model.body_name2id(name)].copy()
 
     def site_pos(self, name: str) -> np.ndarray:
-        return self._sim.data.site_xpos[self._sim.model.site_name2id(name)].copy()
+        return self.sim.data.site_xpos[self.sim.model.site_name2id(name)].copy()
 
     def body_rot(self, name: str) -> np.ndarray:
-        return self._sim.data.body_xmat[self._sim.model.body_name2id(name)].reshape(3, 3).copy()
+        return self.sim.data.body_xmat[self.sim.model.body_name2id(name)].reshape(3, 3).copy()
 
     def closing_yaw(self) -> float:
         """World yaw of the finger closing axis (left finger -> right finger)."""
@@ -111,7 +111,7 @@ class WaypointExpert:
 
     def joint_velocity(self, target_pos: np.ndarray, speed: float) -> np.ndarray:
         """Damped-least-squares joint velocities (rad/s) driving the grip site to the target pose."""
-        mujoco.mj_jacSite(self._model, self._data, self._jacp, self._jacr, self._site)
+        mujoco.mj_jacSite(self.model, self._data, self._jacp, self._jacr, self._site)
         jac = np.vstack([self._jacp[:, self._dofs], self._jacr[:, self._dofs]])
         v = self.pos_gain * (target_pos - self.grip_pos())
         norm = np.linalg.norm(v)

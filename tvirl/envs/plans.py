@@ -65,8 +65,8 @@ def _extent(expert: WaypointExpert, body: str) -> tuple[np.ndarray, np.ndarray]:
     robosuite's ``top_offset``/``bottom_offset`` are coarse (Cereal's top is off by 4.5 cm),
     so the experts measure the actual geometry.
     """
-    model = expert._model
-    bid = expert._sim.model.body_name2id(body)
+    model = expert.model
+    bid = expert.sim.model.body_name2id(body)
     corners = []
     for g in np.flatnonzero((model.geom_bodyid == bid) & (model.geom_contype != 0)):
         center, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
