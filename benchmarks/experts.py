@@ -1,6 +1,7 @@
 """Scripted-expert success rates and demonstration-collection throughput.
 
-Success: seeds 0..N-1 per task (``--episodes``, the target is measured on 50).
+Success: seeds 0..N-1 per task (``--episodes``, the target is measured on 50; ``--first-seed``
+splits a long measurement into parts).
 Throughput: env steps/s of ``collect_demos``'s episode loop with 1 and 2 workers on one task,
 next to the raw robosuite step rate measured in the same run (same controller, one process).
 Worker start-up (process spawn, imports, env construction) is reported separately.
@@ -22,14 +23,14 @@ from tvirl.envs import TASKS, RobosuiteEnv, WaypointExpert, iter_episodes, run_e
 TARGETS = {"lift": 0.95, "pick_place": 0.80, "nut": 0.60}
 
 
-def success_rates(tasks: list[str], episodes: int, max_steps: int) -> None:
+def success_rates(tasks: list[str], episodes: int, max_steps: int, first_seed: int = 0) -> None:
     print(f"{'task':<18} {'success':>9} {'target':>7} {'mean T':>7} {'steps/s':>8}  failed seeds")
     for task in tasks:
         env = RobosuiteEnv(task, max_steps=max_steps)
         expert = WaypointExpert(env)
         ok, lengths, failed = 0, [], []
         start = time.perf_counter()
-        for seed in range(episodes):
+        for seed in range(first_seed, first_seed + episodes):
             ep = run_episode(env, expert, seed)
             ok += ep.success
             lengths.append(ep.num_steps)
@@ -70,6 +71,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), help="task names, or 'none'")
     parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds first..first+episodes-1")
     parser.add_argument("--max-steps", type=int, default=500)
     parser.add_argument("--throughput-task", default="PickPlaceCan", help="task name, or 'none'")
     parser.add_argument("--throughput-episodes", type=int, default=8)
@@ -78,7 +80,7 @@ def main() -> None:
     torch.set_num_threads(1)
     tasks = [] if args.tasks == ["none"] else args.tasks
     if tasks:
-        success_rates(tasks, args.episodes, args.max_steps)
+        success_rates(tasks, args.episodes, args.max_steps, args.first_seed)
     if args.throughput_task != "none":
         task = args.throughput_task
         print(f"\nthroughput on {task} ({args.throughput_episodes} episodes per setting)")

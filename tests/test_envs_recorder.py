@@ -115,6 +115,8 @@ def test_round_trip_to_dataset(tmp_path, episodes):
     np.testing.assert_array_equal(
         data["skill", "id"].numpy(), np.concatenate([e.skill_id for e in episodes])
     )
+    # boundaries exactly where the recorded phase changes (3 per Lift demo)
+    assert int(data["skill", "boundary"].sum()) == sum(int((np.diff(e.skill_id) != 0).sum()) for e in episodes)
 
 
 def test_collect_demos_recipe(tmp_path):
