@@ -49,6 +49,20 @@ def test_specs_and_keys(lift_env):
     np.testing.assert_allclose(td["observation"][:7].numpy(), lift_env.suite_env.robots[0]._joint_positions, atol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def can_env():
+    env = RobosuiteEnv("PickPlaceCan", max_steps=400, seed=0)
+    yield env
+    env.close()
+
+
+def test_reset_observation_is_complete(can_env):
+    can_env.set_seed(0)
+    state = can_env.reset()["object_state"]
+    # Can_to_robot0_eef_pos, _quat, Can_pos, Can_quat: robosuite's own reset leaves the first 7 at 0
+    assert state.shape == (14,) and bool((state[:3] != 0).all()) and float(state[3:7].norm()) > 0.99
+
+
 def test_timeout_is_truncated_not_terminated(lift_env):
     lift_env.max_steps = 6
     try:
@@ -140,10 +154,8 @@ def test_lift_expert_succeeds_with_ordered_phases(lift_env):
         assert np.abs(ep.actions).max() <= 1.0
 
 
-def test_pick_place_can_expert_uses_all_phases():
-    env = RobosuiteEnv("PickPlaceCan", max_steps=400)
-    ep = run_episode(env, WaypointExpert(env), seed=0)
-    env.close()
+def test_pick_place_can_expert_uses_all_phases(can_env):
+    ep = run_episode(can_env, WaypointExpert(can_env), seed=0)
     assert ep.success
     _check_phases(ep.skill_id, list(SKILLS))
 

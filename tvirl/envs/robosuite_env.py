@@ -252,7 +252,10 @@ class RobosuiteEnv(EnvBase):
 
     # ------------------------------------------------------------- dynamics
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        obs = self._env.reset()
+        self._env.reset()
+        # robosuite's reset returns the object-to-eef observables as zeros (their sensors read
+        # the eef pose from a cache filled later in the same pass); a second pass fills them
+        obs = self._env._get_observations(force_update=True)
         self.last_suite_obs = obs
         self._q_ref = self._joint_pos()
         self._step_count = 0
