@@ -65,7 +65,8 @@ def main() -> None:
     print(f"task {args.task}, {args.blocks} blocks of {args.steps} steps, 1 thread")
     print(f"raw robosuite step : {r:7.1f} steps/s (median; blocks {[round(x) for x in raw]})")
     print(f"RobosuiteEnv.step  : {w:7.1f} steps/s (median; blocks {[round(x) for x in wrapped]})")
-    print(f"wrapper overhead   : {100 * (r / w - 1):6.1f} % of the raw step time")
+    print(f"wrapper overhead   : {100 * (r / w - 1):6.1f} % of the raw step time "
+          f"({1000 * (1 / w - 1 / r):.2f} ms per step)")
     env.close()
 
 
