@@ -1,4 +1,8 @@
 # python recipes/collect_demos.py task=<Task> num_demos=N out=<path.hdf5> [num_workers=2] [seed=0]
+defaults:
+  - override hydra/job_logging: stdout   # no .log file next to the output
+  - _self_
+
 task: Lift                 # Lift, PickPlace{Bread,Can,Cereal,Milk}, NutAssembly{Round,Square}
 robot: Sawyer
 num_demos: 10              # successful episodes to keep
