@@ -59,7 +59,11 @@ def iter_episodes(
 
 @dataclass
 class CollectionSummary:
-    """What a collection did: counts, the seeds kept and the throughput in env steps/s."""
+    """What a collection did: counts, the seeds kept and the throughput in env steps/s.
+
+    ``seconds`` and ``steps_per_second`` cover the whole run, worker start-up included
+    (``benchmarks/experts.py`` measures the steady rate).
+    """
 
     task: str
     out: str
@@ -115,8 +119,8 @@ def collect_demos(
             if episode.success:
                 rec.add(episode)
                 kept.append(episode.seed)
-                bar.update(1)
-            bar.set_postfix(success=f"{len(kept) / attempts:.0%}", tries=attempts)
+            bar.set_postfix(success=f"{len(kept) / attempts:.0%}", tries=attempts, refresh=False)
+            bar.update(int(episode.success))
             if len(kept) >= num_demos:
                 break
         bar.close()
