@@ -61,6 +61,7 @@ class WaypointExpert:
         self.phase = 0
         self.steps_in_phase = 0
         self.done = True
+        self.aborted = False  # True when a phase's holding check failed (object dropped)
 
     # ---------------------------------------------------------------- reading the sim
     def grip_pos(self) -> np.ndarray:
@@ -95,6 +96,7 @@ class WaypointExpert:
         self.phase = 0
         self.steps_in_phase = 0
         self.done = False
+        self.aborted = False
 
     @property
     def skill(self) -> str:
@@ -135,6 +137,9 @@ class WaypointExpert:
         p = self.plan[index]
         skill = SKILL_IDS[p.skill]
         if self.done:  # plan finished: hold still, keep the last phase's gripper and label
+            return np.append(np.zeros(ARM_DOF), p.gripper), skill
+        if p.holding is not None and not p.holding():  # object lost: give up this episode
+            self.done = self.aborted = True
             return np.append(np.zeros(ARM_DOF), p.gripper), skill
         if self.steps_in_phase == 0 and p.rotation is not None:
             self.target_rot = p.rotation()

@@ -26,7 +26,8 @@ class Phase:
 
     ``target`` is re-evaluated every step (closed loop). The phase ends once the grip site is
     within ``tol`` of the target and at least ``min_steps`` passed, or after ``max_steps``.
-    ``rotation``, if given, sets a new orientation target when the phase starts.
+    ``rotation``, if given, sets a new orientation target when the phase starts; ``holding``,
+    if given, is checked every step and the plan is aborted (a failed episode) once it is False.
     """
 
     skill: str
@@ -37,6 +38,7 @@ class Phase:
     min_steps: int = 1
     max_steps: int = 100
     rotation: Callable[[], np.ndarray] | None = None
+    holding: Callable[[], bool] | None = None  # False: the object was lost, abort the plan
 
 
 def rot_z(angle: float) -> np.ndarray:
@@ -109,6 +111,25 @@ def _lift_plan(expert: WaypointExpert):
     return plan, _grasp_rotation(expert, cube, *_extent(expert, cube))
 
 
+class _Held:
+    """True while the object stays where the grasp put it relative to the grip site.
+
+    The grasp offset is taken at the first check (right after closing); a drop, or a grasp
+    that missed, moves the object more than ``slack`` away and aborts the plan instead of
+    chasing an object on the floor.
+    """
+
+    def __init__(self, expert: WaypointExpert, obj: Callable[[], np.ndarray], slack: float = 0.08):
+        self.expert, self.obj, self.slack = expert, obj, slack
+        self.offset: float | None = None
+
+    def __call__(self) -> bool:
+        distance = float(np.linalg.norm(self.obj() - self.expert.grip_pos()))
+        if self.offset is None:
+            self.offset = distance
+        return distance <= self.offset + self.slack
+
+
 def _carry(expert: WaypointExpert, obj, goal):
     """Grip target that brings the object's reference point ``obj()`` to ``goal()`` (closed loop)."""
     return lambda: expert.grip_pos() + (goal() - obj())
@@ -127,6 +148,8 @@ def _pick_place_plan(expert: WaypointExpert):
     drop_z = env.bin2_pos[2] + bottom + 0.04
     hold = {}
 
+    held = _Held(expert, obj)
+
     def grasp_point():
         return obj() + [0, 0, grasp_dz]
 
@@ -138,11 +161,11 @@ def _pick_place_plan(expert: WaypointExpert):
         Phase("reach", lambda: obj() + [0, 0, top + 0.08], OPEN, 0.30, tol=0.012, min_steps=8),
         Phase("descend", grasp_point, OPEN, 0.12, tol=0.008),
         Phase("grasp", grasp_point, CLOSE, 0.05, tol=1.0, min_steps=10),
-        Phase("lift", lift_target, CLOSE, 0.25, tol=0.02),
+        Phase("lift", lift_target, CLOSE, 0.25, tol=0.02, holding=held),
         Phase("transport", _carry(expert, obj, lambda: np.array([*goal_xy, obj()[2]])), CLOSE,
-              0.30, tol=0.015),
+              0.30, tol=0.015, holding=held),
         Phase("place", _carry(expert, obj, lambda: np.array([*goal_xy, drop_z])), CLOSE, 0.12,
-              tol=0.015, max_steps=60),
+              tol=0.015, max_steps=60, holding=held),
         Phase("release", lambda: hold.setdefault("release", expert.grip_pos()), OPEN, 0.05,
               tol=1.0, min_steps=8),
         Phase("retreat", lambda: hold["release"] + [0, 0, 0.12], OPEN, 0.25, tol=0.02),
@@ -162,6 +185,7 @@ def _nut_plan(expert: WaypointExpert):
     d = handle() - center()
     close_yaw = float(np.arctan2(d[1], d[0])) + np.pi / 2
     hold = {}
+    held = _Held(expert, center)
 
     def align_to_peg():
         if name.startswith("Round"):
@@ -174,11 +198,11 @@ def _nut_plan(expert: WaypointExpert):
         Phase("descend", lambda: handle() + [0, 0, 0.0], OPEN, 0.12, tol=0.008),
         Phase("grasp", lambda: handle() + [0, 0, 0.0], CLOSE, 0.05, tol=1.0, min_steps=10),
         Phase("lift", _carry(expert, center, lambda: np.array([*center()[:2], lift_z])), CLOSE,
-              0.25, tol=0.015),
+              0.25, tol=0.015, holding=held),
         Phase("transport", _carry(expert, center, lambda: np.array([*peg_xy, lift_z])), CLOSE,
-              0.25, tol=0.006, max_steps=120, rotation=align_to_peg),
+              0.25, tol=0.006, max_steps=120, rotation=align_to_peg, holding=held),
         Phase("place", _carry(expert, center, lambda: np.array([*peg_xy, table_z + 0.02])),
-              CLOSE, 0.10, tol=0.012, max_steps=60),
+              CLOSE, 0.10, tol=0.012, max_steps=60, holding=held),
         Phase("release", lambda: hold.setdefault("release", expert.grip_pos()), OPEN, 0.05,
               tol=1.0, min_steps=8),
         Phase("retreat", lambda: hold["release"] + [0, 0, 0.12], OPEN, 0.25, tol=0.02),
