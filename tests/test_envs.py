@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 from tvirl.envs import (
     SKILL_IDS,
@@ -179,3 +179,19 @@ def test_offscreen_frames_to_gif(tmp_path):
 def test_frames_need_offscreen_renderer(lift_env):
     with pytest.raises(RuntimeError, match="offscreen=True"):
         lift_env.render_frame()
+
+
+def test_expert_aborts_when_the_object_is_lost(can_env):
+    expert = WaypointExpert(can_env)
+    can_env.set_seed(0)
+    td = can_env.reset()
+    while expert.phase < SKILL_IDS["transport"]:
+        td = step_mdp(can_env.step(expert(td)))
+    assert not expert.done and not expert.aborted
+    sim = can_env.suite_env.sim
+    joint = sim.model.get_joint_qpos_addr("Can_joint0")
+    sim.data.qpos[joint[0] : joint[0] + 3] += [0.0, 0.0, -0.3]  # the can falls out of the grasp
+    sim.forward()
+    expert(td)
+    assert expert.done and expert.aborted
+    assert torch.equal(td["action"][:7], torch.zeros(7))  # holds still instead of chasing it
