@@ -1,0 +1,141 @@
+"""Which MJCF joints are a robot's arms and grippers, found from the model's structure.
+
+Gripper joints are the joints named ``*finger*`` or lying inside a body named ``*gripper*``;
+the fingers of one gripper share its outermost ``*gripper*`` body. An arm is the chain of
+hinge/slide joints on the bodies from the world down to its gripper, so a Sawyer's
+``head_pan`` (on a side branch) is excluded and two-armed robots (Baxter) give two arms. The
+state is ``[arm_1 joints, ..., arm_n joints, gripper_1, ..., gripper_n]`` in model order, each
+gripper as one value: right finger minus left finger, rescaled from the range those joint
+limits allow to [-1, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tvirl.data.contract import DataValidationError
+from tvirl.data.readers.mjcf import MjcfJoint, MjcfLayout
+
+
+@dataclass(frozen=True)
+class Gripper:
+    """Two finger joints of one gripper and the range of (right - left) allowed by their limits."""
+
+    left: MjcfJoint
+    right: MjcfJoint
+    low: float
+    high: float
+
+    def value(self, qpos: np.ndarray) -> np.ndarray:
+        """Right minus left finger position, rescaled so the joint-limit range maps to [-1, 1]."""
+        width = qpos[:, self.right.qpos_adr] - qpos[:, self.left.qpos_adr]
+        return 2.0 * (width - self.low) / (self.high - self.low) - 1.0
+
+
+@dataclass(frozen=True)
+class RobotLayout:
+    """The arm joints (model order, all arms) and the grippers, plus state dimension names."""
+
+    arm_joints: tuple[MjcfJoint, ...]
+    grippers: tuple[Gripper, ...]
+
+    @property
+    def names(self) -> list[str]:
+        return [j.name for j in self.arm_joints] + [
+            f"gripper({g.right.name} - {g.left.name})" for g in self.grippers
+        ]
+
+    def state(self, qpos: np.ndarray) -> np.ndarray:
+        """The [T, n_arm + n_gripper] state from a [T, nq] qpos array."""
+        cols = [qpos[:, [j.qpos_adr for j in self.arm_joints]]]
+        cols += [g.value(qpos)[:, None] for g in self.grippers]
+        return np.concatenate(cols, axis=1)
+
+
+def _is_gripper_joint(j: MjcfJoint) -> bool:
+    return "finger" in j.name.lower() or any("gripper" in b.lower() for b in j.bodies)
+
+
+def _gripper_key(j: MjcfJoint) -> str:
+    for body in j.bodies:
+        if "gripper" in body.lower():
+            return body
+    return j.bodies[-2] if len(j.bodies) > 1 else "<world>"
+
+
+def _side(name: str) -> str | None:
+    low = name.lower()
+    for token, side in (("l_finger", "l"), ("r_finger", "r"), ("left", "l"), ("right", "r")):
+        if token in low.rsplit("gripper", 1)[-1]:
+            return side
+    return None
+
+
+def _make_gripper(fingers: list[MjcfJoint], where: str) -> Gripper:
+    if len(fingers) != 2:
+        raise DataValidationError(
+            f"{where}: gripper with joints {[f.name for f in fingers]} has {len(fingers)} joints; "
+            "expected two fingers (pass gripper_joints=[left, right] to choose them)"
+        )
+    first, second = fingers
+    if (_side(first.name), _side(second.name)) == ("r", "l"):
+        first, second = second, first
+    for j in (first, second):
+        if j.range is None or j.type not in ("hinge", "slide"):
+            raise DataValidationError(
+                f"{where}: finger joint '{j.name}' has no range in the model; expected a limited "
+                "hinge/slide joint (its range rescales the gripper to [-1, 1])"
+            )
+    low = second.range[0] - first.range[1]
+    high = second.range[1] - first.range[0]
+    return Gripper(first, second, low, high)
+
+
+def _named(layout: MjcfLayout, names: list[str], where: str) -> list[MjcfJoint]:
+    out = []
+    for name in names:
+        try:
+            out.append(layout.joint(name))
+        except KeyError:
+            raise DataValidationError(
+                f"{where}: joint '{name}' is not in the model; its joints are "
+                f"{[j.name for j in layout.joints]}"
+            ) from None
+    return out
+
+
+def robot_layout(
+    layout: MjcfLayout,
+    where: str,
+    arm_joints: list[str] | None = None,
+    gripper_joints: list[str] | None = None,
+) -> RobotLayout:
+    """Find the arm and gripper joints of the robot in ``layout`` (or take them by name)."""
+    if gripper_joints is not None:
+        grippers = [_make_gripper(_named(layout, list(gripper_joints), where), where)]
+    else:
+        groups: dict[str, list[MjcfJoint]] = {}
+        for j in layout.joints:
+            if _is_gripper_joint(j) and j.type in ("hinge", "slide"):
+                groups.setdefault(_gripper_key(j), []).append(j)
+        grippers = [_make_gripper(fingers, where) for fingers in groups.values()]
+    if arm_joints is not None:
+        arms = _named(layout, list(arm_joints), where)
+    else:
+        gripper_names = {j.name for g in grippers for j in (g.left, g.right)}
+        arms = [
+            j
+            for j in layout.joints
+            if j.type in ("hinge", "slide")
+            and j.name not in gripper_names
+            and not _is_gripper_joint(j)
+            and any(g.left.bodies[: len(j.bodies)] == j.bodies for g in grippers)
+        ]
+        if not arms:
+            raise DataValidationError(
+                f"{where}: found no arm joints leading to a gripper in the model (joints: "
+                f"{[j.name for j in layout.joints]}); pass arm_joints=[...]"
+            )
+    return RobotLayout(tuple(arms), tuple(grippers))
