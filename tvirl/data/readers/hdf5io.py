@@ -34,7 +34,7 @@ def demo_names(f: h5py.File, where: str) -> list[str]:
 
 
 def read_array(group: h5py.Group, key: str, where: str, ndim: int | None = None) -> np.ndarray:
-    """Read dataset ``key`` of ``group`` as float64; missing or unreadable data names the field."""
+    """Read dataset ``key`` of ``group``; missing, unreadable or non-finite data names the field."""
     if key not in group:
         raise DataValidationError(
             f"{where}: missing dataset '{key}'; found {sorted(group.keys())}"
@@ -46,6 +46,11 @@ def read_array(group: h5py.Group, key: str, where: str, ndim: int | None = None)
     if ndim is not None and value.ndim != ndim:
         raise DataValidationError(
             f"{where}: dataset '{key}' has shape {value.shape}; expected {ndim} dimensions"
+        )
+    if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(value))[0])
+        raise DataValidationError(
+            f"{where}: dataset '{key}' has a non-finite value (NaN or inf) at index {bad}"
         )
     return value
 

@@ -69,7 +69,14 @@ class _FileReader:
         self.robot: RobotLayout | None = None
         self.context_names: list[str] = []
         self.context_note = "not requested"
-        self.frame_rates: list[float] = []
+        self.frame_rates: list[tuple[int, float]] = []  # (steps, seconds) per demo
+
+    def frame_rate(self) -> float | None:
+        """Mean recording rate: steps per second of the states' time column over all demos."""
+        if not self.frame_rates:
+            return None
+        steps, seconds = np.sum(self.frame_rates, axis=0)
+        return round(float(steps / seconds), 6)
 
     def _context(self, xml: str, layout: MjcfLayout, qpos: np.ndarray) -> np.ndarray | None:
         objects = [j for j in layout.joints if j.type == "free"]
@@ -104,9 +111,8 @@ class _FileReader:
                 f"1 + nq + nv = {1 + layout.nq + layout.nv} (time, qpos, qvel of the model)"
             )
         qpos = states[:, 1 : 1 + layout.nq]
-        dt = np.diff(states[:, 0])
-        if dt.size and np.median(dt) > 0:
-            self.frame_rates.append(float(1.0 / np.median(dt)))
+        if states.shape[0] > 1 and states[-1, 0] > states[0, 0]:
+            self.frame_rates.append((states.shape[0] - 1, states[-1, 0] - states[0, 0]))
         robot = robot_layout(layout, where, self.options["arm_joints"], self.options["gripper_joints"])
         if self.robot is not None and robot.names != self.robot.names:
             raise DataValidationError(
@@ -179,7 +185,7 @@ def read_roboturk(
                 "version": attr_str(data, "repository_version"), "date": attr_str(data, "date"),
                 "time": attr_str(data, "time"), "num_demos": len(got),
                 "context_names": reader.context_names,
-                "frame_rate_hz": round(float(np.median(reader.frame_rates)), 6) if reader.frame_rates else None,
+                "frame_rate_hz": reader.frame_rate(),
             })
     if not trajs:
         raise DataValidationError(f"{path}: no readable demonstrations (skipped: {skipped})")
@@ -193,6 +199,6 @@ def read_roboturk(
         "actions": "joint_velocities + gripper_actuations" if trajs[0].action is not None else "none recorded",
         "context": "; ".join(sorted(notes)) if context else "unavailable: context=False",
         "context_dim": width,
-        "frame_rate_hz": files_info[0]["frame_rate_hz"],  # from the states' time column
+        "frame_rate_hz": files_info[0]["frame_rate_hz"],  # mean, from the states' time column
     }
     return SourceData(trajectories=trajs, info=info, skipped=skipped)
