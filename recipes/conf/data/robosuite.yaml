@@ -1,0 +1,21 @@
+# Files of tvirl's scripted-expert recorder (robomimic layout + per-step skill_id and a task
+# attr): state = obs/joint_pos (7) + obs/gripper (1); skill ids kept for evaluation only.
+source: robosuite          # reader name in tvirl.data.sources
+name: robosuite            # stored under <root>/<name>
+root: null                 # default: $TVIRL_DATA_ROOT or ~/.cache/tvirl/datasets
+path: ???                  # the recorded .hdf5 file
+params:                    # passed to the reader
+  strict: true             # false: skip bad demos with a warning (listed in the metadata)
+  obs_keys: [joint_pos, gripper]
+  context_keys: []
+  use_actions: true
+  filter_key: null
+  train_filter: train
+  test_filter: valid
+preprocessing:             # applied in order; recorded in the dataset metadata
+  - {name: rescale_gripper, dims: [-1]}
+  - {name: normalize}
+  - {name: state_difference_actions}
+split: {test_fraction: 0.1, seed: 0}
+max_length: 100            # batches hold whole trajectories, longer ones cut into windows
+rebuild: false             # true: rebuild the stored dataset (atomically) if it differs
