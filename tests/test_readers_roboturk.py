@@ -196,3 +196,43 @@ def test_v01_layout_errors(tmp_path):
         f["data/demo_2/joint_velocities"] = jv[:-3]
     with pytest.raises(DataValidationError, match=r"demo_2: dataset 'joint_velocities' has 834 rows; expected 837"):
         read_source("roboturk", path=str(file))
+
+
+def _arm(side: str, prefix: str) -> str:
+    inner = (
+        f'<body name="{side}_gripper_base" pos="0 0 0.1">{LINK}'
+        + "".join(
+            f'<body name="{prefix}_gripper_{f}_finger" pos="0 0 0.02"><joint name="{prefix}_gripper_{f}_finger_joint" '
+            f'type="slide" axis="0 1 0" range="{lo} {hi}"/>{LINK}</body>'
+            for f, lo, hi in (("l", -0.01, 0.02), ("r", -0.02, 0.01))
+        )
+        + "</body>"
+    )
+    for i in reversed(range(7)):
+        inner = f'<body name="{side}_l{i}" pos="0 0 0.1"><joint name="{side}_j{i}" range="-3 3"/>{LINK}{inner}</body>'
+    return inner
+
+
+def test_two_arm_robot_layout():
+    """A Baxter-like model: a torso joint shared by both arms, two arms, two grippers."""
+    from tvirl.data.readers.robot_layout import robot_layout
+
+    xml = (
+        '<mujoco><worldbody><body name="base"><joint name="torso_t0" range="-1 1"/>' + LINK
+        + _arm("right", "r") + _arm("left", "l") + "</body></worldbody></mujoco>"
+    )
+    layout = parse_mjcf(xml, "baxter")
+    robot = robot_layout(layout, "baxter")
+    names = ["torso_t0"] + [f"right_j{i}" for i in range(7)] + [f"left_j{i}" for i in range(7)]
+    assert [j.name for j in robot.arm_joints] == names
+    assert [g.body for g in robot.grippers] == ["right_gripper_base", "left_gripper_base"]
+    qpos = np.zeros((1, layout.nq))
+    qpos[0, layout.joint("r_gripper_r_finger_joint").qpos_adr] = 0.01  # right finger fully out
+    qpos[0, layout.joint("r_gripper_l_finger_joint").qpos_adr] = -0.01  # left finger fully in
+    state = robot.state(qpos)
+    assert state.shape == (1, 17) and state[0, -2] == pytest.approx(1.0)
+    assert state[0, -1] == pytest.approx(2 * (0.0 - (-0.04)) / 0.06 - 1)
+    chosen = robot_layout(layout, "baxter", arm_joints=["left_j0"], gripper_joints=["l_gripper_l_finger_joint", "l_gripper_r_finger_joint"])
+    assert chosen.names == ["left_j0", "gripper(l_gripper_r_finger_joint - l_gripper_l_finger_joint)"]
+    with pytest.raises(DataValidationError, match="joint 'nope' is not in the model"):
+        robot_layout(layout, "baxter", arm_joints=["nope"])

@@ -7,6 +7,8 @@ import warnings
 from collections.abc import Callable, Iterable
 from typing import TypeVar
 
+from tqdm import tqdm
+
 from tvirl.data.contract import DataValidationError, Trajectory, validate_trajectory
 
 T = TypeVar("T")
@@ -30,15 +32,17 @@ def read_items(
     skipped: list[str],
     describe: Callable[[T], str] = str,
     require_action: bool = False,
+    desc: str = "reading",
 ) -> list[Trajectory]:
     """Read every item; a bad one raises (``strict``) or is skipped with a warning.
 
     Each trajectory is checked with :func:`validate_trajectory` (actions may be absent:
     a later ``state_difference_actions`` transform derives them). Under ``strict=False``
-    the reason is appended to ``skipped`` as ``"<item>: <reason>"``.
+    the reason is appended to ``skipped`` as ``"<item>: <reason>"``. A progress bar is shown
+    on interactive terminals (the ``tvirl-data build`` converter).
     """
     out: list[Trajectory] = []
-    for item in items:
+    for item in tqdm(list(items), desc=desc, unit="demo", leave=False, disable=None):
         try:
             traj = read_one(item)
             validate_trajectory(traj, require_action=require_action)

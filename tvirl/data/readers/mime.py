@@ -114,7 +114,7 @@ def read_mime(path: str, strict: bool = True, truncate_to_shortest: bool = False
         )
 
     skipped: list[str] = []
-    trajs = read_items(demo_dirs, read_one, strict, skipped)
+    trajs = read_items(demo_dirs, read_one, strict, skipped, desc="MIME demos")
     if not trajs:
         raise DataValidationError(f"{root}: no readable demonstrations (skipped: {skipped})")
     info = {

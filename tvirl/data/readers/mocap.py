@@ -17,7 +17,7 @@ import numpy as np
 from tvirl.data.contract import DataValidationError, SourceData, Trajectory
 from tvirl.data.readers.asf_amc import Skeleton, amc_positions, parse_amc, parse_asf
 from tvirl.data.readers.bvh import parse_bvh
-from tvirl.data.readers.common import read_items, sorted_names
+from tvirl.data.readers.common import natural_key, read_items, sorted_names
 from tvirl.data.readers.kinematics import euler_matrix
 from tvirl.data.sources import register_source
 
@@ -73,10 +73,11 @@ def _files(path: Path, asf: str | None) -> list[Path]:
             raise DataValidationError(f"{path}: folder holds no .amc or .bvh files")
         return [path / n for n in sorted_names(str(p.relative_to(path)) for p in files)]
     if path.suffix.lower() == ".asf":
-        amcs = [p for p in sorted(path.parent.glob("*.amc")) if _asf_for(p, asf or str(path)) == path]
+        amcs = sorted(path.parent.glob("*.amc"), key=lambda p: natural_key(p.name))
+        same_subject = [p for p in amcs if p.stem.split("_", 1)[0] == path.stem]
         if not amcs:
             raise DataValidationError(f"{path}: no .amc motion files next to this skeleton")
-        return amcs
+        return same_subject or amcs
     if path.suffix.lower() in (".amc", ".bvh"):
         return [path]
     raise DataValidationError(f"{path}: expected a folder, an .asf/.amc file or a .bvh file")
@@ -94,6 +95,8 @@ def read_mocap(
     bvh_metres_per_unit: float = 0.01,
 ) -> SourceData:
     """Read CMU ASF/AMC or BVH motion into root-relative joint-position trajectories."""
+    if Path(path).suffix.lower() == ".asf":
+        asf = asf or str(path)  # the given skeleton drives the motion files next to it
     skeletons: dict[Path, Skeleton] = {}
     meta: dict[str, object] = {}
 
@@ -131,7 +134,7 @@ def read_mocap(
         return Trajectory(observation=state.astype(np.float32), source=str(file), extras={"frame_rate_hz": rate})
 
     skipped: list[str] = []
-    trajs = read_items(_files(Path(path), asf), read_one, strict, skipped)
+    trajs = read_items(_files(Path(path), asf), read_one, strict, skipped, desc="motion files")
     if not trajs:
         raise DataValidationError(f"{path}: no readable motion files (skipped: {skipped})")
     rates = sorted({t.extras["frame_rate_hz"] for t in trajs})

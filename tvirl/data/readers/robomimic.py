@@ -147,7 +147,7 @@ def read_robomimic_layout(
             if keep is None:
                 raise DataValidationError(f"{file}: no mask/{filter_key} filter in the file")
             demos = [d for d in demos if d in set(keep)]
-        trajs = read_items(demos, reader.read, strict, skipped, lambda d: f"{file}: data/{d}")
+        trajs = read_items(demos, reader.read, strict, skipped, lambda d: f"{file}: data/{d}", desc=file.name)
         if not trajs:
             raise DataValidationError(f"{file}: no readable demonstrations (skipped: {skipped})")
         read = [t.extras["demo"] for t in trajs]

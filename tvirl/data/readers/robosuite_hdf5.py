@@ -82,7 +82,7 @@ class _FileReader:
         objects = [j for j in layout.joints if j.type == "free"]
         obj = [qpos[:, j.qpos_adr : j.qpos_adr + 7] for j in objects]
         names = [f"{j.name}.{c}" for j in objects for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
-        grippers = [next(b for b in g.left.bodies if "gripper" in b.lower()) for g in self.robot.grippers]
+        grippers = [g.body for g in self.robot.grippers]
         try:
             robot = body_poses(kinematic_model(xml), qpos, grippers)
             names = [f"{b}.{c}" for b in grippers for c in ("x", "y", "z", "qw", "qx", "qy", "qz")] + names
@@ -91,7 +91,7 @@ class _FileReader:
                 f"robot state: pose of {grippers} by MuJoCo {mujoco.__version__} forward kinematics "
                 f"of the recorded qpos; object state: free-joint poses of {[j.name for j in objects]}"
             )
-        except (ValueError, StopIteration) as err:
+        except ValueError as err:
             self.context_note = (
                 f"object state only (free-joint poses of {[j.name for j in objects]}); robot state "
                 f"unavailable: the model does not compile in MuJoCo {mujoco.__version__}: {err}"
@@ -170,7 +170,9 @@ def read_roboturk(
         with open_hdf5(file) as f:
             reader = _FileReader(file, f, options)
             demos = demo_names(f, str(file))
-            got = read_items(demos, reader.read, strict, skipped, lambda d: f"{file}: data/{d}")
+            got = read_items(
+                demos, reader.read, strict, skipped, lambda d: f"{file}: data/{d}", desc=file.name
+            )
             trajs += got
             if reader.robot is not None:
                 if names is not None and reader.robot.names != names:

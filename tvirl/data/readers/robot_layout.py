@@ -21,8 +21,9 @@ from tvirl.data.readers.mjcf import MjcfJoint, MjcfLayout
 
 @dataclass(frozen=True)
 class Gripper:
-    """Two finger joints of one gripper and the range of (right - left) allowed by their limits."""
+    """Two finger joints of one gripper, its base body, and the range of (right - left)."""
 
+    body: str
     left: MjcfJoint
     right: MjcfJoint
     low: float
@@ -73,7 +74,7 @@ def _side(name: str) -> str | None:
     return None
 
 
-def _make_gripper(fingers: list[MjcfJoint], where: str) -> Gripper:
+def _make_gripper(body: str, fingers: list[MjcfJoint], where: str) -> Gripper:
     if len(fingers) != 2:
         raise DataValidationError(
             f"{where}: gripper with joints {[f.name for f in fingers]} has {len(fingers)} joints; "
@@ -90,7 +91,7 @@ def _make_gripper(fingers: list[MjcfJoint], where: str) -> Gripper:
             )
     low = second.range[0] - first.range[1]
     high = second.range[1] - first.range[0]
-    return Gripper(first, second, low, high)
+    return Gripper(body, first, second, low, high)
 
 
 def _named(layout: MjcfLayout, names: list[str], where: str) -> list[MjcfJoint]:
@@ -114,13 +115,14 @@ def robot_layout(
 ) -> RobotLayout:
     """Find the arm and gripper joints of the robot in ``layout`` (or take them by name)."""
     if gripper_joints is not None:
-        grippers = [_make_gripper(_named(layout, list(gripper_joints), where), where)]
+        fingers = _named(layout, list(gripper_joints), where)
+        grippers = [_make_gripper(_gripper_key(fingers[0]), fingers, where)]
     else:
         groups: dict[str, list[MjcfJoint]] = {}
         for j in layout.joints:
             if _is_gripper_joint(j) and j.type in ("hinge", "slide"):
                 groups.setdefault(_gripper_key(j), []).append(j)
-        grippers = [_make_gripper(fingers, where) for fingers in groups.values()]
+        grippers = [_make_gripper(body, fingers, where) for body, fingers in groups.items()]
     if arm_joints is not None:
         arms = _named(layout, list(arm_joints), where)
     else:
