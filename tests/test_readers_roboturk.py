@@ -236,3 +236,31 @@ def test_two_arm_robot_layout():
     assert chosen.names == ["left_j0", "gripper(l_gripper_r_finger_joint - l_gripper_l_finger_joint)"]
     with pytest.raises(DataValidationError, match="joint 'nope' is not in the model"):
         robot_layout(layout, "baxter", arm_joints=["nope"])
+
+
+def test_file_recorded_by_installed_robosuite(tmp_path):
+    """robosuite's own recorder (DataCollectionWrapper + gather_demonstrations_as_hdf5)."""
+    suite = pytest.importorskip("robosuite")
+    from robosuite.scripts.collect_human_demonstrations import gather_demonstrations_as_hdf5
+    from robosuite.wrappers import DataCollectionWrapper
+
+    env = suite.make("Lift", robots="Sawyer", has_renderer=False, has_offscreen_renderer=False,
+                     use_camera_obs=False, ignore_done=True)
+    env = DataCollectionWrapper(env, str(tmp_path / "raw"))
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        env.step(rng.uniform(-0.3, 0.3, env.action_dim))
+    env.successful = True
+    env.close()
+    gather_demonstrations_as_hdf5(str(tmp_path / "raw"), str(tmp_path), "{}")
+    out = read_source("roboturk", path=str(tmp_path / "demo.hdf5"))
+    with h5py.File(tmp_path / "demo.hdf5") as f:
+        xml, states = f["data/demo_1"].attrs["model_file"], f["data/demo_1/states"][()]
+    model = mujoco.MjModel.from_xml_string(xml)  # the recorded model, compiled by MuJoCo itself
+    names = [f"robot0_right_j{i}" for i in range(7)]
+    assert out.info["observation_names"][:7] == names
+    cols = [1 + model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in names]
+    np.testing.assert_allclose(out.trajectories[0].observation[:, :7], states[:, cols], rtol=1e-6)
+    assert out.info["files"][0]["version"] == suite.__version__ and out.info["frame_rate_hz"] == pytest.approx(20.0)
+    assert out.trajectories[0].action is None and out.trajectories[0].task == TASK_IDS["Lift"]

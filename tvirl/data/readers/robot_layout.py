@@ -6,7 +6,9 @@ hinge/slide joints on the bodies from the world down to its gripper, so a Sawyer
 ``head_pan`` (on a side branch) is excluded and two-armed robots (Baxter) give two arms. The
 state is ``[arm_1 joints, ..., arm_n joints, gripper_1, ..., gripper_n]`` in model order, each
 gripper as one value: right finger minus left finger, rescaled from the range those joint
-limits allow to [-1, 1].
+limits allow to [-1, 1]. A gripper with more than two joints (Robotiq, Jaco: one actuated
+joint drives the others) is represented by its first joint in model order (the driver in
+robosuite's models), rescaled by that joint's range.
 """
 
 from __future__ import annotations
@@ -21,17 +23,23 @@ from tvirl.data.readers.mjcf import MjcfJoint, MjcfLayout
 
 @dataclass(frozen=True)
 class Gripper:
-    """Two finger joints of one gripper, its base body, and the range of (right - left)."""
+    """One gripper: its base body, ``right`` minus ``left`` (absent: 0) and that value's range."""
 
     body: str
-    left: MjcfJoint
     right: MjcfJoint
+    left: MjcfJoint | None
     low: float
     high: float
 
+    @property
+    def name(self) -> str:
+        return f"gripper({self.right.name}" + (f" - {self.left.name})" if self.left else ")")
+
     def value(self, qpos: np.ndarray) -> np.ndarray:
         """Right minus left finger position, rescaled so the joint-limit range maps to [-1, 1]."""
-        width = qpos[:, self.right.qpos_adr] - qpos[:, self.left.qpos_adr]
+        width = qpos[:, self.right.qpos_adr]
+        if self.left is not None:
+            width = width - qpos[:, self.left.qpos_adr]
         return 2.0 * (width - self.low) / (self.high - self.low) - 1.0
 
 
@@ -44,9 +52,7 @@ class RobotLayout:
 
     @property
     def names(self) -> list[str]:
-        return [j.name for j in self.arm_joints] + [
-            f"gripper({g.right.name} - {g.left.name})" for g in self.grippers
-        ]
+        return [j.name for j in self.arm_joints] + [g.name for g in self.grippers]
 
     def state(self, qpos: np.ndarray) -> np.ndarray:
         """The [T, n_arm + n_gripper] state from a [T, nq] qpos array."""
@@ -74,24 +80,28 @@ def _side(name: str) -> str | None:
     return None
 
 
-def _make_gripper(body: str, fingers: list[MjcfJoint], where: str) -> Gripper:
-    if len(fingers) != 2:
+def _checked(j: MjcfJoint, where: str) -> tuple[float, float]:
+    if j.range is None or j.type not in ("hinge", "slide") or j.range[1] <= j.range[0]:
         raise DataValidationError(
-            f"{where}: gripper with joints {[f.name for f in fingers]} has {len(fingers)} joints; "
-            "expected two fingers (pass gripper_joints=[left, right] to choose them)"
+            f"{where}: finger joint '{j.name}' has no range in the model; expected a limited "
+            "hinge/slide joint (its range rescales the gripper to [-1, 1])"
         )
-    first, second = fingers
-    if (_side(first.name), _side(second.name)) == ("r", "l"):
-        first, second = second, first
-    for j in (first, second):
-        if j.range is None or j.type not in ("hinge", "slide"):
+    return j.range
+
+
+def _make_gripper(body: str, fingers: list[MjcfJoint], where: str, exact: bool = False) -> Gripper:
+    if len(fingers) != 2:
+        if exact or not fingers:
             raise DataValidationError(
-                f"{where}: finger joint '{j.name}' has no range in the model; expected a limited "
-                "hinge/slide joint (its range rescales the gripper to [-1, 1])"
+                f"{where}: gripper joints {[f.name for f in fingers]}; expected two fingers [left, right]"
             )
-    low = second.range[0] - first.range[1]
-    high = second.range[1] - first.range[0]
-    return Gripper(body, first, second, low, high)
+        lo, hi = _checked(fingers[0], where)  # the driver joint of a coupled gripper
+        return Gripper(body, fingers[0], None, lo, hi)
+    left, right = fingers
+    if (_side(left.name), _side(right.name)) == ("r", "l"):
+        left, right = right, left
+    (llo, lhi), (rlo, rhi) = _checked(left, where), _checked(right, where)
+    return Gripper(body, right, left, rlo - lhi, rhi - llo)
 
 
 def _named(layout: MjcfLayout, names: list[str], where: str) -> list[MjcfJoint]:
@@ -116,7 +126,7 @@ def robot_layout(
     """Find the arm and gripper joints of the robot in ``layout`` (or take them by name)."""
     if gripper_joints is not None:
         fingers = _named(layout, list(gripper_joints), where)
-        grippers = [_make_gripper(_gripper_key(fingers[0]), fingers, where)]
+        grippers = [_make_gripper(_gripper_key(fingers[0]), fingers, where, exact=True)]
     else:
         groups: dict[str, list[MjcfJoint]] = {}
         for j in layout.joints:
@@ -126,14 +136,14 @@ def robot_layout(
     if arm_joints is not None:
         arms = _named(layout, list(arm_joints), where)
     else:
-        gripper_names = {j.name for g in grippers for j in (g.left, g.right)}
+        gripper_names = {j.name for g in grippers for j in (g.left, g.right) if j is not None}
         arms = [
             j
             for j in layout.joints
             if j.type in ("hinge", "slide")
             and j.name not in gripper_names
             and not _is_gripper_joint(j)
-            and any(g.left.bodies[: len(j.bodies)] == j.bodies for g in grippers)
+            and any(g.right.bodies[: len(j.bodies)] == j.bodies for g in grippers)
         ]
         if not arms:
             raise DataValidationError(
