@@ -121,6 +121,10 @@ def test_cmu_bone_lengths_in_metres():
     assert obs[0, 3 * CMU_BODY_JOINTS.index("lfoot") + 1] < -0.8
     assert obs[0, 3 * CMU_BODY_JOINTS.index("head") + 1] > 0.5
     assert names.index("lfoot") >= 0
+    clips = read_source("mocap", path=str(CMU), clip_frames=60).trajectories
+    assert [c.num_states for c in clips] == [60, 60, 80]
+    np.testing.assert_array_equal(np.concatenate([c.observation for c in clips]), obs)
+    assert clips[2].source.endswith("01_09_trimmed.amc [frames 120-199]")
 
 
 BVH = """HIERARCHY

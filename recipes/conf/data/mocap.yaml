@@ -12,6 +12,7 @@ params:                    # passed to the reader
   remove_root_rotation: false   # true: positions in the root's frame (heading removed)
   amc_frame_rate_hz: 120.0 # CMU's capture rate (AMC files do not store it)
   bvh_metres_per_unit: 0.01     # BVH offsets in centimetres
+  clip_frames: null        # N: cut each trial into consecutive clips of N frames (remainder joins the last)
 preprocessing:             # applied in order; recorded in the dataset metadata
   - {name: downsample, factor: 20}   # 120 Hz -> 6 Hz, x20 as in the paper
   - {name: normalize}

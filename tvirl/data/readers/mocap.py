@@ -5,7 +5,8 @@ root (the paper's "local" joint positions); ``remove_root_rotation=True`` also e
 in the root's frame (removing the heading). For ASF/AMC the default is the 22 body points
 of :data:`CMU_BODY_JOINTS` (66 dims, matching the paper's 66-dim state), ``all_joints=True``
 takes all 30 bones; for BVH every joint except the root (End Sites with ``all_joints``).
-Each AMC or BVH file is one trajectory.
+Each AMC or BVH file is one trajectory, or, with ``clip_frames=N``, consecutive clips of N
+frames (the remainder joins the last clip), for long trials or a held-out split of one file.
 """
 
 from __future__ import annotations
@@ -53,6 +54,18 @@ def _select(names: list[str], wanted: list[str], where: str) -> list[int]:
     return [names.index(w) for w in wanted]
 
 
+def _clips(traj: Trajectory, frames: int) -> list[Trajectory]:
+    """Consecutive clips of ``frames`` states; a shorter remainder joins the last clip."""
+    if frames < 2:
+        raise DataValidationError(f"clip_frames is {frames}; expected at least 2")
+    n = max(traj.num_states // frames, 1)
+    bounds = [i * frames for i in range(n)] + [traj.num_states]
+    return [
+        traj.replace(observation=traj.observation[a:b], source=f"{traj.source} [frames {a}-{b - 1}]")
+        for a, b in zip(bounds[:-1], bounds[1:])
+    ]
+
+
 def _asf_for(amc: Path, asf: str | None) -> Path:
     if asf is not None:
         return Path(asf)
@@ -93,6 +106,7 @@ def read_mocap(
     remove_root_rotation: bool = False,
     amc_frame_rate_hz: float = CMU_FRAME_RATE_HZ,
     bvh_metres_per_unit: float = 0.01,
+    clip_frames: int | None = None,
 ) -> SourceData:
     """Read CMU ASF/AMC or BVH motion into root-relative joint-position trajectories."""
     if Path(path).suffix.lower() == ".asf":
@@ -137,6 +151,8 @@ def read_mocap(
     trajs = read_items(_files(Path(path), asf), read_one, strict, skipped, desc="motion files")
     if not trajs:
         raise DataValidationError(f"{path}: no readable motion files (skipped: {skipped})")
+    if clip_frames is not None:
+        trajs = [clip for t in trajs for clip in _clips(t, int(clip_frames))]
     rates = sorted({t.extras["frame_rate_hz"] for t in trajs})
     info = {
         "source": "mocap",
@@ -146,6 +162,7 @@ def read_mocap(
         "units": meta["units"],
         "relative_to": "root position and rotation" if remove_root_rotation else "root position",
         "frame_rate_hz": rates[0] if len(rates) == 1 else rates,
+        "clip_frames": clip_frames,
         "actions": "none recorded (use state differences)",
         "context": "unavailable: motion capture has no robot or object state",
     }
