@@ -19,7 +19,11 @@ def write_demo(folder: Path, angles: np.ndarray, left: np.ndarray, right: np.nda
     folder.mkdir(parents=True)
     lines = []
     for row in angles:
-        entries = {f"{side}_{j}": row[s * 7 + i] for s, side in enumerate(("left", "right")) for i, j in enumerate(ORDER)}
+        entries = {
+            f"{side}_{j}": row[s * 7 + i]
+            for s, side in enumerate(("left", "right"))
+            for i, j in enumerate(ORDER)
+        }
         keys = sorted(entries, reverse=True)
         body = ", ".join(f"'{k}': {entries[k]!r}" for k in keys)
         lines.append("{'head_pan': 0.01, " + body + ", 'torso_t0': -12}")
@@ -39,7 +43,10 @@ def test_mime_parsing_and_tasks(tmp_path):
     assert [Path(t.source).name for t in out.trajectories] == ["demo_2", "demo_10", "d1"]
     assert [t.task for t in out.trajectories] == [1, 1, 12]
     assert out.info["task_names"] == {"1": "1_Pouring", "12": "12_Stacking"}
-    assert out.info["observation_names"][:2] == ["left_s0", "left_s1"] and len(out.info["observation_names"]) == 16
+    assert (
+        out.info["observation_names"][:2] == ["left_s0", "left_s1"]
+        and len(out.info["observation_names"]) == 16
+    )
     np.testing.assert_allclose(out.trajectories[1].observation, truth[("1_Pouring", "demo_10")], rtol=1e-6)
     np.testing.assert_allclose(out.trajectories[2].observation, truth[("12_Stacking", "d1")], rtol=1e-6)
     assert list(MIME_JOINTS[7:9]) == ["right_s0", "right_s1"]
@@ -81,7 +88,9 @@ def test_mime_lengths_nan_and_skip(tmp_path):
     out = read_source("mime", path=str(tmp_path), truncate_to_shortest=True)
     assert out.trajectories[0].observation.shape == (2, 16)
     (folder / "left_gripper.txt").write_text("1\nnan\n3\n")
-    with pytest.raises(DataValidationError, match=r"demo: field 'observation' has a non-finite value .* \(1, 14\)"):
+    with pytest.raises(
+        DataValidationError, match=r"demo: field 'observation' has a non-finite value .* \(1, 14\)"
+    ):
         read_source("mime", path=str(tmp_path))
     write_demo(tmp_path / "Task" / "good", np.zeros((4, 14)), np.ones(4), np.ones(4))
     with pytest.warns(UserWarning, match="skipping bad demonstration"):

@@ -97,7 +97,10 @@ def test_two_bone_forward_kinematics(tmp_path):
 
 def _cmu_lengths(text: str) -> dict[str, float]:
     blocks = re.findall(r"begin(.*?)end", text.split(":bonedata")[1].split(":hierarchy")[0], re.S)
-    return {re.search(r"name\s+(\S+)", b).group(1): float(re.search(r"length\s+(\S+)", b).group(1)) for b in blocks}
+    return {
+        re.search(r"name\s+(\S+)", b).group(1): float(re.search(r"length\s+(\S+)", b).group(1))
+        for b in blocks
+    }
 
 
 @pytest.mark.skipif(not CMU.is_dir(), reason="shared CMU data absent")
@@ -165,13 +168,16 @@ def test_bvh_known_answer(tmp_path):
     out = read_source("mocap", path=str(tmp_path / "walk.bvh"), all_joints=True)
     assert out.info["observation_names"][::3] == ["Chest.x", "Chest_end.x", "Leg.x", "Leg_end.x"]
     assert out.info["frame_rate_hz"] == pytest.approx(25.0)
-    cm = np.array([
-        [(0, 10, 0), (0, 15, 0), (3, 0, 0), (3, -8, 0)],
-        # root yaw 90 (Rz), chest Rx 90, leg Ry 90
-        [(-10, 0, 0), (-10, 0, 5), (0, 3, 0), (8, 3, 0)],
-        # chest Z 90 then X 90 in channel order: Rz @ Rx maps (0,5,0) to (0,0,5)
-        [(0, 10, 0), (0, 10, 5), (3, 0, 0), (3, -8, 0)],
-    ], dtype=float)
+    cm = np.array(
+        [
+            [(0, 10, 0), (0, 15, 0), (3, 0, 0), (3, -8, 0)],
+            # root yaw 90 (Rz), chest Rx 90, leg Ry 90
+            [(-10, 0, 0), (-10, 0, 5), (0, 3, 0), (8, 3, 0)],
+            # chest Z 90 then X 90 in channel order: Rz @ Rx maps (0,5,0) to (0,0,5)
+            [(0, 10, 0), (0, 10, 5), (3, 0, 0), (3, -8, 0)],
+        ],
+        dtype=float,
+    )
     np.testing.assert_allclose(out.trajectories[0].observation, cm.reshape(3, -1) * 0.01, atol=1e-9)
     default = read_source("mocap", path=str(tmp_path))
     assert default.info["observation_names"][::3] == ["Chest.x", "Leg.x"]
@@ -190,10 +196,19 @@ def test_bvh_bad_frames(tmp_path):
     "amc_edit, message",
     [
         (lambda s: s.replace("upper 90\n", "", 1), r"07_01.amc: frame 2: missing bone\(s\) \['upper'\]"),
-        (lambda s: s.replace("lower 90\n", "lower 90 4\n", 1), r"frame 2 \(line 10\): bone 'lower' has 2 values; expected 1"),
+        (
+            lambda s: s.replace("lower 90\n", "lower 90 4\n", 1),
+            r"frame 2 \(line 10\): bone 'lower' has 2 values; expected 1",
+        ),
         (lambda s: s.replace("upper 0\n", "elbow 0\n", 1), r"frame 1 \(line 5\): bone 'elbow' has no dofs"),
-        (lambda s: s.replace("lower 0\n", "lower zero\n", 1), r"frame 1 \(line 6\): field 'lower' has non-numeric"),
-        (lambda s: s.replace("lower 0\n", "lower nan\n", 1), r"07_01.amc: field 'observation' has a non-finite value"),
+        (
+            lambda s: s.replace("lower 0\n", "lower zero\n", 1),
+            r"frame 1 \(line 6\): field 'lower' has non-numeric",
+        ),
+        (
+            lambda s: s.replace("lower 0\n", "lower nan\n", 1),
+            r"07_01.amc: field 'observation' has a non-finite value",
+        ),
     ],
 )
 def test_amc_bad_frames(tmp_path, amc_edit, message):
@@ -205,9 +220,16 @@ def test_amc_bad_frames(tmp_path, amc_edit, message):
 def test_asf_errors_and_skip(tmp_path):
     bad = TWO_BONE_ASF.replace("upper lower", "uper lower")
     _write(tmp_path, asf=bad)
-    with pytest.raises(DataValidationError, match=r"07.asf: line 37: hierarchy parent 'uper' is not a defined bone"):
+    with pytest.raises(
+        DataValidationError, match=r"07.asf: line 37: hierarchy parent 'uper' is not a defined bone"
+    ):
         read_source("mocap", path=str(tmp_path), all_joints=True)
-    _write(tmp_path, asf=TWO_BONE_ASF.replace("    limits (-180.0 180.0)\n  end\n  begin\n     id 2", "  end\n  begin\n     id 2"))
+    _write(
+        tmp_path,
+        asf=TWO_BONE_ASF.replace(
+            "    limits (-180.0 180.0)\n  end\n  begin\n     id 2", "  end\n  begin\n     id 2"
+        ),
+    )
     with pytest.raises(DataValidationError, match=r"bone 'upper': 0 limits for 1 dofs"):
         read_source("mocap", path=str(tmp_path), all_joints=True)
     _write(tmp_path)

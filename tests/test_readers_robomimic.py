@@ -20,8 +20,12 @@ def write_robomimic(path: Path, lengths=(5, 7, 4, 6), skill: bool = False) -> di
     truth = {}
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
-        env_args = {"env_name": "PickPlaceCan", "type": 1, "env_version": "1.4.1",
-                    "env_kwargs": {"control_freq": 20, "robots": ["Panda"]}}
+        env_args = {
+            "env_name": "PickPlaceCan",
+            "type": 1,
+            "env_version": "1.4.1",
+            "env_kwargs": {"control_freq": 20, "robots": ["Panda"]},
+        }
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["total"] = sum(lengths)
         for k, n in enumerate(lengths):
@@ -63,8 +67,13 @@ def test_robomimic_values_and_filter_split(tmp_path):
     np.testing.assert_allclose(traj.reward, np.arange(7))
     np.testing.assert_allclose(traj.context, eef, rtol=1e-6)
     assert traj.task == TASK_IDS["PickPlaceCan"] and traj.skill_id is None
-    only = read_source("robomimic", path=str(tmp_path / "low_dim.hdf5"), filter_key="train",
-                       obs_keys=["robot0_eef_pos"], use_actions=False)
+    only = read_source(
+        "robomimic",
+        path=str(tmp_path / "low_dim.hdf5"),
+        filter_key="train",
+        obs_keys=["robot0_eef_pos"],
+        use_actions=False,
+    )
     assert len(only.trajectories) == 3 and only.trajectories[0].action is None
     assert only.info["split"] == {"train": [0, 1, 2], "test": []}
 

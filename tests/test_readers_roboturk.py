@@ -26,18 +26,22 @@ LINK = '<geom type="capsule" size="0.03 0.05" mass="0.5"/>'
 def _chain(i: int) -> str:
     if i == 7:
         return (
-            '<body name="gripper0_right_right_gripper" pos="0 0 0.1">' + LINK
+            '<body name="gripper0_right_right_gripper" pos="0 0 0.1">'
+            + LINK
             + '<body name="gripper0_right_r_gripper_l_finger" pos="0 0.01 0.02">'
             '<joint name="gripper0_right_r_gripper_l_finger_joint" class="finger" range="-0.0115 0.020833"/>'
-            + LINK + "</body>"
+            + LINK
+            + "</body>"
             '<body name="gripper0_right_r_gripper_r_finger" pos="0 -0.01 0.02">'
             '<joint name="gripper0_right_r_gripper_r_finger_joint" class="finger" range="-0.020833 0.0115"/>'
-            + LINK + "</body></body>"
+            + LINK
+            + "</body></body>"
         )
     head = (
         '<body name="robot0_head" pos="0 0 0.3"><joint name="robot0_head_pan" axis="0 0 1" '
         'range="-5 1"/>' + LINK + "</body>"
-        if i == 0 else ""
+        if i == 0
+        else ""
     )
     return (
         f'<body name="robot0_right_l{i}" pos="0 0 0.1"><joint name="robot0_right_j{i}" axis="0 0 1" '
@@ -148,7 +152,9 @@ def test_multi_task_folder(tmp_path):
     write_v14(tmp_path / "bins-Can" / "demo.hdf5", env="SawyerPickPlaceCan", demos=(1,))
     write_v14(tmp_path / "pegs-Round" / "demo.hdf5", env="SawyerNutAssemblyRound", demos=(1, 2))
     out = read_source("roboturk", path=str(tmp_path))
-    assert [t.task for t in out.trajectories] == [TASK_IDS["PickPlaceCan"]] + [TASK_IDS["NutAssemblyRound"]] * 2
+    assert [t.task for t in out.trajectories] == [TASK_IDS["PickPlaceCan"]] + [
+        TASK_IDS["NutAssemblyRound"]
+    ] * 2
     assert out.info["tasks"] == sorted({2, 6})
 
 
@@ -164,10 +170,15 @@ def test_bad_inputs(tmp_path):
         read_source("roboturk", path=str(truncated))
     nan = _states(mujoco.MjModel.from_xml_string(SCENE_XML), 8, np.random.default_rng(1))
     nan[4, 2] = np.nan
-    with pytest.raises(DataValidationError, match=r"data/demo_2: dataset 'states' has a non-finite value \(NaN or inf\) at index \(4, 2\)"):
+    with pytest.raises(
+        DataValidationError,
+        match=r"data/demo_2: dataset 'states' has a non-finite value \(NaN or inf\) at index \(4, 2\)",
+    ):
         read_source("roboturk", path=str(_corrupt(tmp_path, "nan", nan)))
     narrow = _corrupt(tmp_path, "narrow", np.nan_to_num(nan)[:, :-1])
-    with pytest.raises(DataValidationError, match=r"demo_2: dataset 'states' has 40 columns; expected 1 \+ nq \+ nv = 41"):
+    with pytest.raises(
+        DataValidationError, match=r"demo_2: dataset 'states' has 40 columns; expected 1 \+ nq \+ nv = 41"
+    ):
         read_source("roboturk", path=str(narrow))
     with pytest.warns(UserWarning, match="skipping bad demonstration"):
         out = read_source("roboturk", path=str(narrow), strict=False)
@@ -194,7 +205,9 @@ def test_v01_layout_errors(tmp_path):
         jv = f["data/demo_2/joint_velocities"][()]
         del f["data/demo_2/joint_velocities"]
         f["data/demo_2/joint_velocities"] = jv[:-3]
-    with pytest.raises(DataValidationError, match=r"demo_2: dataset 'joint_velocities' has 834 rows; expected 837"):
+    with pytest.raises(
+        DataValidationError, match=r"demo_2: dataset 'joint_velocities' has 834 rows; expected 837"
+    ):
         read_source("roboturk", path=str(file))
 
 
@@ -218,8 +231,11 @@ def test_two_arm_robot_layout():
     from tvirl.data.readers.robot_layout import robot_layout
 
     xml = (
-        '<mujoco><worldbody><body name="base"><joint name="torso_t0" range="-1 1"/>' + LINK
-        + _arm("right", "r") + _arm("left", "l") + "</body></worldbody></mujoco>"
+        '<mujoco><worldbody><body name="base"><joint name="torso_t0" range="-1 1"/>'
+        + LINK
+        + _arm("right", "r")
+        + _arm("left", "l")
+        + "</body></worldbody></mujoco>"
     )
     layout = parse_mjcf(xml, "baxter")
     robot = robot_layout(layout, "baxter")
@@ -232,7 +248,12 @@ def test_two_arm_robot_layout():
     state = robot.state(qpos)
     assert state.shape == (1, 17) and state[0, -2] == pytest.approx(1.0)
     assert state[0, -1] == pytest.approx(2 * (0.0 - (-0.04)) / 0.06 - 1)
-    chosen = robot_layout(layout, "baxter", arm_joints=["left_j0"], gripper_joints=["l_gripper_l_finger_joint", "l_gripper_r_finger_joint"])
+    chosen = robot_layout(
+        layout,
+        "baxter",
+        arm_joints=["left_j0"],
+        gripper_joints=["l_gripper_l_finger_joint", "l_gripper_r_finger_joint"],
+    )
     assert chosen.names == ["left_j0", "gripper(l_gripper_r_finger_joint - l_gripper_l_finger_joint)"]
     with pytest.raises(DataValidationError, match="joint 'nope' is not in the model"):
         robot_layout(layout, "baxter", arm_joints=["nope"])
@@ -244,8 +265,14 @@ def test_file_recorded_by_installed_robosuite(tmp_path):
     from robosuite.scripts.collect_human_demonstrations import gather_demonstrations_as_hdf5
     from robosuite.wrappers import DataCollectionWrapper
 
-    env = suite.make("Lift", robots="Sawyer", has_renderer=False, has_offscreen_renderer=False,
-                     use_camera_obs=False, ignore_done=True)
+    env = suite.make(
+        "Lift",
+        robots="Sawyer",
+        has_renderer=False,
+        has_offscreen_renderer=False,
+        use_camera_obs=False,
+        ignore_done=True,
+    )
     env = DataCollectionWrapper(env, str(tmp_path / "raw"))
     env.reset()
     rng = np.random.default_rng(0)
@@ -262,5 +289,7 @@ def test_file_recorded_by_installed_robosuite(tmp_path):
     assert out.info["observation_names"][:7] == names
     cols = [1 + model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in names]
     np.testing.assert_allclose(out.trajectories[0].observation[:, :7], states[:, cols], rtol=1e-6)
-    assert out.info["files"][0]["version"] == suite.__version__ and out.info["frame_rate_hz"] == pytest.approx(20.0)
+    assert out.info["files"][0]["version"] == suite.__version__ and out.info[
+        "frame_rate_hz"
+    ] == pytest.approx(20.0)
     assert out.trajectories[0].action is None and out.trajectories[0].task == TASK_IDS["Lift"]

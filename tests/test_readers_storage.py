@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
-
 from conftest import SHARED_DATA
+from omegaconf import OmegaConf
 from test_readers_mime import write_demo
 from test_readers_mocap import BVH, _write
 from test_readers_robomimic import write_robomimic
 from test_readers_roboturk import write_v14
+
 from tvirl.data import contract as C
 from tvirl.data.storage import load_dataset
 
@@ -34,7 +34,9 @@ def config(name: str, path: Path, factor: int | None = None) -> dict:
 def test_roboturk_dataset(tmp_path, data_root):
     write_v14(tmp_path / "a" / "demo.hdf5", demos=(1, 2, 3, 4), n=8)
     ds = load_dataset(config("roboturk", tmp_path / "a", factor=2))
-    assert ds.metadata["observation_dim"] == 8 and ds.metadata["context_dim"] == 14  # gripper pose + cube pose
+    assert (
+        ds.metadata["observation_dim"] == 8 and ds.metadata["context_dim"] == 14
+    )  # gripper pose + cube pose
     assert ds.metadata["source_info"]["observation_names"][0] == "robot0_right_j0"
     assert (ds.data[C.TASK] == 8).all()
 
@@ -67,8 +69,12 @@ def test_robosuite_recording_dataset(tmp_path, data_root):
 def test_mime_dataset(tmp_path, data_root):
     rng = np.random.default_rng(0)
     for k in range(4):
-        write_demo(tmp_path / "3_Lifting" / f"demo{k}", rng.normal(size=(41, 14)), rng.uniform(0, 100, 41),
-                   rng.uniform(0, 100, 41))
+        write_demo(
+            tmp_path / "3_Lifting" / f"demo{k}",
+            rng.normal(size=(41, 14)),
+            rng.uniform(0, 100, 41),
+            rng.uniform(0, 100, 41),
+        )
     ds = load_dataset(config("mime", tmp_path))
     assert ds.metadata["observation_dim"] == 16 and ds.metadata["num_transitions"] == 4 * 2
     assert (ds.data[C.TASK] == 3).all()

@@ -121,7 +121,9 @@ def _parse_bone(lines: list[tuple[int, list[str]]], file: Path) -> Bone:
         text = " ".join(tokens).replace("(", " ").replace(")", " ").split()
         pairs.append(tuple(_floats(text, 2, f"{where} (line {lineno})", "limits")))
     if dof and len(pairs) != len(dof):
-        raise DataValidationError(f"{where}: {len(pairs)} limits for {len(dof)} dofs {dof}; expected one each")
+        raise DataValidationError(
+            f"{where}: {len(pairs)} limits for {len(dof)} dofs {dof}; expected one each"
+        )
     direction = np.array(_floats(fields["direction"][1], 3, where, "direction"))
     return Bone(
         name=name,
@@ -174,7 +176,9 @@ def parse_asf(path: str | Path) -> Skeleton:
             )
         for kid in kids:
             if kid not in bones:
-                raise DataValidationError(f"{file}: line {lineno}: hierarchy child '{kid}' is not a defined bone")
+                raise DataValidationError(
+                    f"{file}: line {lineno}: hierarchy child '{kid}' is not a defined bone"
+                )
         children.setdefault(parent, []).extend(kids)
     ordered: list[str] = []
     parents: list[int] = []

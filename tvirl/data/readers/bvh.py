@@ -103,8 +103,14 @@ def parse_bvh(path: str | Path) -> BvhMotion:
                 raise DataValidationError(f"{where}: OFFSET '{line}'; expected three numbers") from None
         elif head == "CHANNELS":
             chans = tuple(t.lower() for t in tokens[2:])
-            if not tokens[1].isdigit() or int(tokens[1]) != len(chans) or any(c not in _CHANNELS for c in chans):
-                raise DataValidationError(f"{where}: CHANNELS '{line}'; expected a count then names among {_CHANNELS}")
+            if (
+                not tokens[1].isdigit()
+                or int(tokens[1]) != len(chans)
+                or any(c not in _CHANNELS for c in chans)
+            ):
+                raise DataValidationError(
+                    f"{where}: CHANNELS '{line}'; expected a count then names among {_CHANNELS}"
+                )
             channels[stack[-1]] = chans
         else:
             raise DataValidationError(f"{where}: unexpected '{tokens[0]}' in HIERARCHY")
@@ -124,7 +130,9 @@ def parse_bvh(path: str | Path) -> BvhMotion:
         try:
             row = [float(t) for t in line.split()]
         except ValueError:
-            raise DataValidationError(f"{file}: line {lineno} (frame {len(rows)}): non-numeric value") from None
+            raise DataValidationError(
+                f"{file}: line {lineno} (frame {len(rows)}): non-numeric value"
+            ) from None
         if len(row) != width:
             raise DataValidationError(
                 f"{file}: line {lineno} (frame {len(rows)}): {len(row)} values; expected {width} (one per channel)"
@@ -132,4 +140,6 @@ def parse_bvh(path: str | Path) -> BvhMotion:
         rows.append(row)
     if len(rows) != n_frames:
         raise DataValidationError(f"{file}: 'Frames: {n_frames}' but {len(rows)} frame lines")
-    return BvhMotion(names, parents, np.array(offsets), channels, frame_time, np.array(rows).reshape(len(rows), width))
+    return BvhMotion(
+        names, parents, np.array(offsets), channels, frame_time, np.array(rows).reshape(len(rows), width)
+    )

@@ -18,9 +18,7 @@ def open_hdf5(path: Path) -> h5py.File:
     try:
         return h5py.File(path, "r")
     except OSError as err:
-        raise DataValidationError(
-            f"{path}: cannot open as hdf5 (truncated or corrupt file?): {err}"
-        ) from err
+        raise DataValidationError(f"{path}: cannot open as hdf5 (truncated or corrupt file?): {err}") from err
 
 
 def demo_names(f: h5py.File, where: str) -> list[str]:
@@ -36,9 +34,7 @@ def demo_names(f: h5py.File, where: str) -> list[str]:
 def read_array(group: h5py.Group, key: str, where: str, ndim: int | None = None) -> np.ndarray:
     """Read dataset ``key`` of ``group``; missing, unreadable or non-finite data names the field."""
     if key not in group:
-        raise DataValidationError(
-            f"{where}: missing dataset '{key}'; found {sorted(group.keys())}"
-        )
+        raise DataValidationError(f"{where}: missing dataset '{key}'; found {sorted(group.keys())}")
     try:
         value = np.asarray(group[key][()])
     except (OSError, TypeError, ValueError) as err:

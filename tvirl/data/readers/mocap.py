@@ -29,11 +29,28 @@ from tvirl.data.sources import register_source
 # elbows (humerus), wrists (radius) and hands (hand). SMPL's collars have no separate point
 # in the CMU skeleton (they coincide with the thorax end), so the hands take their place.
 CMU_BODY_JOINTS = (
-    "lhipjoint", "lfemur", "ltibia", "lfoot",
-    "rhipjoint", "rfemur", "rtibia", "rfoot",
-    "lowerback", "upperback", "thorax", "lowerneck", "upperneck", "head",
-    "lclavicle", "lhumerus", "lradius", "lhand",
-    "rclavicle", "rhumerus", "rradius", "rhand",
+    "lhipjoint",
+    "lfemur",
+    "ltibia",
+    "lfoot",
+    "rhipjoint",
+    "rfemur",
+    "rtibia",
+    "rfoot",
+    "lowerback",
+    "upperback",
+    "thorax",
+    "lowerneck",
+    "upperneck",
+    "head",
+    "lclavicle",
+    "lhumerus",
+    "lradius",
+    "lhand",
+    "rclavicle",
+    "rhumerus",
+    "rradius",
+    "rhand",
 )
 CMU_FRAME_RATE_HZ = 120.0
 
@@ -124,7 +141,10 @@ def read_mocap(
             pos, root, root_rot = amc_positions(sk, values, unit)
             names = [b.name for b in sk.bones]
             wanted = names if all_joints else list(joints or CMU_BODY_JOINTS)
-            rate, units = amc_frame_rate_hz, f"metres (ASF length {sk.length_scale}: inches x {sk.length_scale})"
+            rate, units = (
+                amc_frame_rate_hz,
+                f"metres (ASF length {sk.length_scale}: inches x {sk.length_scale})",
+            )
         else:
             motion = parse_bvh(file)
             pos = motion.positions() * bvh_metres_per_unit
@@ -145,7 +165,9 @@ def read_mocap(
             raise DataValidationError(f"{file}: joints {wanted} differ from the first file's")
         meta.setdefault("frame_rate_hz", rate)
         meta.setdefault("units", units)
-        return Trajectory(observation=state.astype(np.float32), source=str(file), extras={"frame_rate_hz": rate})
+        return Trajectory(
+            observation=state.astype(np.float32), source=str(file), extras={"frame_rate_hz": rate}
+        )
 
     skipped: list[str] = []
     trajs = read_items(_files(Path(path), asf), read_one, strict, skipped, desc="motion files")
@@ -158,7 +180,9 @@ def read_mocap(
         "source": "mocap",
         "path": str(path),
         "observation_names": meta["observation_names"],
-        "joints": "all" if all_joints else ("custom" if joints else "default 22 body joints (CMU) / all (BVH)"),
+        "joints": "all"
+        if all_joints
+        else ("custom" if joints else "default 22 body joints (CMU) / all (BVH)"),
         "units": meta["units"],
         "relative_to": "root position and rotation" if remove_root_rotation else "root position",
         "frame_rate_hz": rates[0] if len(rates) == 1 else rates,

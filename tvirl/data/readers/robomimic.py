@@ -160,7 +160,9 @@ def read_robomimic_layout(
             "date": attr_str(f["data"], "date"),
             "obs_keys": list(obs_keys),
             "observation_names": _observation_names(f, read[0], list(obs_keys)),
-            "actions": "recorded 'actions'" if trajs[0].action is not None else "none (use state differences)",
+            "actions": "recorded 'actions'"
+            if trajs[0].action is not None
+            else "none (use state differences)",
             "context": f"obs keys {[k for k in context_keys if k in f['data'][read[0]]['obs']]}"
             if trajs[0].context is not None
             else f"unavailable: none of the context keys {list(context_keys)} is in the file",

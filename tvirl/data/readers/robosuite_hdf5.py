@@ -171,7 +171,7 @@ def read_roboturk(
             reader = _FileReader(file, f, options)
             demos = demo_names(f, str(file))
             got = read_items(
-                demos, reader.read, strict, skipped, lambda d: f"{file}: data/{d}", desc=file.name
+                demos, reader.read, strict, skipped, lambda d, file=file: f"{file}: data/{d}", desc=file.name
             )
             trajs += got
             if reader.robot is not None:
@@ -182,13 +182,19 @@ def read_roboturk(
                 names = reader.robot.names
             notes.add(reader.context_note)
             data = f["data"]
-            files_info.append({
-                "file": str(file), "env": reader.env, "task": reader.task,
-                "version": attr_str(data, "repository_version"), "date": attr_str(data, "date"),
-                "time": attr_str(data, "time"), "num_demos": len(got),
-                "context_names": reader.context_names,
-                "frame_rate_hz": reader.frame_rate(),
-            })
+            files_info.append(
+                {
+                    "file": str(file),
+                    "env": reader.env,
+                    "task": reader.task,
+                    "version": attr_str(data, "repository_version"),
+                    "date": attr_str(data, "date"),
+                    "time": attr_str(data, "time"),
+                    "num_demos": len(got),
+                    "context_names": reader.context_names,
+                    "frame_rate_hz": reader.frame_rate(),
+                }
+            )
     if not trajs:
         raise DataValidationError(f"{path}: no readable demonstrations (skipped: {skipped})")
     width = _pad_context(trajs) if context else 0
@@ -198,7 +204,9 @@ def read_roboturk(
         "env": sorted({fi["env"] for fi in files_info}),
         "tasks": sorted({fi["task"] for fi in files_info}),
         "observation_names": names,
-        "actions": "joint_velocities + gripper_actuations" if trajs[0].action is not None else "none recorded",
+        "actions": "joint_velocities + gripper_actuations"
+        if trajs[0].action is not None
+        else "none recorded",
         "context": "; ".join(sorted(notes)) if context else "unavailable: context=False",
         "context_dim": width,
         "frame_rate_hz": files_info[0]["frame_rate_hz"],  # mean, from the states' time column

@@ -40,8 +40,8 @@ _ROBOT_PREFIXES = ("Sawyer", "Panda", "Baxter", "IIWA", "Jaco", "Kinova3", "UR5e
 def task_name(env_name: str) -> str:
     """The env name without an old-robosuite robot prefix (``SawyerLift`` -> ``Lift``)."""
     for prefix in _ROBOT_PREFIXES:
-        if env_name.startswith(prefix) and env_name[len(prefix):] in TASK_IDS:
-            return env_name[len(prefix):]
+        if env_name.startswith(prefix) and env_name[len(prefix) :] in TASK_IDS:
+            return env_name[len(prefix) :]
     return env_name
 
 
