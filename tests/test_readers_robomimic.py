@@ -40,6 +40,8 @@ def write_robomimic(path: Path, lengths=(5, 7, 4, 6), skill: bool = False) -> di
                 g[f"{sub}/robot0_eef_pos"] = eef[rows]
                 g[f"{sub}/joint_pos"] = joints[rows]
                 g[f"{sub}/gripper"] = grip[rows, :1]
+                if skill:
+                    g[f"{sub}/robot_state"] = eef[rows]
             g["actions"] = rng.normal(size=(n, 7))
             g["rewards"] = np.arange(n, dtype=np.float64)
             g["dones"] = np.r_[np.zeros(n - 1), 1]
@@ -47,6 +49,8 @@ def write_robomimic(path: Path, lengths=(5, 7, 4, 6), skill: bool = False) -> di
                 g["skill_id"] = np.arange(n, dtype=np.int64) // 2
                 g.attrs["task"] = 3
             truth[f"demo_{k}"] = (joints, grip, eef, g["actions"][()])
+        if skill:
+            data.attrs["skills"] = json.dumps(["reach", "grasp", "lift"])
         f["mask/train"] = np.array([b"demo_0", b"demo_2", b"demo_3"])
         f["mask/valid"] = np.array([b"demo_1"])
     return truth
@@ -82,12 +86,14 @@ def test_robosuite_recording_skill_ids(tmp_path):
     truth = write_robomimic(tmp_path / "rec.hdf5", skill=True)
     out = read_source("robosuite", path=str(tmp_path / "rec.hdf5"))
     traj = out.trajectories[0]
-    joints, grip, _, _ = truth["demo_0"]
+    joints, grip, eef, _ = truth["demo_0"]
     np.testing.assert_allclose(traj.observation, np.concatenate([joints, grip[:, :1]], 1), rtol=1e-6)
     assert traj.observation.shape == (6, 8) and traj.task == 3
     # per-step phases of the 5 observations, the appended final state keeps the last phase
     assert traj.skill_id.tolist() == [0, 0, 1, 1, 2, 2]
     assert out.info["has_skill_id"] and out.info["source"] == "robosuite"
+    assert out.info["skill_names"] == ["reach", "grasp", "lift"]
+    np.testing.assert_allclose(traj.context, eef, rtol=1e-6)  # obs/robot_state (+ last next_obs)
 
 
 def test_robomimic_bad_inputs(tmp_path):

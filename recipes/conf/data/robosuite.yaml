@@ -7,7 +7,7 @@ path: ???                  # the recorded .hdf5 file
 params:                    # passed to the reader
   strict: true             # false: skip bad demos with a warning (listed in the metadata)
   obs_keys: [joint_pos, gripper]
-  context_keys: []
+  context_keys: [robot_state, object_state]   # used where present
   use_actions: true
   filter_key: null
   train_filter: train

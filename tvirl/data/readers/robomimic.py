@@ -13,7 +13,8 @@ the storage layer uses instead of a random split.
 
 tvirl's scripted-expert recorder writes the same layout (source ``robosuite``) with state
 keys ``obs/joint_pos`` (T, 7) and ``obs/gripper`` (T, 1), optional per-step ground-truth
-phases ``skill_id`` (T,) and a demo attr ``task``.
+phases ``skill_id`` (T,) (their names in the ``data`` attr ``skills``, JSON), a demo attr
+``task``, and context keys ``obs/robot_state``, ``obs/object_state``.
 """
 
 from __future__ import annotations
@@ -167,6 +168,7 @@ def read_robomimic_layout(
             if trajs[0].context is not None
             else f"unavailable: none of the context keys {list(context_keys)} is in the file",
             "has_skill_id": trajs[0].skill_id is not None,
+            "skill_names": json.loads(attr_str(f["data"], "skills", "null")),
             "frame_rate_hz": (reader.env_args.get("env_kwargs") or {}).get("control_freq"),
         }
         train, test = _mask(f, train_filter, str(file)), _mask(f, test_filter, str(file))
@@ -205,7 +207,7 @@ def read_robosuite_recording(
     path: str,
     strict: bool = True,
     obs_keys: list[str] = ("joint_pos", "gripper"),
-    context_keys: list[str] = (),
+    context_keys: list[str] = ("robot_state", "object_state"),
     use_actions: bool = True,
     filter_key: str | None = None,
     train_filter: str = "train",
