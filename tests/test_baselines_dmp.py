@@ -299,6 +299,31 @@ def test_acceleration_peaks_of_minimum_jerk_lie_inside_segments():
     assert aggregate_boundary_scores(scores).f1 < 0.5
 
 
+def reach_sweep_speedup_reach(rng: np.random.Generator, dim: int = 3):
+    """A min-jerk reach, a constant-velocity sweep, the same sweep 2.5x faster, a reach."""
+    lengths = rng.integers(15, 25, size=4)
+    states = [np.zeros(dim)]
+    states += list(min_jerk(states[-1], rng.normal(size=dim), lengths[0] + 1)[1:])
+    v = rng.normal(size=dim)
+    v *= 0.05 / np.linalg.norm(v)
+    states += [states[-1] + v * k for k in range(1, lengths[1] + 1)]
+    states += [states[-1] + 2.5 * v * k for k in range(1, lengths[2] + 1)]
+    states += list(min_jerk(states[-1], rng.normal(size=dim), lengths[3] + 1)[1:])
+    return np.array(states), np.cumsum(lengths)[:-1]
+
+
+def test_combined_criterion_finds_stops_and_velocity_jumps():
+    data = _piecewise_set(lambda rng, _: reach_sweep_speedup_reach(rng), seed=10)
+    f1 = {}
+    for criterion in ("acceleration", "speed_minima", "combined"):
+        hdmp = HierarchicalDMP(criterion=criterion).fit([s for s, _ in data])
+        scores = [boundary_scores(hdmp.segment(s), true, tolerance=2) for s, true in data]
+        f1[criterion] = aggregate_boundary_scores(scores).f1
+    # the speed-up has no stop (speed minima miss it); the reaches have inner acceleration peaks
+    assert f1["combined"] == 1.0
+    assert f1["speed_minima"] < 0.85 and f1["acceleration"] < 1.0
+
+
 def test_hdmp_reconstructs_multi_segment_signals_far_better_than_flat_dmp():
     rng = np.random.default_rng(7)
     data = [piecewise_min_jerk(rng, [15, 20, 12, 18, 16, 14]) for _ in range(8)]

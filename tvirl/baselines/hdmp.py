@@ -2,20 +2,23 @@
 
 Segmentation (the TVI paper's H-DMP baseline segments at peaks of the acceleration norm
 ||Δ²s||): a per-step changepoint score is computed and its peaks are picked with
-``scipy.signal.find_peaks`` under a minimum segment length (``distance``) and a minimum
-prominence. Two scores are offered:
+``scipy.signal.find_peaks`` under a minimum segment length (``distance``, also kept from
+either end) and a minimum prominence. The score is built from two components, each
+divided by a scale (in :class:`HierarchicalDMP`, learned in :meth:`~HierarchicalDMP.fit`
+as the median over the training trajectories of the component's maximum), so that one
+relative ``prominence`` serves every held-out trajectory and a trajectory without clear
+changepoints is not forced to have some:
 
-- ``"acceleration"`` (the paper's): ||s_{t+1} - 2 s_t + s_{t-1}||. It peaks where the velocity
-  changes abruptly, i.e. at the switch between primitives that do not stop in between.
-- ``"speed_minima"``: the negated speed -||s_{t+1} - s_{t-1}|| / 2, which peaks where the motion
-  comes to rest. Rest-to-rest primitives such as minimum-jerk reaches have *zero*
-  acceleration at their ends and acceleration peaks at about 21% and 79% of each segment,
-  so on such data the paper's criterion lands inside segments and this one on their ends.
+- acceleration ||s_{t+1} - 2 s_t + s_{t-1}||: peaks where the velocity changes abruptly,
+  at the switch between primitives that do not stop in between;
+- speed ||s_{t+1} - s_{t-1}|| / 2, whose minima mark where the motion comes to rest.
+  Rest-to-rest primitives such as minimum-jerk reaches have *zero* acceleration at their
+  ends and acceleration peaks at about 21% and 79% of each segment, so on such data the
+  acceleration criterion lands inside segments and the speed minima on their ends.
 
-The prominence threshold is ``prominence`` times a scale learned in :meth:`fit`: the median,
-over the training trajectories, of the score's range, so that one threshold (in the data's
-units) serves every held-out trajectory and a trajectory without clear changepoints is not
-forced to have some.
+Criteria: ``"acceleration"`` (the paper's), ``"speed_minima"`` (the negated speed) and
+``"combined"`` (scaled acceleration minus scaled speed: a peak wherever the velocity jumps
+or the motion stops), which suits data that mixes both kinds of switch.
 
 Each segment's code (for clustering segments into skills) is its DMP's weights and its
 displacement goal - start.
@@ -40,15 +43,14 @@ from scipy.signal import find_peaks
 from tvirl.baselines.base import Reconstruction, ReconstructionBaseline
 from tvirl.baselines.dmp import DMP
 
-__all__ = ["HierarchicalDMP", "changepoint_score", "find_changepoints"]
+__all__ = ["HierarchicalDMP", "changepoint_score", "find_changepoints", "score_components"]
 
-Criterion = Literal["acceleration", "speed_minima"]
+Criterion = Literal["acceleration", "speed_minima", "combined"]
+CRITERIA = ("acceleration", "speed_minima", "combined")
 
 
-def changepoint_score(
-    trajectory: np.ndarray, criterion: Criterion = "acceleration", smooth_sigma: float = 0.0
-) -> np.ndarray:
-    """Per-step score [T] whose peaks are candidate segment starts (see the module docstring).
+def score_components(trajectory: np.ndarray, smooth_sigma: float = 0.0) -> np.ndarray:
+    """Acceleration and speed norms per step, [2, T] (central differences, ends copied).
 
     ``smooth_sigma`` > 0 first smooths the states in time with a Gaussian of that many
     steps, for noisy data (finite differences amplify noise).
@@ -56,16 +58,35 @@ def changepoint_score(
     y = np.asarray(trajectory, dtype=np.float64)
     if smooth_sigma > 0:
         y = gaussian_filter1d(y, smooth_sigma, axis=0, mode="nearest")
-    score = np.zeros(y.shape[0])
+    out = np.zeros((2, y.shape[0]))
+    out[0, 1:-1] = np.linalg.norm(y[2:] - 2.0 * y[1:-1] + y[:-2], axis=1)
+    out[1, 1:-1] = np.linalg.norm(y[2:] - y[:-2], axis=1) / 2.0
+    out[1, 0], out[1, -1] = out[1, 1], out[1, -2]  # the acceleration stays 0 at the ends
+    return out
+
+
+def changepoint_score(
+    trajectory: np.ndarray,
+    criterion: Criterion = "acceleration",
+    smooth_sigma: float = 0.0,
+    scales: tuple[float, float] | None = None,
+) -> np.ndarray:
+    """Per-step score [T] whose peaks are candidate segment starts (see the module docstring).
+
+    ``scales`` (acceleration, speed) divide the components; by default each component's
+    maximum over this trajectory.
+    """
+    if criterion not in CRITERIA:
+        raise ValueError(f"criterion must be one of {CRITERIA}; got {criterion!r}")
+    comps = score_components(trajectory, smooth_sigma)
+    if scales is None:
+        scales = tuple(comps.max(axis=1))
+    acc, speed = (c / max(float(sc), 1e-12) for c, sc in zip(comps, scales))
     if criterion == "acceleration":
-        score[1:-1] = np.linalg.norm(y[2:] - 2.0 * y[1:-1] + y[:-2], axis=1)
-    elif criterion == "speed_minima":
-        speed = np.linalg.norm(y[2:] - y[:-2], axis=1) / 2.0
-        score[1:-1] = -speed
-        score[0], score[-1] = score[1], score[-2]
-    else:
-        raise ValueError(f"criterion must be 'acceleration' or 'speed_minima'; got {criterion!r}")
-    return score
+        return acc
+    if criterion == "speed_minima":
+        return -speed
+    return acc - speed
 
 
 def find_changepoints(
@@ -74,10 +95,11 @@ def find_changepoints(
     min_segment_length: int = 5,
     prominence: float | None = None,
     smooth_sigma: float = 0.0,
+    scales: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Sorted interior segment starts: peaks of the score at least ``min_segment_length``
-    steps apart and from either end, with at least ``prominence`` (absolute, in score units)."""
-    score = changepoint_score(trajectory, criterion, smooth_sigma)
+    steps apart and from either end, with at least ``prominence`` (in scaled score units)."""
+    score = changepoint_score(trajectory, criterion, smooth_sigma, scales)
     length = score.shape[0]
     peaks, _ = find_peaks(score, distance=max(int(min_segment_length), 1), prominence=prominence)
     keep = (peaks >= min_segment_length) & (peaks <= length - 1 - min_segment_length)
@@ -89,9 +111,9 @@ class HierarchicalDMP(ReconstructionBaseline):
 
     Args:
         dmp: the per-segment DMP (default: 15 basis functions, as for the flat DMP).
-        criterion: changepoint score, "acceleration" (paper) or "speed_minima".
+        criterion: changepoint score, "acceleration" (paper), "speed_minima" or "combined".
         min_segment_length: fewest steps between two changepoints (and from the ends); >= 2.
-        prominence: minimum peak prominence, relative to the score range learned in fit().
+        prominence: minimum peak prominence of the score scaled as learned in fit().
         smooth_sigma: Gaussian smoothing (steps) of the states before scoring; 0 = none.
     """
 
@@ -110,23 +132,22 @@ class HierarchicalDMP(ReconstructionBaseline):
             raise ValueError(
                 f"min_segment_length must be >= 2 (a DMP needs 3 states); got {min_segment_length}"
             )
-        if criterion not in ("acceleration", "speed_minima"):
-            raise ValueError(
-                f"criterion must be 'acceleration' or 'speed_minima'; got {criterion!r}"
-            )
+        if criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {CRITERIA}; got {criterion!r}")
         self.dmp = dmp if dmp is not None else DMP()
         self.criterion: Criterion = criterion
         self.min_segment_length = int(min_segment_length)
         self.prominence = float(prominence)
         self.smooth_sigma = float(smooth_sigma)
-        self.score_scale_: float | None = None
+        self.scales_: tuple[float, float] | None = None
 
     def fit(self, train_trajectories: Sequence[np.ndarray]) -> "HierarchicalDMP":
-        """Learn the scale of the changepoint score (median of its range over the training set)."""
+        """Learn the score scales: the medians over the training set of each component's max."""
         super().fit(train_trajectories)
-        trajs = [np.asarray(t, dtype=np.float64) for t in train_trajectories]
-        ranges = [np.ptp(changepoint_score(t, self.criterion, self.smooth_sigma)) for t in trajs]
-        self.score_scale_ = float(np.median(ranges))
+        maxima = np.stack(
+            [score_components(t, self.smooth_sigma).max(axis=1) for t in train_trajectories]
+        )
+        self.scales_ = tuple(float(m) for m in np.median(maxima, axis=0))
         return self
 
     def segment(self, trajectory: np.ndarray) -> np.ndarray:
@@ -136,8 +157,9 @@ class HierarchicalDMP(ReconstructionBaseline):
             y,
             self.criterion,
             self.min_segment_length,
-            self.prominence * self.score_scale_,
+            self.prominence,
             self.smooth_sigma,
+            self.scales_,
         )
 
     def code_size(self, trajectory: np.ndarray) -> int:
