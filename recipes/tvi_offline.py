@@ -39,6 +39,9 @@ def main(cfg: DictConfig) -> None:
     dataset = make_dataset(cfg)
     print(f"data: {dataset.dataset_id} ({dataset.metadata['num_trajectories']} trajectories, "
           f"{dataset.metadata['num_transitions']} transitions) at {dataset.data_path}; device: {device}")
+    if not dataset.split_ids("test"):
+        sys.exit(f"dataset {dataset.dataset_id} has no held-out trajectories to evaluate on; "
+                 "raise data.split.test_fraction or add trajectories")
     if cfg.checkpoint:
         (q, pi, _), _ = load_tvi_modules(cfg.checkpoint, map_location=device)
         q, pi = q.to(device), pi.to(device)

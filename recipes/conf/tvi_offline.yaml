@@ -1,8 +1,8 @@
 # python recipes/tvi_offline.py [data=<name>] [train=smoke] [key=value ...]
 defaults:
+  - _self_                   # first, so that data/train groups (train=smoke) can override it
   - data: synthetic
   - train: default
-  - _self_
 
 model:                       # paper: 8-layer LSTMs, 128 hidden units, z of 64 dims
   hidden_size: 128

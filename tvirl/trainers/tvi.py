@@ -128,7 +128,7 @@ class TVITrainer:
             )
         self.optimizer.step()
         self.update += 1
-        return {k: float(v) for k, v in losses.items() if v.numel() == 1}
+        return {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
 
     def _set_schedules(self) -> None:
         joint_epoch = self.epoch - self.pretrain_epochs

@@ -1,0 +1,109 @@
+"""The TVI trainer: checkpoint round trip, exact resume, the NaN stop; and the recipe's smoke run."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from tvirl.checkpoint import load_checkpoint, load_tvi_modules
+from tvirl.trainers import NonFiniteLossError
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+from tvi_utils import make_dataset, make_trainer  # noqa: E402
+
+TINY = [
+    "train=smoke", "train.batches_per_epoch=2", "train.batch_size=4", "train.max_length=30",
+    "data.params.num_trajectories=24", "data.name=tiny", "model.hidden_size=8", "model.z_dim=4",
+    "logger.backend=", "train.pretrain_epochs=1", "train.joint_epochs=2",
+]
+
+
+def tiny_trainer(run_dir: Path, *overrides: str):
+    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
+        cfg = compose("tvi_offline", overrides=[*TINY, f"run_dir={run_dir}", *overrides])
+    trainer, modules = make_trainer(cfg, make_dataset(cfg), run_dir, torch.device("cpu"))
+    trainer.progress = False
+    return trainer, modules
+
+
+def params(modules) -> list[torch.Tensor]:
+    return [p.detach().clone() for m in modules for p in m.parameters()]
+
+
+def test_checkpoint_round_trip_and_exact_resume(data_root: Path, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    full, full_modules = tiny_trainer(tmp_path / "full")
+    full.fit()
+    assert (full.epoch, full.update) == (3, 6)
+
+    torch.manual_seed(0)
+    first, _ = tiny_trainer(tmp_path / "split", "train.joint_epochs=1")
+    first.fit()
+    assert (first.epoch, first.update) == (2, 4)
+    second, resumed_modules = tiny_trainer(tmp_path / "split")
+    assert second.resume() and (second.epoch, second.update) == (2, 4)
+    second.fit()
+    assert (second.epoch, second.update) == (3, 6)
+    for a, b in zip(params(full_modules), params(resumed_modules)):
+        torch.testing.assert_close(a, b)  # identical to the uninterrupted run
+
+    state = load_checkpoint(tmp_path / "full")  # weights_only=True loading
+    assert state["progress"] == {"epoch": 3, "update": 6}
+    (q, pi, eta), _ = load_tvi_modules(tmp_path / "full" / "checkpoint.pt")
+    for a, b in zip(params((q, pi, eta)), params(full_modules)):
+        torch.testing.assert_close(a, b)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:
+    trainer, _ = tiny_trainer(tmp_path / "nan", "train.joint_epochs=2")
+    trainer.pretrain_epochs, trainer.joint_epochs = 1, 0
+    trainer.fit()
+    saved = trainer.checkpoint_path.read_bytes()
+    trainer.joint_epochs = 2
+    real_forward = type(trainer.joint_loss).forward
+
+    def poisoned(self, tensordict):
+        out = real_forward(self, tensordict)
+        out["loss_low_level"] = out["loss_low_level"] * float("nan")
+        return out
+
+    monkeypatch.setattr(type(trainer.joint_loss), "forward", poisoned)
+    with pytest.raises(NonFiniteLossError, match=r"loss_low_level became nan at epoch 1, update 2.*checkpoint.pt"):
+        trainer.fit()
+    assert trainer.checkpoint_path.read_bytes() == saved
+
+
+@pytest.mark.slow
+def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(RECIPES / "tvi_offline.py"), "train=smoke", f"run_dir={run_dir}",
+           "data.params.num_trajectories=200", "data.name=smoke"]
+    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["split"] == "test" and metrics["num_trajectories"] == 20
+    for key in ("reconstruction_mse", "boundary_f1", "nmi", "ari", "mean_option_length"):
+        assert key in metrics and metrics[key] == metrics[key]  # present and not NaN
+    assert 10 <= metrics["mean_option_length"] <= 26  # the option-length bounds hold
+    for png in ("option_embedding.png", "reconstructions.png"):
+        assert (run_dir / png).read_bytes()[:4] == b"\x89PNG"
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert again.returncode != 0 and "pass resume=true" in again.stderr
+    resumed = subprocess.run(cmd + ["resume=true"], capture_output=True, text=True, env=env, timeout=600)
+    assert resumed.returncode == 0 and "resumed from" in resumed.stdout and "at epoch 3" in resumed.stdout
+    # evaluating the saved checkpoint alone gives the same metrics
+    evaluated = subprocess.run(cmd[:2] + [f"run_dir={tmp_path / 'eval'}", f"checkpoint={run_dir}",
+                                          "data.params.num_trajectories=200", "data.name=smoke", "train=smoke"],
+                               capture_output=True, text=True, env=env, timeout=600)
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["boundary_f1"] == metrics["boundary_f1"]
