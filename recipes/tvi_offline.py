@@ -13,12 +13,16 @@ Results (held-out split): ``<run_dir>/metrics.json`` and PNG plots; the checkpoi
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
-import hydra
-import torch
-from omegaconf import DictConfig
+# Spinning OpenMP workers slow LSTM updates several-fold on a shared CPU; set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import hydra  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
