@@ -64,14 +64,14 @@ def make_tvi_modules(
     )
     pi = LowLevelPolicy(
         state_dim, action_dim, **sizes,
-        **pick("observation_key", "action_key", "prev_action_key", "option_z_key", "mask_key"),
+        **pick("observation_key", "action_key", "prev_action_key", "option_z_key"),
     )
     eta = HighLevelPolicy(
         state_dim, action_dim, **sizes, **lengths, context_dim=context_dim, num_tasks=num_tasks,
         task_embedding_dim=task_embedding_dim,
         **pick(
             "observation_key", "prev_action_key", "prev_z_key", "prev_b_key", "option_steps_key",
-            "option_b_key", "option_z_key", "task_key", "context_key", "mask_key",
+            "option_b_key", "option_z_key", "task_key", "context_key",
         ),
     )
     return q, pi, eta

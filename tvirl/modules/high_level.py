@@ -51,10 +51,8 @@ class HighLevelPolicy(OptionNetwork):
         option_z_key: NestedKey = K.OPTION_Z,
         task_key: NestedKey = K.TASK,
         context_key: NestedKey = K.CONTEXT,
-        mask_key: NestedKey | None = K.MASK,
         state_keys: tuple[NestedKey, NestedKey] = K.ETA_STATE,
         namespace: str = "eta",
-        pack: bool = True,
     ) -> None:
         _check_lengths(min_length, max_length)
         ns = namespace
@@ -81,8 +79,6 @@ class HighLevelPolicy(OptionNetwork):
             state_keys,
             hidden_size=hidden_size,
             num_layers=num_layers,
-            mask_key=mask_key,
-            pack=pack,
         )
         head = TensorDictModule(
             SplitHead(hidden_size, [("logit", 1), ("loc", z_dim), ("scale", z_dim)], min_scale),

@@ -36,10 +36,8 @@ class LowLevelPolicy(ProbabilisticActor):
         action_key: NestedKey = K.ACTION,
         prev_action_key: NestedKey = K.PREV_ACTION,
         option_z_key: NestedKey = K.OPTION_Z,
-        mask_key: NestedKey | None = K.MASK,
         state_keys: tuple[NestedKey, NestedKey] = K.PI_STATE,
         namespace: str = "pi",
-        pack: bool = True,
     ) -> None:
         ns = namespace
         core = RecurrentCore(
@@ -49,8 +47,6 @@ class LowLevelPolicy(ProbabilisticActor):
             state_keys,
             hidden_size=hidden_size,
             num_layers=num_layers,
-            mask_key=mask_key,
-            pack=pack,
         )
         head = TensorDictModule(
             SplitHead(hidden_size, [("loc", action_dim), ("scale", action_dim)], min_scale),

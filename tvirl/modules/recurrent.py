@@ -20,7 +20,6 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torch.nn.utils.rnn import pack_padded_sequence, pad_packed_sequence
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.modules import recurrent_mode
@@ -44,17 +43,19 @@ def _lengths(tensordict: TensorDictBase, mask_key: NestedKey | None) -> torch.Te
     mask = tensordict.get(mask_key)
     if not bool(mask[..., 0].all()):
         raise ValueError(f"'{mask_key}': the first step of every row must be valid (True)")
-    return mask.sum(-1)
+    lengths = mask.sum(-1)
+    if not torch.equal(mask, torch.arange(mask.shape[-1], device=mask.device) < lengths.unsqueeze(-1)):
+        raise ValueError(f"'{mask_key}': padding must be at the end of each row (valid steps first)")
+    return lengths
 
 
-def run_packed(lstm: nn.LSTM, x: torch.Tensor, lengths: torch.Tensor | None) -> torch.Tensor:
-    """Run ``lstm`` on ``[B, T, D]``; with ``lengths``, over packed sequences (padding is never
-    read, outputs there are 0)."""
-    if lengths is None:
-        return lstm(x)[0]
-    T = x.shape[1]
-    packed = pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
-    return pad_packed_sequence(lstm(packed)[0], batch_first=True, total_length=T)[0]
+def reverse_valid(x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Reverse each row of ``[B, T, D]`` within its first ``lengths[b]`` steps (padding stays at
+    the end). An involution: applying it twice gives ``x`` back."""
+    t = torch.arange(x.shape[1], device=x.device)
+    lengths = lengths.to(x.device).unsqueeze(-1)
+    index = torch.where(t < lengths, lengths - 1 - t, t)
+    return x.gather(1, index.unsqueeze(-1).expand_as(x))
 
 
 class RecurrentCore(TensorDictModuleBase):
@@ -62,8 +63,9 @@ class RecurrentCore(TensorDictModuleBase):
 
     Step mode reads/writes the state at ``hidden_keys`` (``[..., layers, hidden]``; absent or
     ``is_init`` → zeros) and writes the new state at ``("next", key)``. Recurrent mode runs whole
-    ``[B, T]`` sequences from a zero state (each row starts a trajectory), packed by
-    ``mask_key`` when present so padding costs nothing.
+    ``[B, T]`` sequences from a zero state (each row starts a trajectory); right padding cannot
+    reach valid steps of a causal LSTM, so no mask is needed (and padded runs use oneDNN, which
+    is several times faster on CPU than packed sequences).
     """
 
     def __init__(
@@ -75,14 +77,10 @@ class RecurrentCore(TensorDictModuleBase):
         *,
         hidden_size: int = 128,
         num_layers: int = 8,
-        mask_key: NestedKey | None = ("collector", "mask"),
-        pack: bool = True,
     ) -> None:
         super().__init__()
         self.input_keys = list(in_keys)
         self.hidden_keys = tuple(hidden_keys)
-        self.mask_key = mask_key
-        self.pack = pack
         self.in_keys = [*self.input_keys, *self.hidden_keys, "is_init"]
         self.out_keys = [out_key, *(("next", *_tuple(k)) for k in self.hidden_keys)]
         self.lstm = nn.LSTM(input_size, hidden_size, num_layers, batch_first=True)
@@ -91,11 +89,7 @@ class RecurrentCore(TensorDictModuleBase):
         x = concat_inputs(tensordict, self.input_keys)
         if recurrent_mode():
             lead = x.shape[:-2]
-            x = x.reshape(-1, *x.shape[-2:])
-            lengths = _lengths(tensordict, self.mask_key) if self.pack else None
-            if lengths is not None:
-                lengths = lengths.reshape(-1)
-            y = run_packed(self.lstm, x, lengths)
+            y = self.lstm(x.reshape(-1, *x.shape[-2:]))[0]
             tensordict.set(self.out_keys[0], y.reshape(*lead, *y.shape[-2:]))
             return tensordict
         lead = x.shape[:-1]
@@ -130,8 +124,12 @@ class RecurrentCore(TensorDictModuleBase):
 
 
 class BidirectionalEncoder(TensorDictModuleBase):
-    """Bidirectional multi-layer LSTM over ``concat(in_keys)`` of ``[B, T]`` sequences, packed by
-    ``mask_key``: a padded batch gives exactly the outputs of the unpadded trajectories."""
+    """Multi-layer bidirectional LSTM over ``concat(in_keys)`` of ``[B, T]`` sequences, exact under
+    right padding: each layer runs a forward LSTM on the padded batch and a backward LSTM on every
+    row reversed within its valid length (``mask_key``), and feeds ``concat(fwd, bwd)`` to the next
+    layer — the layout of ``nn.LSTM(bidirectional=True)``. Padded (not packed) runs keep CPU
+    training on the fast oneDNN path.
+    """
 
     def __init__(
         self,
@@ -148,26 +146,30 @@ class BidirectionalEncoder(TensorDictModuleBase):
         self.mask_key = mask_key
         self.in_keys = self.input_keys + ([mask_key] if mask_key is not None else [])
         self.out_keys = [out_key]
-        self.lstm = nn.LSTM(input_size, hidden_size, num_layers, batch_first=True, bidirectional=True)
+        self.hidden_size = hidden_size
+        sizes = [input_size] + [2 * hidden_size] * (num_layers - 1)
+        self.forward_layers = nn.ModuleList(nn.LSTM(n, hidden_size, batch_first=True) for n in sizes)
+        self.backward_layers = nn.ModuleList(nn.LSTM(n, hidden_size, batch_first=True) for n in sizes)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if tensordict.batch_dims < 1:
             raise ValueError("BidirectionalEncoder needs a [..., T] tensordict (time = last batch dim)")
         x = concat_inputs(tensordict, self.input_keys)
         lead = x.shape[:-2]
+        x = x.reshape(-1, *x.shape[-2:])
         lengths = _lengths(tensordict, self.mask_key)
-        y = run_packed(
-            self.lstm,
-            x.reshape(-1, *x.shape[-2:]),
-            None if lengths is None else lengths.reshape(-1),
-        )
-        tensordict.set(self.out_keys[0], y.reshape(*lead, *y.shape[-2:]))
+        lengths = torch.full(x.shape[:1], x.shape[1]) if lengths is None else lengths.reshape(-1)
+        for fwd, bwd in zip(self.forward_layers, self.backward_layers):
+            back = reverse_valid(bwd(reverse_valid(x, lengths))[0], lengths)
+            x = torch.cat([fwd(x)[0], back], -1)
+        tensordict.set(self.out_keys[0], x.reshape(*lead, *x.shape[-2:]))
         return tensordict
 
 
 class SplitHead(nn.Module):
     """One fused linear layer split into parts; ``"logit"`` parts are squeezed to ``[...]``,
-    ``"loc"`` parts are returned as is, ``"scale"`` parts go through softplus + ``min_scale``."""
+    ``"loc"`` parts are returned as is, ``"scale"`` parts go through softplus + ``min_scale``.
+    Always computed in float32."""
 
     def __init__(self, in_features: int, parts: Sequence[tuple[str, int]], min_scale: float = 1e-3) -> None:
         super().__init__()
@@ -177,8 +179,11 @@ class SplitHead(nn.Module):
         self.linear = nn.Linear(in_features, sum(self.sizes))
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        # float32 even under a low-precision autocast: these parameterise log-likelihoods
+        with torch.autocast(features.device.type, enabled=False):
+            raw = self.linear(features.float())
         out = []
-        for kind, part in zip(self.kinds, self.linear(features).split(self.sizes, -1)):
+        for kind, part in zip(self.kinds, raw.split(self.sizes, -1)):
             if kind == "logit":
                 part = part.squeeze(-1)
             elif kind == "scale":

@@ -17,7 +17,7 @@ from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import shift_in_time
 from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.variational import VariationalNetwork
-from tvirl.objectives.utils import external_in_keys, masked_sum
+from tvirl.objectives.utils import _autocast, masked_sum
 
 
 def random_segment_starts(
@@ -43,6 +43,7 @@ class SkillVAELoss(LossModule):
     segment's z is q's z distribution at its first step, as in TVI's z-hold), z is drawn with
     ``rsample``, and π decodes the whole trajectory with z held per segment (π's LSTM runs
     across segments, as in joint training). Trains π plus q's encoder and z head.
+    ``autocast_dtype`` as in :class:`~tvirl.objectives.TVILoss`.
     """
 
     @dataclass
@@ -70,8 +71,10 @@ class SkillVAELoss(LossModule):
         kl_weight: float = 0.01,
         segment_length: tuple[int, int] | None = None,
         use_segmentation: bool = False,
+        autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        self.autocast_dtype = autocast_dtype
         self.variational, self.low_level = variational, low_level
         self.kl_weight = float(kl_weight)
         if segment_length is None:
@@ -124,7 +127,8 @@ class SkillVAELoss(LossModule):
         )
         if enc.mask_key is not None:
             segments.set(enc.mask_key, seg_mask)
-        segments = q.params_module(segments)
+        with _autocast(td.device, self.autocast_dtype):
+            segments = q.params_module(segments)
         loc = segments.get(q.z_loc_key)[:, 0]
         scale = segments.get(q.z_scale_key)[:, 0]
         posterior = D.Normal(loc, scale)
@@ -133,7 +137,7 @@ class SkillVAELoss(LossModule):
 
         td.set(k.option_z, z_seg[seg_id.clamp(min=0)])
         td.set(k.prev_action, shift_in_time(td.get(k.action), 1))
-        with set_recurrent_mode(True):
+        with set_recurrent_mode(True), _autocast(td.device, self.autocast_dtype):
             lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
         n = mask.sum().clamp(min=1)
         loss_low_level = -masked_sum(lp_pi, mask) / n

@@ -21,6 +21,7 @@ from tvirl.objectives.utils import (
     LearnedBaseline,
     RunningBaseline,
     external_in_keys,
+    _autocast,
     masked_sum,
     reinforce_loss,
 )
@@ -47,6 +48,9 @@ class TVILoss(LossModule):
         baseline_decay: EMA decay of the running baseline.
         normalize_advantage: divide advantages by their batch std (lower variance, rescales
             the termination head's step size).
+        autocast_dtype: e.g. ``torch.bfloat16``: run the LSTMs under ``torch.autocast`` (heads,
+            log-probs and parameters stay float32). About 2-3x faster on CPUs with AMX/AVX512-BF16
+            and on GPUs; ``None`` (default) is full float32.
 
     Sampling: ``deterministic_sampling_mode`` is RANDOM — the loss always samples ζ from q
     (ε exploration as set on q, ``q.epsilon``).
@@ -97,15 +101,17 @@ class TVILoss(LossModule):
         baseline: str = "running",
         baseline_decay: float = 0.9,
         normalize_advantage: bool = False,
+        autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        self.autocast_dtype = autocast_dtype
         self.variational, self.low_level, self.high_level = variational, low_level, high_level
         self.kl_weight, self.option_weight = float(kl_weight), float(option_weight)
         self.normalize_advantage = normalize_advantage
         if baseline == "running":
             self.baseline = RunningBaseline(baseline_decay)
         elif baseline == "learned":
-            self.baseline = LearnedBaseline(variational.encoder.lstm.hidden_size * 2)
+            self.baseline = LearnedBaseline(variational.encoder.hidden_size * 2)
             self.out_keys = [*self.out_keys, "loss_baseline"]
         else:
             raise ValueError(f"baseline must be 'running' or 'learned', got {baseline!r}")
@@ -156,7 +162,9 @@ class TVILoss(LossModule):
         mask = td.get(k.mask, None)
         if mask is None:
             mask = torch.ones(td.shape, dtype=torch.bool, device=td.device)
-        with set_exploration_type(ExplorationType.RANDOM), set_recurrent_mode(True):
+        with set_exploration_type(ExplorationType.RANDOM), set_recurrent_mode(True), _autocast(
+            td.device, self.autocast_dtype
+        ):
             td = self.variational(td)
             td = self._previous(td)
             lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))

@@ -22,6 +22,12 @@ def external_in_keys(modules: Iterable[TensorDictModuleBase], produced: Iterable
     return sorted(reads - writes, key=str)
 
 
+def _autocast(device: torch.device | None, dtype: torch.dtype | None) -> torch.autocast:
+    """``torch.autocast`` for ``dtype`` on ``device`` (disabled when ``dtype`` is None)."""
+    device_type = torch.device(device).type if device is not None else "cpu"
+    return torch.autocast(device_type, dtype=dtype, enabled=dtype is not None)
+
+
 def masked_sum(value: Tensor, mask: Tensor) -> Tensor:
     """Sum of ``value`` over valid steps (``mask`` True), zeros elsewhere (NaN-safe)."""
     return torch.where(mask, value, torch.zeros_like(value)).sum()

@@ -1,0 +1,96 @@
+"""Throughput of one joint TVI update and one SkillVAE pretraining update (timesteps/s).
+
+Paper sizes by default (8-layer, 128-unit LSTMs, z of 64), state dim 16, batch 32 of
+trajectories with random lengths in [60, 100] (masked). Prints the median over repeats after
+warm-up; uses CUDA when present. Run: ``python benchmarks/throughput.py [--threads 2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+
+from tvirl.modules import make_tvi_modules
+from tvirl.objectives import SkillVAELoss, TVILoss
+
+
+def make_batch(batch: int, min_len: int, max_len: int, state_dim: int, device: torch.device) -> TensorDict:
+    lengths = torch.randint(min_len, max_len + 1, (batch,))
+    T = int(lengths.max())
+    mask = torch.arange(T)[None] < lengths[:, None]
+    obs = torch.randn(batch, T, state_dim).cumsum(1) * 0.05
+    action = torch.diff(obs, dim=1, append=obs[:, -1:])
+    td = TensorDict({"observation": obs, "action": action, ("collector", "mask"): mask}, [batch, T])
+    return td.to(device)
+
+
+def time_updates(loss, batch: TensorDict, repeats: int, warmup: int) -> list[float]:
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    times = []
+    for i in range(warmup + repeats):
+        if batch.device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        out = loss(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        optim.step()
+        if batch.device.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= warmup:
+            times.append(time.perf_counter() - start)
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--hidden", type=int, default=128)
+    parser.add_argument("--layers", type=int, default=8)
+    parser.add_argument("--z-dim", type=int, default=64)
+    parser.add_argument("--state-dim", type=int, default=16)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--lengths", type=int, nargs=2, default=(60, 100))
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--precision", choices=["fp32", "bf16", "both"], default="both")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    device = torch.device(args.device)
+    q, pi, eta = make_tvi_modules(
+        args.state_dim, args.state_dim, hidden=args.hidden, layers=args.layers, z_dim=args.z_dim
+    )
+    q, pi, eta = q.to(device), pi.to(device), eta.to(device)
+    batch = make_batch(args.batch, *args.lengths, args.state_dim, device)
+    steps = int(batch.get(("collector", "mask")).sum())
+    print(
+        f"device={device} threads={torch.get_num_threads()} sizes={args.layers}x{args.hidden} "
+        f"z={args.z_dim} state={args.state_dim} batch={args.batch} lengths={tuple(args.lengths)} "
+        f"valid timesteps/batch={steps} repeats={args.repeats} (median)"
+    )
+    q.epsilon = 0.3
+    precisions = ["fp32", "bf16"] if args.precision == "both" else [args.precision]
+    for precision in precisions:
+        dtype = torch.bfloat16 if precision == "bf16" else None
+        losses = (
+            ("tvi_joint_update", TVILoss(q, pi, eta, autocast_dtype=dtype)),
+            ("skill_vae_update", SkillVAELoss(q, pi, autocast_dtype=dtype)),
+        )
+        for name, loss in losses:
+            times = time_updates(loss, batch, args.repeats, args.warmup)
+            median = statistics.median(times)
+            print(
+                f"{name} [{precision}]: {steps / median:,.0f} timesteps/s (median {median * 1e3:.0f} "
+                f"ms/update, min {min(times) * 1e3:.0f} ms, max {max(times) * 1e3:.0f} ms)"
+            )
+
+
+if __name__ == "__main__":
+    main()
