@@ -130,9 +130,9 @@ class TVILoss(LossModule):
         k = self.tensor_keys
         hidden = [*self.low_level.core.hidden_keys, *self.high_level.core.hidden_keys]
         produced = [*self._previous.out_keys, *hidden]
-        return external_in_keys([self.variational, self.low_level, self.high_level], produced) + (
-            [k.mask] if k.mask not in self.variational.encoder.in_keys else []
-        )
+        keys = external_in_keys([self.variational, self.low_level, self.high_level], produced)
+        extra = [key for key in (k.action, k.mask) if key not in keys]
+        return keys + extra
 
     def _check_keys(self) -> None:
         k, q, pi, eta = self.tensor_keys, self.variational, self.low_level, self.high_level

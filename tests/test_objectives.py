@@ -1,0 +1,204 @@
+"""TVILoss and SkillVAELoss: gradient routing, REINFORCE sign, set_keys, learning on a toy batch."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from tvirl.modules import make_tvi_modules
+from tvirl.objectives import SkillVAELoss, TVILoss, reinforce_loss
+
+S, A, Z = 5, 3, 3
+
+
+def tiny(seed=0, **kwargs):
+    torch.manual_seed(seed)
+    kwargs = {"hidden": 8, "layers": 2, "z_dim": Z, "min_length": 2, "max_length": 6, **kwargs}
+    return make_tvi_modules(S, A, **kwargs)
+
+
+def toy_batch(lengths=(20, 14, 17, 11), seed=1, keys=None) -> TensorDict:
+    """Piecewise-constant-velocity trajectories (a segment structure to learn)."""
+    keys = keys or {"observation": "observation", "action": "action", "mask": ("collector", "mask")}
+    g = torch.Generator().manual_seed(seed)
+    B, T = len(lengths), max(lengths)
+    velocity = torch.randn(B, T // 5 + 1, A, generator=g).repeat_interleave(5, 1)[:, :T] * 0.3
+    mask = torch.arange(T)[None] < torch.tensor(lengths)[:, None]
+    action = velocity * mask[..., None]
+    obs = torch.cat([action.cumsum(1), torch.zeros(B, T, S - A)], -1) * mask[..., None]
+    return TensorDict({keys["observation"]: obs, keys["action"]: action, keys["mask"]: mask}, [B, T])
+
+
+def grads_of(loss_value, q, pi, eta):
+    named = {
+        "q_head": q.head.module.linear.weight,
+        "q_encoder": next(q.encoder.parameters()),
+        "pi": next(pi.parameters()),
+        "eta": next(eta.parameters()),
+    }
+    grads = torch.autograd.grad(loss_value, list(named.values()), allow_unused=True, retain_graph=True)
+    out = {}
+    for (name, p), g in zip(named.items(), grads):
+        g = torch.zeros_like(p) if g is None else g
+        if name == "q_head":
+            out["q_b_head"], out["q_z_head"] = g[0].abs().sum(), g[1:].abs().sum()
+        else:
+            out[name] = g.abs().sum()
+    return out
+
+
+def test_gradient_routing_of_each_term():
+    q, pi, eta = tiny()
+    q.epsilon = 0.1
+    loss = TVILoss(q, pi, eta, kl_weight=0.1, option_weight=0.5)
+    loss(toy_batch())  # initialise the running baseline so the next advantage is not zero
+    out = loss(toy_batch(seed=2))
+    g = {k: grads_of(out[k], q, pi, eta) for k in ["loss_low_level", "loss_high_level", "loss_kl", "loss_reinforce"]}
+    nz = lambda v: v > 0  # noqa: E731
+    # π's likelihood: π and q's z path, never η or q's termination head
+    assert nz(g["loss_low_level"]["pi"]) and nz(g["loss_low_level"]["q_z_head"]) and nz(g["loss_low_level"]["q_encoder"])
+    assert g["loss_low_level"]["eta"] == 0 and g["loss_low_level"]["q_b_head"] == 0
+    # η's likelihood: η and q's z path, never π or q's termination head
+    assert nz(g["loss_high_level"]["eta"]) and nz(g["loss_high_level"]["q_z_head"])
+    assert g["loss_high_level"]["pi"] == 0 and g["loss_high_level"]["q_b_head"] == 0
+    # β log q: q's z path only (the b part is carried by REINFORCE)
+    assert nz(g["loss_kl"]["q_z_head"]) and g["loss_kl"]["q_b_head"] == 0
+    assert g["loss_kl"]["pi"] == 0 and g["loss_kl"]["eta"] == 0
+    # REINFORCE: q's termination head (and the encoder it shares), nothing else
+    assert nz(g["loss_reinforce"]["q_b_head"]) and nz(g["loss_reinforce"]["q_encoder"])
+    assert g["loss_reinforce"]["q_z_head"] == 0 and g["loss_reinforce"]["pi"] == 0 and g["loss_reinforce"]["eta"] == 0
+
+
+def test_reinforce_estimator_sign_unit():
+    theta = torch.zeros((), requires_grad=True)
+    dist = torch.distributions.Bernoulli(logits=theta.expand(4000))
+    b = dist.sample()
+    returns = b  # b = 1 is rewarded
+    loss = reinforce_loss(dist.log_prob(b), returns - returns.mean(), b.numel())
+    (grad,) = torch.autograd.grad(loss, theta)
+    assert grad < 0  # a descent step raises the logit, hence P(b = 1)
+
+
+def test_reinforce_raises_termination_when_eta_rewards_it():
+    q, pi, eta = tiny(min_length=1, max_length=None)
+    with torch.no_grad():
+        eta.module[1].module.linear.bias[0] = 6.0  # η: log η(b=1) ≈ 0, log η(b=0) ≈ -6
+    loss = TVILoss(q, pi, eta, kl_weight=0.0, option_weight=1.0)
+    data = toy_batch(lengths=(20,) * 8)
+    head = q.head.module.linear
+    optim = torch.optim.SGD([head.bias, head.weight], lr=0.5)
+    before = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
+    for _ in range(15):
+        out = loss(data)
+        optim.zero_grad()
+        out["loss_reinforce"].backward()
+        optim.step()
+    after = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
+    assert after > before + 0.1
+    assert out["termination_rate"] > 0.5
+
+
+def test_set_keys_for_a_project_with_its_own_keys():
+    custom = {
+        "observation_key": "obs", "action_key": "act", "mask_key": ("traj", "valid"),
+        "option_b_key": ("skill_vars", "b"), "option_z_key": ("skill_vars", "z"),
+        "prev_action_key": "last_act", "prev_b_key": ("skill_vars", "last_b"),
+        "prev_z_key": ("skill_vars", "last_z"), "option_steps_key": ("skill_vars", "age"),
+    }
+    q, pi, eta = tiny(**custom)
+    loss = TVILoss(q, pi, eta)
+    data = toy_batch(keys={"observation": "obs", "action": "act", "mask": ("traj", "valid")})
+    with pytest.raises(KeyError, match="set_keys"):
+        loss(data)
+    loss.set_keys(
+        action="act", mask=("traj", "valid"), option_b=("skill_vars", "b"), option_z=("skill_vars", "z"),
+        option_b_log_prob=("skill_vars", "b_log_prob"), option_z_log_prob=("skill_vars", "z_log_prob"),
+        prev_action="last_act", prev_b=("skill_vars", "last_b"), prev_z=("skill_vars", "last_z"),
+        option_steps=("skill_vars", "age"),
+    )
+    assert set(loss.in_keys) == {"obs", "act", ("traj", "valid")}
+    torch.manual_seed(5)
+    out = loss(data)
+    # same weights and randomness with default keys give the same numbers
+    q0, pi0, eta0 = tiny()
+    torch.manual_seed(5)
+    ref = TVILoss(q0, pi0, eta0)(toy_batch())
+    for key in ["loss_low_level", "loss_high_level", "loss_kl", "mean_option_length"]:
+        assert torch.allclose(out[key], ref[key]), key
+    with pytest.raises(ValueError, match="not an accepted"):
+        loss.set_keys(observations="x")
+
+    vae = SkillVAELoss(q, pi)
+    vae.set_keys(observation="obs", action="act", mask=("traj", "valid"), option_z=("skill_vars", "z"), prev_action="last_act")
+    assert torch.isfinite(vae(data)["loss_low_level"])
+
+
+def test_tvi_loss_learns_on_a_toy_batch():
+    q, pi, eta = tiny()
+    q.epsilon = 0.1
+    loss = TVILoss(q, pi, eta, kl_weight=0.01, option_weight=1.0, baseline="learned")
+    data = toy_batch()
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    history = []
+    for _ in range(50):
+        out = loss(data)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optim.zero_grad()
+        total.backward()
+        optim.step()
+        history.append(out.detach())
+    first = torch.stack([h["loss_low_level"] + h["loss_high_level"] for h in history[:5]]).mean()
+    last = torch.stack([h["loss_low_level"] + h["loss_high_level"] for h in history[-5:]]).mean()
+    assert last < first - 1.0
+    assert history[-1]["objective"] > history[0]["objective"]
+    assert history[-1]["loss_baseline"] < history[0]["loss_baseline"]
+    assert 2.0 <= float(history[-1]["mean_option_length"]) <= 6.0
+
+
+def test_padding_content_does_not_change_the_loss():
+    q, pi, eta = tiny()
+    data = toy_batch()
+    noisy = data.clone()
+    pad = ~noisy["collector", "mask"]
+    noisy["observation"][pad] = torch.randn(int(pad.sum()), S)
+    noisy["action"][pad] = torch.randn(int(pad.sum()), A)
+    results = []
+    for batch in (data, noisy):
+        torch.manual_seed(3)
+        results.append(TVILoss(q, pi, eta)(batch))
+    for key in ["loss_low_level", "loss_high_level", "loss_kl", "loss_reinforce", "mean_option_length"]:
+        assert torch.allclose(results[0][key], results[1][key], atol=1e-5), key
+
+
+def test_skill_vae_loss_gradients_and_learning():
+    q, pi, eta = tiny()
+    loss = SkillVAELoss(q, pi, kl_weight=0.01, segment_length=(3, 6))
+    data = toy_batch()
+    out = loss(data)
+    assert 3.0 <= float(out["mean_segment_length"]) <= 6.0
+    g = grads_of(out["loss_low_level"] + out["loss_kl"], q, pi, eta)
+    assert g["pi"] > 0 and g["q_z_head"] > 0 and g["q_encoder"] > 0
+    assert g["q_b_head"] == 0 and g["eta"] == 0
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    history = []
+    for _ in range(50):
+        out = loss(data)
+        optim.zero_grad()
+        (out["loss_low_level"] + out["loss_kl"]).backward()
+        optim.step()
+        history.append(out["loss_low_level"].item())
+    assert sum(history[-5:]) / 5 < sum(history[:5]) / 5 - 1.0
+
+
+def test_skill_vae_fixed_segmentation():
+    q, pi, _ = tiny()
+    data = toy_batch(lengths=(20, 20))
+    boundary = torch.zeros(2, 20, dtype=torch.bool)
+    boundary[:, [0, 5, 10, 15]] = True
+    data["skill", "boundary"] = boundary
+    loss = SkillVAELoss(q, pi, use_segmentation=True)
+    out = loss(data)
+    assert float(out["mean_segment_length"]) == 5.0
+    with pytest.raises(KeyError, match="skill"):
+        SkillVAELoss(q, pi, use_segmentation=True)(toy_batch())
