@@ -3,19 +3,26 @@
 Paper sizes by default (8-layer, 128-unit LSTMs, z of 64), state dim 16, batch 32 of
 trajectories with random lengths in [60, 100] (masked). Prints the median over repeats after
 warm-up; uses CUDA when present. Run: ``python benchmarks/throughput.py [--threads 2]``.
+
+``OMP_WAIT_POLICY`` defaults to ``PASSIVE`` (set before torch loads OpenMP): on a CPU shared with
+other processes, spinning OpenMP workers made 2-thread LSTM updates 3-30x slower than 1 thread.
 """
 
 from __future__ import annotations
 
-import argparse
-import statistics
-import time
+import os
 
-import torch
-from tensordict import TensorDict
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from tvirl.modules import make_tvi_modules
-from tvirl.objectives import SkillVAELoss, TVILoss
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from tvirl.modules import make_tvi_modules  # noqa: E402
+from tvirl.objectives import SkillVAELoss, TVILoss  # noqa: E402
 
 
 def make_batch(batch: int, min_len: int, max_len: int, state_dim: int, device: torch.device) -> TensorDict:
@@ -73,7 +80,8 @@ def main() -> None:
     print(
         f"device={device} threads={torch.get_num_threads()} sizes={args.layers}x{args.hidden} "
         f"z={args.z_dim} state={args.state_dim} batch={args.batch} lengths={tuple(args.lengths)} "
-        f"valid timesteps/batch={steps} repeats={args.repeats} (median)"
+        f"valid timesteps/batch={steps} repeats={args.repeats} (median) "
+        f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')} cpu_load_1min={os.getloadavg()[0]:.1f}"
     )
     q.epsilon = 0.3
     precisions = ["fp32", "bf16"] if args.precision == "both" else [args.precision]

@@ -21,6 +21,7 @@ from tvirl.modules import (
     constrained_starts,
     hold,
     make_tvi_modules,
+    open_loop_rollout,
     option_index,
     steps_in_option,
 )
@@ -243,3 +244,22 @@ def test_schedules():
     w = WarmupSchedule(0.01, 1.0, warmup_steps=5)
     assert w(4) == 0.01 and w(5) == 1.0
     assert math.isclose(EpsilonSchedule(0.3, 0.05, 0)(0), 0.05)
+
+
+def test_open_loop_rollout_matches_a_full_sequence_pass():
+    _, pi, _ = tiny()
+    B, T = 3, 15
+    z = torch.randn(B, T, Z)
+    s0 = torch.randn(B, S)
+    # state-difference dynamics on the first A dims
+    step = lambda s, a: s + torch.cat([a, torch.zeros(B, S - A)], -1)  # noqa: E731
+    out = open_loop_rollout(pi, s0, z, transition=step)
+    assert out.shape == (B, T) and torch.equal(out["observation"][:, 0], s0)
+    assert torch.allclose(out["observation"][:, 1:, :A], out["observation"][:, :-1, :A] + out["action"][:, :-1])
+    seq = TensorDict(
+        {"observation": out["observation"], "prev_action": torch.cat([torch.zeros(B, 1, A), out["action"][:, :-1]], 1),
+         ("option", "z"): z}, [B, T],
+    )
+    with set_recurrent_mode(True):
+        pi.get_dist(seq)
+    assert torch.allclose(seq["pi", "loc"], out["action"], atol=1e-5)

@@ -6,7 +6,7 @@ from tvirl.modules import keys
 from tvirl.modules.distributions import ConstrainedBernoulli, DiagonalNormal, OptionNormal, OptionTermination
 from tvirl.modules.hierarchical import CarryOptionState, HierarchicalPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules.high_level import HighLevelPolicy
-from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.low_level import LowLevelPolicy, open_loop_rollout
 from tvirl.modules.options import (
     EpsilonSchedule,
     LinearSchedule,
@@ -82,5 +82,5 @@ __all__ = [
     "EpsilonSchedule", "HierarchicalPolicy", "HighLevelPolicy", "LinearSchedule", "LowLevelPolicy",
     "OptionNormal", "OptionTermination", "PreviousStepInputs", "RecurrentCore", "SplitHead",
     "VariationalNetwork", "WarmupSchedule", "constrained_starts", "hold", "keys", "make_tvi_modules",
-    "option_index", "shift_in_time", "start_positions", "steps_in_option", "termination_force",
+    "open_loop_rollout", "option_index", "shift_in_time", "start_positions", "steps_in_option", "termination_force",
 ]

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
+import torch
+from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.envs import TensorDictPrimer
-from torchrl.modules import ProbabilisticActor
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, set_recurrent_mode
 
 from tvirl.modules import keys as K
 from tvirl.modules.distributions import DiagonalNormal
@@ -72,3 +77,48 @@ class LowLevelPolicy(ProbabilisticActor):
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """Primer for π's LSTM state (the hierarchical policy adds a_{t-1} and z)."""
         return self.core.make_tensordict_primer()
+
+
+def open_loop_rollout(
+    policy: LowLevelPolicy,
+    initial_observation: torch.Tensor,
+    option_z: torch.Tensor,
+    transition: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+) -> TensorDict:
+    """Roll π out open-loop from s_0 with given options z_{0:T-1} (``[B, T, Z]``), in O(T).
+
+    a_t is π's mean action (DETERMINISTIC) and ``s_{t+1} = transition(s_t, a_t)`` (default
+    ``s_t + a_t``, i.e. state-difference actions); π's LSTM state is carried one step at a
+    time (never re-running the prefix). Returns a ``[B, T]`` TensorDict with the policy's
+    observation and action keys (s_t and a_t).
+    """
+    transition = transition if transition is not None else torch.add
+    B, T = option_z.shape[:2]
+    obs_key, z_key = policy.core.input_keys[0], policy.core.input_keys[2]
+    hidden_keys = policy.core.hidden_keys
+    state = TensorDict(
+        {
+            obs_key: initial_observation,
+            policy.prev_action_key: initial_observation.new_zeros(B, policy.action_dim),
+        },
+        batch_size=[B],
+    )
+    observations, actions = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False), torch.no_grad():
+        for t in range(T):
+            state.set(z_key, option_z[:, t])
+            policy(state)
+            obs, action = state.get(obs_key), state.get(policy.action_key)
+            observations.append(obs)
+            actions.append(action)
+            carried = {key: state.get(("next", *_as_tuple(key))) for key in hidden_keys}
+            state = TensorDict(
+                {obs_key: transition(obs, action), policy.prev_action_key: action, **carried}, batch_size=[B]
+            )
+    return TensorDict(
+        {obs_key: torch.stack(observations, 1), policy.action_key: torch.stack(actions, 1)}, batch_size=[B, T]
+    )
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
