@@ -21,7 +21,9 @@ class PointEnv(EnvBase):
     def __init__(self, horizon: int = 1000) -> None:
         super().__init__(batch_size=torch.Size([]))
         self.horizon = horizon
-        self.observation_spec = Composite(observation=Unbounded(shape=(S,)), count=Unbounded(shape=(1,), dtype=torch.int64))
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(S,)), count=Unbounded(shape=(1,), dtype=torch.int64)
+        )
         self.action_spec = Unbounded(shape=(A,))
         self.reward_spec = Unbounded(shape=(1,))
 
@@ -33,7 +35,9 @@ class PointEnv(EnvBase):
         obs[:A] += tensordict["action"]
         count = tensordict["count"] + 1
         done = count >= self.horizon
-        return TensorDict(observation=obs, count=count, reward=-obs.norm().view(1), done=done, terminated=done)
+        return TensorDict(
+            observation=obs, count=count, reward=-obs.norm().view(1), done=done, terminated=done
+        )
 
     def _set_seed(self, seed):
         torch.manual_seed(seed)
@@ -41,7 +45,9 @@ class PointEnv(EnvBase):
 
 def make_policy(min_length=2, max_length=5):
     torch.manual_seed(0)
-    q, pi, eta = make_tvi_modules(S, A, hidden=8, layers=2, z_dim=Z, min_length=min_length, max_length=max_length)
+    q, pi, eta = make_tvi_modules(
+        S, A, hidden=8, layers=2, z_dim=Z, min_length=min_length, max_length=max_length
+    )
     return HierarchicalPolicy(eta, pi)
 
 
@@ -87,7 +93,9 @@ def test_step_by_step_equals_full_sequence():
     # greedy mode: a full-sequence greedy pass reproduces the greedy rollout's choices
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         greedy = env.rollout(30, policy)
-        seq = greedy.select("observation", "prev_action", ("option", "prev_z"), ("option", "prev_b"), ("option", "steps")).clone()
+        seq = greedy.select(
+            "observation", "prev_action", ("option", "prev_z"), ("option", "prev_b"), ("option", "steps")
+        ).clone()
         with set_recurrent_mode(True):
             eta(seq)
     assert torch.equal(seq["option", "b"], greedy["option", "b"])
@@ -108,7 +116,9 @@ def test_episode_reset_restarts_options_and_state():
 def test_collector_runs_the_policy():
     policy = make_policy()
     env = TransformedEnv(PointEnv(horizon=10), policy.make_tensordict_primer())
-    collector = Collector(env, policy, frames_per_batch=15, total_frames=30, auto_register_policy_transforms=True)
+    collector = Collector(
+        env, policy, frames_per_batch=15, total_frames=30, auto_register_policy_transforms=True
+    )
     batches = [data for data in collector]
     collector.shutdown()
     assert len(batches) == 2 and batches[0].numel() == 15

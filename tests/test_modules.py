@@ -99,7 +99,9 @@ def test_option_termination_log_prob_by_hand():
     mixed = D.Bernoulli(probs=(1 - eps) * torch.sigmoid(logits) + eps / 2)
     lp = OptionTermination(logits, 2, 3, epsilon=eps).log_prob(b)
     assert torch.allclose(lp[0, [2, 4]], mixed.log_prob(b.float())[0, [2, 4]], atol=1e-6)
-    assert OptionTermination(logits, 2, 3).deterministic_sample.tolist() == [[True, False, True, False, False, True, False]]
+    assert OptionTermination(logits, 2, 3).deterministic_sample.tolist() == [
+        [True, False, True, False, False, True, False]
+    ]
 
 
 def test_constrained_bernoulli_and_option_normal_log_probs():
@@ -135,7 +137,14 @@ def test_q_padding_gives_unpadded_result():
         padded = q(td.clone())
         for row, length in enumerate((12, 7, 9)):
             single = q(td[row : row + 1, :length].clone())
-            for key in [("q", "features"), ("q", "b_logits"), ("q", "z_loc"), ("q", "z_scale"), ("option", "b"), ("option", "z")]:
+            for key in [
+                ("q", "features"),
+                ("q", "b_logits"),
+                ("q", "z_loc"),
+                ("q", "z_scale"),
+                ("option", "b"),
+                ("option", "z"),
+            ]:
                 a, b = padded.get(key)[row, :length], single.get(key)[0]
                 assert torch.allclose(a.float(), b.float(), atol=1e-6), key
     # padding content does not matter either
@@ -205,7 +214,9 @@ def test_pi_and_eta_log_probs_by_hand():
     expected_b = torch.where(free, D.Bernoulli(logits=td["eta", "b_logits"]).log_prob(b.float()), 0.0)
     assert torch.allclose(lp_b, expected_b, atol=1e-6)
     # the shifted inputs
-    assert torch.equal(td["prev_action"][:, 1:], td["action"][:, :-1]) and (td["prev_action"][:, 0] == 0).all()
+    assert (
+        torch.equal(td["prev_action"][:, 1:], td["action"][:, :-1]) and (td["prev_action"][:, 0] == 0).all()
+    )
     assert torch.equal(td["option", "prev_z"][:, 1:], td["option", "z"][:, :-1])
 
 
@@ -240,7 +251,11 @@ def test_factory_sizes_and_key_overrides():
 
 def test_schedules():
     eps = EpsilonSchedule()
-    assert eps(0) == pytest.approx(0.3) and eps(15) == pytest.approx(0.175) and eps(30) == eps(99) == pytest.approx(0.05)
+    assert (
+        eps(0) == pytest.approx(0.3)
+        and eps(15) == pytest.approx(0.175)
+        and eps(30) == eps(99) == pytest.approx(0.05)
+    )
     w = WarmupSchedule(0.01, 1.0, warmup_steps=5)
     assert w(4) == 0.01 and w(5) == 1.0
     assert math.isclose(EpsilonSchedule(0.3, 0.05, 0)(0), 0.05)
@@ -255,10 +270,16 @@ def test_open_loop_rollout_matches_a_full_sequence_pass():
     step = lambda s, a: s + torch.cat([a, torch.zeros(B, S - A)], -1)  # noqa: E731
     out = open_loop_rollout(pi, s0, z, transition=step)
     assert out.shape == (B, T) and torch.equal(out["observation"][:, 0], s0)
-    assert torch.allclose(out["observation"][:, 1:, :A], out["observation"][:, :-1, :A] + out["action"][:, :-1])
+    assert torch.allclose(
+        out["observation"][:, 1:, :A], out["observation"][:, :-1, :A] + out["action"][:, :-1]
+    )
     seq = TensorDict(
-        {"observation": out["observation"], "prev_action": torch.cat([torch.zeros(B, 1, A), out["action"][:, :-1]], 1),
-         ("option", "z"): z}, [B, T],
+        {
+            "observation": out["observation"],
+            "prev_action": torch.cat([torch.zeros(B, 1, A), out["action"][:, :-1]], 1),
+            ("option", "z"): z,
+        },
+        [B, T],
     )
     with set_recurrent_mode(True):
         pi.get_dist(seq)

@@ -54,10 +54,17 @@ def test_gradient_routing_of_each_term():
     loss = TVILoss(q, pi, eta, kl_weight=0.1, option_weight=0.5)
     loss(toy_batch())  # initialise the running baseline so the next advantage is not zero
     out = loss(toy_batch(seed=2))
-    g = {k: grads_of(out[k], q, pi, eta) for k in ["loss_low_level", "loss_high_level", "loss_kl", "loss_reinforce"]}
+    g = {
+        k: grads_of(out[k], q, pi, eta)
+        for k in ["loss_low_level", "loss_high_level", "loss_kl", "loss_reinforce"]
+    }
     nz = lambda v: v > 0  # noqa: E731
     # π's likelihood: π and q's z path, never η or q's termination head
-    assert nz(g["loss_low_level"]["pi"]) and nz(g["loss_low_level"]["q_z_head"]) and nz(g["loss_low_level"]["q_encoder"])
+    assert (
+        nz(g["loss_low_level"]["pi"])
+        and nz(g["loss_low_level"]["q_z_head"])
+        and nz(g["loss_low_level"]["q_encoder"])
+    )
     assert g["loss_low_level"]["eta"] == 0 and g["loss_low_level"]["q_b_head"] == 0
     # η's likelihood: η and q's z path, never π or q's termination head
     assert nz(g["loss_high_level"]["eta"]) and nz(g["loss_high_level"]["q_z_head"])
@@ -67,7 +74,11 @@ def test_gradient_routing_of_each_term():
     assert g["loss_kl"]["pi"] == 0 and g["loss_kl"]["eta"] == 0
     # REINFORCE: q's termination head (and the encoder it shares), nothing else
     assert nz(g["loss_reinforce"]["q_b_head"]) and nz(g["loss_reinforce"]["q_encoder"])
-    assert g["loss_reinforce"]["q_z_head"] == 0 and g["loss_reinforce"]["pi"] == 0 and g["loss_reinforce"]["eta"] == 0
+    assert (
+        g["loss_reinforce"]["q_z_head"] == 0
+        and g["loss_reinforce"]["pi"] == 0
+        and g["loss_reinforce"]["eta"] == 0
+    )
 
 
 def test_reinforce_estimator_sign_unit():
@@ -101,10 +112,15 @@ def test_reinforce_raises_termination_when_eta_rewards_it():
 
 def test_set_keys_for_a_project_with_its_own_keys():
     custom = {
-        "observation_key": "obs", "action_key": "act", "mask_key": ("traj", "valid"),
-        "option_b_key": ("skill_vars", "b"), "option_z_key": ("skill_vars", "z"),
-        "prev_action_key": "last_act", "prev_b_key": ("skill_vars", "last_b"),
-        "prev_z_key": ("skill_vars", "last_z"), "option_steps_key": ("skill_vars", "age"),
+        "observation_key": "obs",
+        "action_key": "act",
+        "mask_key": ("traj", "valid"),
+        "option_b_key": ("skill_vars", "b"),
+        "option_z_key": ("skill_vars", "z"),
+        "prev_action_key": "last_act",
+        "prev_b_key": ("skill_vars", "last_b"),
+        "prev_z_key": ("skill_vars", "last_z"),
+        "option_steps_key": ("skill_vars", "age"),
     }
     q, pi, eta = tiny(**custom)
     loss = TVILoss(q, pi, eta)
@@ -112,9 +128,15 @@ def test_set_keys_for_a_project_with_its_own_keys():
     with pytest.raises(KeyError, match="set_keys"):
         loss(data)
     loss.set_keys(
-        action="act", mask=("traj", "valid"), option_b=("skill_vars", "b"), option_z=("skill_vars", "z"),
-        option_b_log_prob=("skill_vars", "b_log_prob"), option_z_log_prob=("skill_vars", "z_log_prob"),
-        prev_action="last_act", prev_b=("skill_vars", "last_b"), prev_z=("skill_vars", "last_z"),
+        action="act",
+        mask=("traj", "valid"),
+        option_b=("skill_vars", "b"),
+        option_z=("skill_vars", "z"),
+        option_b_log_prob=("skill_vars", "b_log_prob"),
+        option_z_log_prob=("skill_vars", "z_log_prob"),
+        prev_action="last_act",
+        prev_b=("skill_vars", "last_b"),
+        prev_z=("skill_vars", "last_z"),
         option_steps=("skill_vars", "age"),
     )
     assert set(loss.in_keys) == {"obs", "act", ("traj", "valid")}
@@ -130,7 +152,13 @@ def test_set_keys_for_a_project_with_its_own_keys():
         loss.set_keys(observations="x")
 
     vae = SkillVAELoss(q, pi)
-    vae.set_keys(observation="obs", action="act", mask=("traj", "valid"), option_z=("skill_vars", "z"), prev_action="last_act")
+    vae.set_keys(
+        observation="obs",
+        action="act",
+        mask=("traj", "valid"),
+        option_z=("skill_vars", "z"),
+        prev_action="last_act",
+    )
     assert torch.isfinite(vae(data)["loss_low_level"])
 
 

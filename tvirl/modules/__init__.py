@@ -46,12 +46,23 @@ def make_tvi_modules(
     the modules that read or write it.
     """
     known = {
-        "observation_key", "action_key", "mask_key", "task_key", "context_key", "prev_action_key",
-        "option_b_key", "option_z_key", "prev_b_key", "prev_z_key", "option_steps_key",
+        "observation_key",
+        "action_key",
+        "mask_key",
+        "task_key",
+        "context_key",
+        "prev_action_key",
+        "option_b_key",
+        "option_z_key",
+        "prev_b_key",
+        "prev_z_key",
+        "option_steps_key",
     }
     unknown = set(key_overrides) - known
     if unknown:
-        raise TypeError(f"make_tvi_modules got unknown key arguments {sorted(unknown)}; expected some of {sorted(known)}")
+        raise TypeError(
+            f"make_tvi_modules got unknown key arguments {sorted(unknown)}; expected some of {sorted(known)}"
+        )
 
     def pick(*names: str) -> dict:
         return {n: key_overrides[n] for n in names if n in key_overrides}
@@ -59,28 +70,67 @@ def make_tvi_modules(
     sizes = dict(hidden_size=hidden, num_layers=layers, z_dim=z_dim, min_scale=min_scale)
     lengths = dict(min_length=min_length, max_length=max_length)
     q = VariationalNetwork(
-        state_dim, action_dim, **sizes, **lengths, epsilon=epsilon,
+        state_dim,
+        action_dim,
+        **sizes,
+        **lengths,
+        epsilon=epsilon,
         **pick("observation_key", "action_key", "mask_key", "option_b_key", "option_z_key"),
     )
     pi = LowLevelPolicy(
-        state_dim, action_dim, **sizes,
+        state_dim,
+        action_dim,
+        **sizes,
         **pick("observation_key", "action_key", "prev_action_key", "option_z_key"),
     )
     eta = HighLevelPolicy(
-        state_dim, action_dim, **sizes, **lengths, context_dim=context_dim, num_tasks=num_tasks,
+        state_dim,
+        action_dim,
+        **sizes,
+        **lengths,
+        context_dim=context_dim,
+        num_tasks=num_tasks,
         task_embedding_dim=task_embedding_dim,
         **pick(
-            "observation_key", "prev_action_key", "prev_z_key", "prev_b_key", "option_steps_key",
-            "option_b_key", "option_z_key", "task_key", "context_key",
+            "observation_key",
+            "prev_action_key",
+            "prev_z_key",
+            "prev_b_key",
+            "option_steps_key",
+            "option_b_key",
+            "option_z_key",
+            "task_key",
+            "context_key",
         ),
     )
     return q, pi, eta
 
 
 __all__ = [
-    "BidirectionalEncoder", "CarryOptionState", "ConstrainedBernoulli", "DiagonalNormal",
-    "EpsilonSchedule", "HierarchicalPolicy", "HighLevelPolicy", "LinearSchedule", "LowLevelPolicy",
-    "OptionNormal", "OptionTermination", "PreviousStepInputs", "RecurrentCore", "SplitHead",
-    "VariationalNetwork", "WarmupSchedule", "constrained_starts", "hold", "keys", "make_tvi_modules",
-    "open_loop_rollout", "option_index", "shift_in_time", "start_positions", "steps_in_option", "termination_force",
+    "BidirectionalEncoder",
+    "CarryOptionState",
+    "ConstrainedBernoulli",
+    "DiagonalNormal",
+    "EpsilonSchedule",
+    "HierarchicalPolicy",
+    "HighLevelPolicy",
+    "LinearSchedule",
+    "LowLevelPolicy",
+    "OptionNormal",
+    "OptionTermination",
+    "PreviousStepInputs",
+    "RecurrentCore",
+    "SplitHead",
+    "VariationalNetwork",
+    "WarmupSchedule",
+    "constrained_starts",
+    "hold",
+    "keys",
+    "make_tvi_modules",
+    "open_loop_rollout",
+    "option_index",
+    "shift_in_time",
+    "start_positions",
+    "steps_in_option",
+    "termination_force",
 ]

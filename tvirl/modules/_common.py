@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 from tensordict import TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential, TensorDictSequential
+from tensordict.nn import (
+    ProbabilisticTensorDictModule,
+    ProbabilisticTensorDictSequential,
+    TensorDictSequential,
+)
 
 
 class OptionNetwork(ProbabilisticTensorDictSequential):

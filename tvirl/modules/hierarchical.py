@@ -74,7 +74,12 @@ class CarryOptionState(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.in_keys = [action_key, option_b_key, option_z_key, option_steps_key]
-        self.out_keys = [_next(prev_action_key), _next(prev_b_key), _next(prev_z_key), _next(option_steps_key)]
+        self.out_keys = [
+            _next(prev_action_key),
+            _next(prev_b_key),
+            _next(prev_z_key),
+            _next(option_steps_key),
+        ]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action, b, z, steps = (tensordict.get(k) for k in self.in_keys)

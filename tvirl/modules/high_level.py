@@ -94,7 +94,12 @@ class HighLevelPolicy(OptionNetwork):
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
         z = ProbabilisticTensorDictModule(
-            in_keys={"loc": (ns, "z_loc"), "scale": (ns, "z_scale"), "start": option_b_key, "previous": prev_z_key},
+            in_keys={
+                "loc": (ns, "z_loc"),
+                "scale": (ns, "z_scale"),
+                "start": option_b_key,
+                "previous": prev_z_key,
+            },
             out_keys=[option_z_key],
             distribution_class=OptionNormal,
             distribution_kwargs={"epsilon": epsilon},

@@ -16,6 +16,17 @@ PI_STATE = (("recurrent_state", "pi_h"), ("recurrent_state", "pi_c"))
 ETA_STATE = (("recurrent_state", "eta_h"), ("recurrent_state", "eta_c"))
 
 __all__ = [
-    "ACTION", "CONTEXT", "MASK", "OBSERVATION", "TASK", "OPTION_B", "OPTION_Z", "PREV_ACTION",
-    "PREV_B", "PREV_Z", "OPTION_STEPS", "PI_STATE", "ETA_STATE",
+    "ACTION",
+    "CONTEXT",
+    "MASK",
+    "OBSERVATION",
+    "TASK",
+    "OPTION_B",
+    "OPTION_Z",
+    "PREV_ACTION",
+    "PREV_B",
+    "PREV_Z",
+    "OPTION_STEPS",
+    "PI_STATE",
+    "ETA_STATE",
 ]

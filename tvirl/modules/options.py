@@ -61,9 +61,7 @@ def termination_force(steps: Tensor, min_length: int, max_length: int | None) ->
     return torch.where(must_start, torch.ones_like(steps), force)
 
 
-def constrained_starts(
-    decision: Tensor, min_length: int = 1, max_length: int | None = None
-) -> Tensor:
+def constrained_starts(decision: Tensor, min_length: int = 1, max_length: int | None = None) -> Tensor:
     """Start flags obeying the length bounds, from per-step free decisions ``decision`` [..., T].
 
     At a free step the start flag equals ``decision``; forced steps ignore it. Construction: for

@@ -118,9 +118,7 @@ class RecurrentCore(TensorDictModuleBase):
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The primer that registers (and resets to zero) this core's LSTM state in an env."""
         shape = (self.lstm.num_layers, self.lstm.hidden_size)
-        return TensorDictPrimer(
-            {key: Unbounded(shape=shape) for key in self.hidden_keys}, expand_specs=True
-        )
+        return TensorDictPrimer({key: Unbounded(shape=shape) for key in self.hidden_keys}, expand_specs=True)
 
 
 class BidirectionalEncoder(TensorDictModuleBase):

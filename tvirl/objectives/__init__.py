@@ -4,4 +4,11 @@ from tvirl.objectives.skill_vae import SkillVAELoss, random_segment_starts
 from tvirl.objectives.tvi import TVILoss
 from tvirl.objectives.utils import LearnedBaseline, RunningBaseline, reinforce_loss
 
-__all__ = ["LearnedBaseline", "RunningBaseline", "SkillVAELoss", "TVILoss", "random_segment_starts", "reinforce_loss"]
+__all__ = [
+    "LearnedBaseline",
+    "RunningBaseline",
+    "SkillVAELoss",
+    "TVILoss",
+    "random_segment_starts",
+    "reinforce_loss",
+]

@@ -122,7 +122,10 @@ class SkillVAELoss(LossModule):
         seg_mask = offsets < lengths.unsqueeze(-1)
         enc = q.encoder
         segments = TensorDict(
-            {key: td.get(src)[rows.unsqueeze(-1), cols] for key, src in zip(enc.input_keys, (k.observation, k.action))},
+            {
+                key: td.get(src)[rows.unsqueeze(-1), cols]
+                for key, src in zip(enc.input_keys, (k.observation, k.action))
+            },
             batch_size=[rows.numel(), width],
         )
         if enc.mask_key is not None:

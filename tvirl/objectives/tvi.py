@@ -20,8 +20,8 @@ from tvirl.modules.variational import VariationalNetwork
 from tvirl.objectives.utils import (
     LearnedBaseline,
     RunningBaseline,
-    external_in_keys,
     _autocast,
+    external_in_keys,
     masked_sum,
     reinforce_loss,
 )
@@ -85,9 +85,18 @@ class TVILoss(LossModule):
     default_keys = _AcceptedKeys
     deterministic_sampling_mode = ExplorationType.RANDOM
     out_keys = [
-        "loss_low_level", "loss_high_level", "loss_kl", "loss_reinforce", "mean_option_length",
-        "termination_rate", "log_prob_low_level", "log_prob_high_level", "log_prob_variational",
-        "objective", "baseline", "advantage_std",
+        "loss_low_level",
+        "loss_high_level",
+        "loss_kl",
+        "loss_reinforce",
+        "mean_option_length",
+        "termination_rate",
+        "log_prob_low_level",
+        "log_prob_high_level",
+        "log_prob_variational",
+        "objective",
+        "baseline",
+        "advantage_std",
     ]
 
     def __init__(
@@ -119,7 +128,9 @@ class TVILoss(LossModule):
 
     def _make_previous(self) -> PreviousStepInputs:
         k = self.tensor_keys
-        return PreviousStepInputs(k.action, k.option_b, k.option_z, k.prev_action, k.prev_b, k.prev_z, k.option_steps)
+        return PreviousStepInputs(
+            k.action, k.option_b, k.option_z, k.prev_action, k.prev_b, k.prev_z, k.option_steps
+        )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._previous = self._make_previous()
@@ -162,8 +173,10 @@ class TVILoss(LossModule):
         mask = td.get(k.mask, None)
         if mask is None:
             mask = torch.ones(td.shape, dtype=torch.bool, device=td.device)
-        with set_exploration_type(ExplorationType.RANDOM), set_recurrent_mode(True), _autocast(
-            td.device, self.autocast_dtype
+        with (
+            set_exploration_type(ExplorationType.RANDOM),
+            set_recurrent_mode(True),
+            _autocast(td.device, self.autocast_dtype),
         ):
             td = self.variational(td)
             td = self._previous(td)
@@ -207,6 +220,8 @@ class TVILoss(LossModule):
             log_prob_variational=(masked_sum(lp_q_b + lp_q_z, mask) / n).detach(),
             objective=(returns.sum() / n).detach(),
             baseline=(baseline.sum() / n).detach(),
-            advantage_std=advantage.detach().std() if advantage.numel() > 1 else advantage.detach().abs().sum(),
+            advantage_std=advantage.detach().std()
+            if advantage.numel() > 1
+            else advantage.detach().abs().sum(),
         )
         return TensorDict(out, batch_size=[])
