@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from tvirl.modules import make_tvi_modules
-from tvirl.objectives import SkillVAELoss, TVILoss, reinforce_loss
+from tvirl.objectives import RunningBaseline, SkillVAELoss, TVILoss, reinforce_loss
 
 S, A, Z = 5, 3, 3
 
@@ -91,11 +91,12 @@ def test_reinforce_estimator_sign_unit():
     assert grad < 0  # a descent step raises the logit, hence P(b = 1)
 
 
-def test_reinforce_raises_termination_when_eta_rewards_it():
+@pytest.mark.parametrize("credit", ["trajectory", "reward_to_go"])
+def test_reinforce_raises_termination_when_eta_rewards_it(credit):
     q, pi, eta = tiny(min_length=1, max_length=None)
     with torch.no_grad():
         eta.module[1].module.linear.bias[0] = 6.0  # η: log η(b=1) ≈ 0, log η(b=0) ≈ -6
-    loss = TVILoss(q, pi, eta, kl_weight=0.0, option_weight=1.0)
+    loss = TVILoss(q, pi, eta, kl_weight=0.0, option_weight=1.0, credit=credit)
     data = toy_batch(lengths=(20,) * 8)
     head = q.head.module.linear
     optim = torch.optim.SGD([head.bias, head.weight], lr=0.5)
@@ -108,6 +109,19 @@ def test_reinforce_raises_termination_when_eta_rewards_it():
     after = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
     assert after > before + 0.1
     assert out["termination_rate"] > 0.5
+
+
+def test_running_baseline_and_reward_to_go():
+    bl = RunningBaseline(decay=0.5)
+    assert bl(torch.tensor(10.0), torch.tensor(5)) == 2.0  # first batch initialises
+    assert bl(torch.tensor(40.0), torch.tensor(5)) == 2.0  # then: past batches only
+    assert bl.mean == pytest.approx(0.5 * 2.0 + 0.5 * 8.0)
+    q, pi, eta = tiny()
+    loss = TVILoss(q, pi, eta, credit="reward_to_go", normalize_advantage=True)
+    out = loss(toy_batch())
+    assert torch.isfinite(out["loss_reinforce"]) and out["advantage_std"] == pytest.approx(1.0, abs=1e-4)
+    with pytest.raises(ValueError, match="credit"):
+        TVILoss(q, pi, eta, credit="per_step")
 
 
 def test_set_keys_for_a_project_with_its_own_keys():

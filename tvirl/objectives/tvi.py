@@ -48,6 +48,10 @@ class TVILoss(LossModule):
         baseline_decay: EMA decay of the running baseline.
         normalize_advantage: divide advantages by their batch std (lower variance, rescales
             the termination head's step size).
+        credit: ``"trajectory"`` — every b_t's score is weighted by its trajectory's advantage
+            R_i − baseline_i; ``"reward_to_go"`` — b_t's score by the return from step t on
+            (Σ_{s≥t} r_s − baseline × remaining steps): still unbiased (earlier terms do not
+            depend on b_t) and lower variance.
         autocast_dtype: e.g. ``torch.bfloat16``: run the LSTMs under ``torch.autocast`` (heads,
             log-probs and parameters stay float32). About 2-3x faster on CPUs with AMX/AVX512-BF16
             and on GPUs; ``None`` (default) is full float32.
@@ -110,9 +114,13 @@ class TVILoss(LossModule):
         baseline: str = "running",
         baseline_decay: float = 0.9,
         normalize_advantage: bool = False,
+        credit: str = "trajectory",
         autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        if credit not in ("trajectory", "reward_to_go"):
+            raise ValueError(f"credit must be 'trajectory' or 'reward_to_go', got {credit!r}")
+        self.credit = credit
         self.autocast_dtype = autocast_dtype
         self.variational, self.low_level, self.high_level = variational, low_level, high_level
         self.kl_weight, self.option_weight = float(kl_weight), float(option_weight)
@@ -195,16 +203,21 @@ class TVILoss(LossModule):
         returns, lengths = step_return.sum(-1), mask.sum(-1)
         out = {}
         if isinstance(self.baseline, LearnedBaseline):
-            per_step = self.baseline(td.get(self.variational.encoder.out_keys[0]), mask)
-            baseline = per_step.detach() * lengths
-            out["loss_baseline"] = (per_step - returns / lengths.clamp(min=1)).pow(2).mean()
+            predicted = self.baseline(td.get(self.variational.encoder.out_keys[0]), mask)
+            per_step_baseline = predicted.detach().unsqueeze(-1)
+            out["loss_baseline"] = (predicted - returns / lengths.clamp(min=1)).pow(2).mean()
         else:
-            baseline = self.baseline(returns, lengths)
-        advantage = returns - baseline
-        if self.normalize_advantage and advantage.numel() > 1:
-            advantage = advantage / advantage.std().clamp(min=1e-6)
-        log_q_b = torch.where(mask, lp_q_b, 0.0).sum(-1)
-        loss_reinforce = reinforce_loss(log_q_b, advantage, n)
+            per_step_baseline = self.baseline(returns.sum(), lengths.sum())
+        if self.credit == "reward_to_go":
+            to_go = step_return.flip(-1).cumsum(-1).flip(-1)
+            remaining = mask.flip(-1).cumsum(-1).flip(-1)
+        else:
+            to_go, remaining = returns.unsqueeze(-1).expand_as(step_return), lengths.unsqueeze(-1)
+        baseline = per_step_baseline * remaining
+        advantage = torch.where(mask, to_go - baseline, 0.0)
+        if self.normalize_advantage and n > 1:
+            advantage = advantage / advantage[mask].std().clamp(min=1e-6)
+        loss_reinforce = reinforce_loss(torch.where(mask, lp_q_b, 0.0), advantage, n)
 
         b = td.get(k.option_b).bool() & mask
         starts = b.sum().clamp(min=1)
@@ -219,9 +232,7 @@ class TVILoss(LossModule):
             log_prob_high_level=(masked_sum(lp_eta, mask) / n).detach(),
             log_prob_variational=(masked_sum(lp_q_b + lp_q_z, mask) / n).detach(),
             objective=(returns.sum() / n).detach(),
-            baseline=(baseline.sum() / n).detach(),
-            advantage_std=advantage.detach().std()
-            if advantage.numel() > 1
-            else advantage.detach().abs().sum(),
+            baseline=(per_step_baseline * lengths.unsqueeze(-1)).sum().div(n).detach(),
+            advantage_std=advantage.detach()[mask].std() if n > 1 else advantage.detach().abs().sum(),
         )
         return TensorDict(out, batch_size=[])

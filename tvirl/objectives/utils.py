@@ -40,7 +40,7 @@ def reinforce_loss(log_prob: Tensor, advantage: Tensor, normaliser: Tensor | flo
 
 
 class RunningBaseline(nn.Module):
-    """Exponential running mean of the per-step return; a trajectory's baseline is that mean
+    """Exponential running mean of the per-step return. A trajectory's baseline is that mean
     times its number of valid steps (returns are sums over steps, so they scale with length)."""
 
     def __init__(self, decay: float = 0.9) -> None:
@@ -51,13 +51,14 @@ class RunningBaseline(nn.Module):
         self.register_buffer("mean", torch.zeros(()))
         self.register_buffer("initialised", torch.zeros((), dtype=torch.bool))
 
-    def forward(self, returns: Tensor, lengths: Tensor) -> Tensor:
-        """Baseline per trajectory (from past batches; the first batch initialises it)."""
-        per_step = returns.detach().sum() / lengths.sum().clamp(min=1)
+    def forward(self, total_return: Tensor, num_steps: Tensor) -> Tensor:
+        """The per-step baseline from past batches (the first batch initialises it), then
+        update the mean with this batch (in training mode)."""
+        per_step = total_return.detach() / num_steps.clamp(min=1)
         if not bool(self.initialised):
             self.mean.copy_(per_step)
             self.initialised.fill_(True)
-        baseline = self.mean * lengths
+        baseline = self.mean.clone()
         if self.training:
             self.mean.mul_(self.decay).add_((1 - self.decay) * per_step)
         return baseline
