@@ -122,6 +122,9 @@ def test_running_baseline_and_reward_to_go():
     assert torch.isfinite(out["loss_reinforce"]) and out["advantage_std"] == pytest.approx(1.0, abs=1e-4)
     with pytest.raises(ValueError, match="credit"):
         TVILoss(q, pi, eta, credit="per_step")
+    _, _, other_eta = tiny(min_length=3)
+    with pytest.raises(ValueError, match="option-length bounds"):
+        TVILoss(q, pi, other_eta)
 
 
 def test_set_keys_for_a_project_with_its_own_keys():
