@@ -247,3 +247,16 @@ def test_skill_vae_fixed_segmentation():
     assert float(out["mean_segment_length"]) == 5.0
     with pytest.raises(KeyError, match="skill"):
         SkillVAELoss(q, pi, use_segmentation=True)(toy_batch())
+
+
+def test_tvi_loss_with_task_and_context_inputs():
+    q, pi, eta = tiny(num_tasks=3, context_dim=2)
+    loss = TVILoss(q, pi, eta)
+    data = toy_batch()
+    assert {"task", "context"} <= set(loss.in_keys)
+    B, T = data.shape
+    data["task"] = torch.randint(0, 3, (B, T))
+    data["context"] = torch.randn(B, T, 2)
+    out = loss(data)
+    (grad,) = torch.autograd.grad(out["loss_high_level"], [eta.module[0].module.weight])
+    assert grad.abs().sum() > 0  # the task embedding is trained through η's likelihood
