@@ -169,6 +169,8 @@ def test_set_keys_for_a_project_with_its_own_keys():
         loss.set_keys(observations="x")
 
     vae = SkillVAELoss(q, pi)
+    with pytest.raises(KeyError, match="SkillVAELoss key"):
+        vae(data)
     vae.set_keys(
         observation="obs",
         action="act",

@@ -102,8 +102,25 @@ class SkillVAELoss(LossModule):
             return starts
         return random_segment_starts(td.shape, *self.segment_length, device=td.device)
 
+    def _check_keys(self) -> None:
+        k, pi, enc = self.tensor_keys, self.low_level, self.variational.encoder
+        pairs = [
+            ("observation", k.observation, "variational.encoder.input_keys[0]", enc.input_keys[0]),
+            ("action", k.action, "variational.encoder.input_keys[1]", enc.input_keys[1]),
+            ("action", k.action, "low_level.action_key", pi.action_key),
+            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
+            ("option_z", k.option_z, "low_level.core.input_keys[2]", pi.core.input_keys[2]),
+        ]
+        for name, loss_key, module_attr, module_key in pairs:
+            if loss_key != module_key:
+                raise KeyError(
+                    f"SkillVAELoss key '{name}' is {loss_key!r} but {module_attr} is {module_key!r}; "
+                    f"call loss.set_keys({name}={module_key!r}) or build the modules with matching keys"
+                )
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        self._check_keys()
         k, q = self.tensor_keys, self.variational
         if tensordict.batch_dims != 2:
             raise ValueError(f"SkillVAELoss expects a [B, T] batch, got batch_size {tuple(tensordict.shape)}")
