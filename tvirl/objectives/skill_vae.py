@@ -17,7 +17,7 @@ from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import shift_in_time
 from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.variational import VariationalNetwork
-from tvirl.objectives.utils import external_in_keys, masked_sum
+from tvirl.objectives.utils import _autocast, masked_sum
 
 
 def random_segment_starts(
@@ -43,6 +43,7 @@ class SkillVAELoss(LossModule):
     segment's z is q's z distribution at its first step, as in TVI's z-hold), z is drawn with
     ``rsample``, and π decodes the whole trajectory with z held per segment (π's LSTM runs
     across segments, as in joint training). Trains π plus q's encoder and z head.
+    ``autocast_dtype`` as in :class:`~tvirl.objectives.TVILoss`.
     """
 
     @dataclass
@@ -70,8 +71,10 @@ class SkillVAELoss(LossModule):
         kl_weight: float = 0.01,
         segment_length: tuple[int, int] | None = None,
         use_segmentation: bool = False,
+        autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        self.autocast_dtype = autocast_dtype
         self.variational, self.low_level = variational, low_level
         self.kl_weight = float(kl_weight)
         if segment_length is None:
@@ -99,8 +102,25 @@ class SkillVAELoss(LossModule):
             return starts
         return random_segment_starts(td.shape, *self.segment_length, device=td.device)
 
+    def _check_keys(self) -> None:
+        k, pi, enc = self.tensor_keys, self.low_level, self.variational.encoder
+        pairs = [
+            ("observation", k.observation, "variational.encoder.input_keys[0]", enc.input_keys[0]),
+            ("action", k.action, "variational.encoder.input_keys[1]", enc.input_keys[1]),
+            ("action", k.action, "low_level.action_key", pi.action_key),
+            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
+            ("option_z", k.option_z, "low_level.core.input_keys[2]", pi.core.input_keys[2]),
+        ]
+        for name, loss_key, module_attr, module_key in pairs:
+            if loss_key != module_key:
+                raise KeyError(
+                    f"SkillVAELoss key '{name}' is {loss_key!r} but {module_attr} is {module_key!r}; "
+                    f"call loss.set_keys({name}={module_key!r}) or build the modules with matching keys"
+                )
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        self._check_keys()
         k, q = self.tensor_keys, self.variational
         if tensordict.batch_dims != 2:
             raise ValueError(f"SkillVAELoss expects a [B, T] batch, got batch_size {tuple(tensordict.shape)}")
@@ -119,12 +139,16 @@ class SkillVAELoss(LossModule):
         seg_mask = offsets < lengths.unsqueeze(-1)
         enc = q.encoder
         segments = TensorDict(
-            {key: td.get(src)[rows.unsqueeze(-1), cols] for key, src in zip(enc.input_keys, (k.observation, k.action))},
+            {
+                key: td.get(src)[rows.unsqueeze(-1), cols]
+                for key, src in zip(enc.input_keys, (k.observation, k.action))
+            },
             batch_size=[rows.numel(), width],
         )
         if enc.mask_key is not None:
             segments.set(enc.mask_key, seg_mask)
-        segments = q.params_module(segments)
+        with _autocast(td.device, self.autocast_dtype):
+            segments = q.params_module(segments)
         loc = segments.get(q.z_loc_key)[:, 0]
         scale = segments.get(q.z_scale_key)[:, 0]
         posterior = D.Normal(loc, scale)
@@ -133,7 +157,7 @@ class SkillVAELoss(LossModule):
 
         td.set(k.option_z, z_seg[seg_id.clamp(min=0)])
         td.set(k.prev_action, shift_in_time(td.get(k.action), 1))
-        with set_recurrent_mode(True):
+        with set_recurrent_mode(True), _autocast(td.device, self.autocast_dtype):
             lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
         n = mask.sum().clamp(min=1)
         loss_low_level = -masked_sum(lp_pi, mask) / n
