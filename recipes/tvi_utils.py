@@ -36,6 +36,7 @@ def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
         "hidden": cfg.model.hidden_size,
         "layers": cfg.model.num_layers,
         "z_dim": cfg.model.z_dim,
+        "low_level_prev_action": cfg.model.low_level_prev_action,
         "context_dim": meta["context_dim"],
         "num_tasks": meta["num_tasks"] if meta["num_tasks"] > 1 else 0,
         "min_length": int(min_length),
@@ -44,8 +45,13 @@ def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
 
 
 def make_losses(cfg: DictConfig, q, pi, eta) -> tuple[SkillVAELoss, TVILoss]:
-    pretrain = SkillVAELoss(q, pi, kl_weight=cfg.loss.pretrain_kl_weight)
-    joint = TVILoss(q, pi, eta, kl_weight=cfg.loss.kl_weight, option_weight=cfg.loss.option_weight[0])
+    autocast = {None: None, "bf16": torch.bfloat16}[cfg.autocast]
+    pretrain = SkillVAELoss(q, pi, kl_weight=cfg.loss.pretrain_kl_weight, autocast_dtype=autocast)
+    joint = TVILoss(
+        q, pi, eta, kl_weight=cfg.loss.kl_weight, option_weight=cfg.loss.option_weight[0],
+        num_samples=cfg.loss.num_samples, baseline=cfg.loss.baseline, credit=cfg.loss.credit,
+        autocast_dtype=autocast,
+    )
     return pretrain, joint
 
 

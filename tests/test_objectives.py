@@ -91,12 +91,16 @@ def test_reinforce_estimator_sign_unit():
     assert grad < 0  # a descent step raises the logit, hence P(b = 1)
 
 
-@pytest.mark.parametrize("credit", ["trajectory", "reward_to_go"])
-def test_reinforce_raises_termination_when_eta_rewards_it(credit):
+@pytest.mark.parametrize(
+    "credit, samples", [("trajectory", 1), ("reward_to_go", 1), ("trajectory", 3), ("reward_to_go", 2)]
+)
+def test_reinforce_raises_termination_when_eta_rewards_it(credit, samples):
     q, pi, eta = tiny(min_length=1, max_length=None)
     with torch.no_grad():
         eta.module[1].module.linear.bias[0] = 6.0  # η: log η(b=1) ≈ 0, log η(b=0) ≈ -6
-    loss = TVILoss(q, pi, eta, kl_weight=0.0, option_weight=1.0, credit=credit)
+    baseline = "leave_one_out" if samples > 1 else "running"
+    loss = TVILoss(q, pi, eta, kl_weight=0.0, option_weight=1.0, credit=credit,
+                   num_samples=samples, baseline=baseline)
     data = toy_batch(lengths=(20,) * 8)
     head = q.head.module.linear
     optim = torch.optim.SGD([head.bias, head.weight], lr=0.5)
@@ -262,3 +266,16 @@ def test_tvi_loss_with_task_and_context_inputs():
     out = loss(data)
     (grad,) = torch.autograd.grad(out["loss_high_level"], [eta.module[0].module.weight])
     assert grad.abs().sum() > 0  # the task embedding is trained through η's likelihood
+
+
+def test_leave_one_out_baseline_and_sign() -> None:
+    from tvirl.objectives.utils import LeaveOneOutBaseline
+
+    returns = torch.tensor([1.0, 10.0, 3.0, 20.0, 5.0, 30.0])  # K=3 samples of B=2 trajectories
+    baseline = LeaveOneOutBaseline(3)(returns)
+    torch.testing.assert_close(baseline, torch.tensor([4.0, 25.0, 3.0, 20.0, 2.0, 15.0]))
+    advantage = (returns - baseline).view(3, 2)
+    torch.testing.assert_close(advantage.sum(0), torch.zeros(2))  # centred per trajectory
+    with pytest.raises(ValueError, match="leave_one_out"):
+        TVILoss(*make_tvi_modules(3, 3, hidden=4, layers=1, z_dim=2, min_length=2, max_length=4),
+                baseline="leave_one_out")

@@ -8,12 +8,17 @@ model:                       # paper: 8-layer LSTMs, 128 hidden units, z of 64 d
   hidden_size: 128
   num_layers: 8
   z_dim: 64
+  low_level_prev_action: true  # feed a_{t-1} to pi (the paper's); false makes pi lean on z
   option_length: [10, 26]    # [min, max] option length in stored steps; a data config may set its own
 loss:
   kl_weight: 0.01            # weight of the -log q term (beta-VAE style)
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5
   pretrain_kl_weight: 0.01
+  num_samples: 2             # segmentations sampled per trajectory
+  baseline: leave_one_out    # REINFORCE baseline: leave_one_out (needs num_samples > 1) | running | learned
+  credit: reward_to_go       # b_t scored by the return from t on (or: trajectory)
+autocast: null               # bf16: LSTMs under bfloat16 autocast (about 2x faster on AMX CPUs / GPUs)
 exploration:                 # epsilon-greedy on b, epsilon-scaled z noise, linear decay
   start: 0.3
   end: 0.05

@@ -9,11 +9,12 @@ the whole prefix at every step: O(T²)).
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.data import contract as C
 from tvirl.modules import LowLevelPolicy, VariationalNetwork
+from tvirl.modules.low_level import open_loop_rollout
 
 
 @torch.no_grad()
@@ -23,32 +24,11 @@ def infer_options(variational: VariationalNetwork, batch: TensorDictBase) -> Ten
         return variational(batch.copy())
 
 
-@torch.no_grad()
-def open_loop_rollout(low_level: LowLevelPolicy, start: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """States [B, T+1, D] from start states [B, D] and per-step options z [B, T, Dz]."""
-    observation_key, prev_action_key, option_z_key = low_level.core.input_keys
-    hidden_keys = low_level.core.hidden_keys
-    batch, steps = z.shape[:2]
-    state = start
-    td = TensorDict(
-        {prev_action_key: torch.zeros(batch, low_level.action_dim, device=start.device),
-         C.IS_INIT: torch.ones(batch, dtype=torch.bool, device=start.device)},
-        batch_size=[batch], device=start.device,
-    )
-    states = [state]
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for t in range(steps):
-            td.set(observation_key, state)
-            td.set(option_z_key, z[:, t])
-            td = low_level(td)
-            action = td.get(low_level.action_key)
-            state = state + action
-            states.append(state)
-            for key in hidden_keys:
-                td.set(key, td.get(("next", *((key,) if isinstance(key, str) else key))))
-            td.set(prev_action_key, action)
-            td.set(C.IS_INIT, torch.zeros(batch, dtype=torch.bool, device=start.device))
-    return torch.stack(states, 1)
+def reconstruct_states(low_level: LowLevelPolicy, start: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """Open-loop states s_0..s_T [B, T+1, D] from start states [B, D] and options z [B, T, Dz]."""
+    rollout = open_loop_rollout(low_level, start, z)
+    states, actions = rollout.get(low_level.observation_key), rollout.get(low_level.action_key)
+    return torch.cat([states, states[:, -1:] + actions[:, -1:]], 1)
 
 
 def reconstruction_errors(predicted: torch.Tensor, batch: TensorDictBase) -> torch.Tensor:

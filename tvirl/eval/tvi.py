@@ -12,7 +12,7 @@ from tvirl.data import contract as C
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset
 from tvirl.eval.plots import plot_option_embedding, plot_reconstructions
-from tvirl.eval.reconstruction import infer_options, open_loop_rollout, reconstruction_errors
+from tvirl.eval.reconstruction import infer_options, reconstruct_states, reconstruction_errors
 from tvirl.eval.segmentation import (
     boundaries_from_flags,
     boundary_scores_many,
@@ -60,7 +60,7 @@ def evaluate(
         options = infer_options(variational, batch)
         b, z = options.get(variational.option_b_key), options.get(variational.option_z_key)
         if integrate:
-            predicted = open_loop_rollout(low_level, batch.get(C.OBSERVATION)[:, 0], z)
+            predicted = reconstruct_states(low_level, batch.get(C.OBSERVATION)[:, 0], z)
             errors.append(reconstruction_errors(predicted, batch).cpu())
         mask = batch.get(C.MASK)
         for row in range(batch.shape[0]):

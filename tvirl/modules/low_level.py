@@ -20,7 +20,9 @@ from tvirl.modules.recurrent import RecurrentCore, SplitHead
 class LowLevelPolicy(ProbabilisticActor):
     """π: a causal LSTM over ``concat(s_t, a_{t-1}, z_t)`` and a diagonal Normal action head.
 
-    Reads ``observation_key``, ``prev_action_key`` (a_{t-1}, 0 at t = 0) and ``option_z_key``;
+    Reads ``observation_key``, ``prev_action_key`` (a_{t-1}, 0 at t = 0; not read with
+    ``use_prev_action=False``, which makes π(a_t | s_{≤t}, z_{≤t}) lean on z rather than on
+    the previous action) and ``option_z_key``;
     writes ``(<ns>, "features")``, ``(<ns>, "loc")``, ``(<ns>, "scale")``, then samples
     ``action_key`` with ``action_log_prob``. Step mode (default) carries the LSTM state in
     ``state_keys`` (written at ``("next", key)``; see :meth:`make_tensordict_primer`);
@@ -43,11 +45,13 @@ class LowLevelPolicy(ProbabilisticActor):
         option_z_key: NestedKey = K.OPTION_Z,
         state_keys: tuple[NestedKey, NestedKey] = K.PI_STATE,
         namespace: str = "pi",
+        use_prev_action: bool = True,
     ) -> None:
         ns = namespace
+        inputs = [observation_key, prev_action_key, option_z_key] if use_prev_action else [observation_key, option_z_key]
         core = RecurrentCore(
-            [observation_key, prev_action_key, option_z_key],
-            state_dim + action_dim + z_dim,
+            inputs,
+            state_dim + (action_dim if use_prev_action else 0) + z_dim,
             (ns, "features"),
             state_keys,
             hidden_size=hidden_size,
@@ -67,6 +71,7 @@ class LowLevelPolicy(ProbabilisticActor):
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
         self.action_key, self.prev_action_key = action_key, prev_action_key
+        self.observation_key, self.option_z_key = observation_key, option_z_key
         self.loc_key = (ns, "loc")
         self.action_dim, self.z_dim = action_dim, z_dim
 
@@ -94,7 +99,7 @@ def open_loop_rollout(
     """
     transition = transition if transition is not None else torch.add
     B, T = option_z.shape[:2]
-    obs_key, z_key = policy.core.input_keys[0], policy.core.input_keys[2]
+    obs_key, z_key = policy.observation_key, policy.option_z_key
     hidden_keys = policy.core.hidden_keys
     state = TensorDict(
         {

@@ -109,7 +109,7 @@ class SkillVAELoss(LossModule):
             ("action", k.action, "variational.encoder.input_keys[1]", enc.input_keys[1]),
             ("action", k.action, "low_level.action_key", pi.action_key),
             ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
-            ("option_z", k.option_z, "low_level.core.input_keys[2]", pi.core.input_keys[2]),
+            ("option_z", k.option_z, "low_level.option_z_key", pi.option_z_key),
         ]
         for name, loss_key, module_attr, module_key in pairs:
             if loss_key != module_key:

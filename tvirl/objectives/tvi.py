@@ -19,6 +19,7 @@ from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.variational import VariationalNetwork
 from tvirl.objectives.utils import (
     LearnedBaseline,
+    LeaveOneOutBaseline,
     RunningBaseline,
     _autocast,
     external_in_keys,
@@ -43,8 +44,11 @@ class TVILoss(LossModule):
         kl_weight: β, the weight of the −log q term (paper: 0.01).
         option_weight: w, the weight of the η terms (paper: 0.01 early, then 1; set
             ``loss.option_weight`` from a :class:`~tvirl.modules.WarmupSchedule`).
-        baseline: ``"running"`` (EMA of the per-step return × length) or ``"learned"``
-            (an MLP on q's pooled features, trained by ``loss_baseline``).
+        baseline: ``"running"`` (EMA of the per-step return × length), ``"learned"``
+            (an MLP on q's pooled features, trained by ``loss_baseline``) or
+            ``"leave_one_out"`` (with ``num_samples`` > 1: each sample's baseline is the mean
+            return of the trajectory's other samples — far lower variance, since it removes
+            how hard the trajectory itself is).
         baseline_decay: EMA decay of the running baseline.
         normalize_advantage: divide advantages by their batch std (lower variance, rescales
             the termination head's step size).
@@ -52,6 +56,8 @@ class TVILoss(LossModule):
             R_i − baseline_i; ``"reward_to_go"`` — b_t's score by the return from step t on
             (Σ_{s≥t} r_s − baseline × remaining steps): still unbiased (earlier terms do not
             depend on b_t) and lower variance.
+        num_samples: K segmentations ζ ~ q drawn per trajectory (the batch is stacked K times);
+            every loss term averages over them.
         autocast_dtype: e.g. ``torch.bfloat16``: run the LSTMs under ``torch.autocast`` (heads,
             log-probs and parameters stay float32). About 2-3x faster on CPUs with AMX/AVX512-BF16
             and on GPUs; ``None`` (default) is full float32.
@@ -115,6 +121,7 @@ class TVILoss(LossModule):
         baseline_decay: float = 0.9,
         normalize_advantage: bool = False,
         credit: str = "trajectory",
+        num_samples: int = 1,
         autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
@@ -131,13 +138,21 @@ class TVILoss(LossModule):
         self.variational, self.low_level, self.high_level = variational, low_level, high_level
         self.kl_weight, self.option_weight = float(kl_weight), float(option_weight)
         self.normalize_advantage = normalize_advantage
-        if baseline == "running":
+        if num_samples < 1 or (baseline == "leave_one_out") != (num_samples > 1):
+            raise ValueError(
+                f"baseline='leave_one_out' needs num_samples > 1 and is the only baseline for it; "
+                f"got baseline={baseline!r}, num_samples={num_samples}"
+            )
+        self.num_samples = int(num_samples)
+        if baseline == "leave_one_out":
+            self.baseline = LeaveOneOutBaseline(num_samples)
+        elif baseline == "running":
             self.baseline = RunningBaseline(baseline_decay)
         elif baseline == "learned":
             self.baseline = LearnedBaseline(variational.encoder.hidden_size * 2)
             self.out_keys = [*self.out_keys, "loss_baseline"]
         else:
-            raise ValueError(f"baseline must be 'running' or 'learned', got {baseline!r}")
+            raise ValueError(f"baseline must be 'running', 'learned' or 'leave_one_out', got {baseline!r}")
         self._previous = self._make_previous()
 
     def _make_previous(self) -> PreviousStepInputs:
@@ -187,6 +202,9 @@ class TVILoss(LossModule):
         mask = td.get(k.mask, None)
         if mask is None:
             mask = torch.ones(td.shape, dtype=torch.bool, device=td.device)
+        if self.num_samples > 1:  # K segmentations of every trajectory, stacked along the batch
+            td = torch.cat([td] * self.num_samples, 0)
+            mask = mask.repeat(self.num_samples, 1)
         with (
             set_exploration_type(ExplorationType.RANDOM),
             set_recurrent_mode(True),
@@ -208,7 +226,9 @@ class TVILoss(LossModule):
         step_return = torch.where(mask, (lp_pi + w * lp_eta - beta * (lp_q_b + lp_q_z)).detach(), 0.0)
         returns, lengths = step_return.sum(-1), mask.sum(-1)
         out = {}
-        if isinstance(self.baseline, LearnedBaseline):
+        if isinstance(self.baseline, LeaveOneOutBaseline):
+            per_step_baseline = returns.new_zeros(())  # reported as 0; the baseline is per sample
+        elif isinstance(self.baseline, LearnedBaseline):
             predicted = self.baseline(td.get(self.variational.encoder.out_keys[0]), mask)
             per_step_baseline = predicted.detach().unsqueeze(-1)
             out["loss_baseline"] = (predicted - returns / lengths.clamp(min=1)).pow(2).mean()
@@ -219,7 +239,10 @@ class TVILoss(LossModule):
             remaining = mask.flip(-1).cumsum(-1).flip(-1)
         else:
             to_go, remaining = returns.unsqueeze(-1).expand_as(step_return), lengths.unsqueeze(-1)
-        baseline = per_step_baseline * remaining
+        if isinstance(self.baseline, LeaveOneOutBaseline):
+            baseline = self.baseline(to_go.expand_as(step_return))
+        else:
+            baseline = per_step_baseline * remaining
         advantage = torch.where(mask, to_go - baseline, 0.0)
         if self.normalize_advantage and n > 1:
             advantage = advantage / advantage[mask].std().clamp(min=1e-6)

@@ -77,3 +77,24 @@ class LearnedBaseline(nn.Module):
         m = mask.unsqueeze(-1).to(features.dtype)
         pooled = (features.detach() * m).sum(-2) / m.sum(-2).clamp(min=1)
         return self.net(pooled).squeeze(-1)
+
+
+class LeaveOneOutBaseline(nn.Module):
+    """The leave-one-out (RLOO) baseline of K segmentations sampled for every trajectory.
+
+    Rows are stacked as K copies of the batch (``[K * B, ...]``); a sample's baseline is the mean
+    return of the other K − 1 samples of the same trajectory. It is unbiased (independent of the
+    sample it scores) and removes what makes one trajectory easier than another, leaving in the
+    advantage only what the sampled terminations changed.
+    """
+
+    def __init__(self, num_samples: int) -> None:
+        super().__init__()
+        if num_samples < 2:
+            raise ValueError(f"a leave-one-out baseline needs num_samples >= 2, got {num_samples}")
+        self.num_samples = num_samples
+
+    def forward(self, returns: Tensor) -> Tensor:
+        shaped = returns.reshape(self.num_samples, -1, *returns.shape[1:])
+        others = (shaped.sum(0, keepdim=True) - shaped) / (self.num_samples - 1)
+        return others.reshape(returns.shape)
