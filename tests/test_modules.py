@@ -284,3 +284,17 @@ def test_open_loop_rollout_matches_a_full_sequence_pass():
     with set_recurrent_mode(True):
         pi.get_dist(seq)
     assert torch.allclose(seq["pi", "loc"], out["action"], atol=1e-5)
+
+
+def test_pi_without_previous_action_ignores_it():
+    _, pi, _ = tiny(low_level_prev_action=False)
+    assert pi.core.input_keys == ["observation", ("option", "z")]
+    B, T = 2, 6
+    seq = TensorDict({"observation": torch.randn(B, T, S), ("option", "z"): torch.randn(B, T, Z),
+                      "prev_action": torch.randn(B, T, A)}, [B, T])
+    with set_recurrent_mode(True):
+        first = pi.get_dist(seq.copy()).mean
+        seq["prev_action"] = torch.randn(B, T, A)
+        assert torch.equal(pi.get_dist(seq.copy()).mean, first)
+    out = open_loop_rollout(pi, torch.randn(B, S), torch.randn(B, T, Z), transition=lambda s, a: s)
+    assert out.shape == (B, T)
