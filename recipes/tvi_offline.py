@@ -13,12 +13,16 @@ Results (held-out split): ``<run_dir>/metrics.json`` and PNG plots; the checkpoi
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
-import hydra
-import torch
-from omegaconf import DictConfig
+# Spinning OpenMP workers slow LSTM updates several-fold on a shared CPU; set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import hydra  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -39,6 +43,9 @@ def main(cfg: DictConfig) -> None:
     dataset = make_dataset(cfg)
     print(f"data: {dataset.dataset_id} ({dataset.metadata['num_trajectories']} trajectories, "
           f"{dataset.metadata['num_transitions']} transitions) at {dataset.data_path}; device: {device}")
+    if not dataset.split_ids("test"):
+        sys.exit(f"dataset {dataset.dataset_id} has no held-out trajectories to evaluate on; "
+                 "raise data.split.test_fraction or add trajectories")
     if cfg.checkpoint:
         (q, pi, _), _ = load_tvi_modules(cfg.checkpoint, map_location=device)
         q, pi = q.to(device), pi.to(device)

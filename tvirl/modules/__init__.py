@@ -6,7 +6,7 @@ from tvirl.modules import keys
 from tvirl.modules.distributions import ConstrainedBernoulli, DiagonalNormal, OptionNormal, OptionTermination
 from tvirl.modules.hierarchical import CarryOptionState, HierarchicalPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules.high_level import HighLevelPolicy
-from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.low_level import LowLevelPolicy, open_loop_rollout
 from tvirl.modules.options import (
     EpsilonSchedule,
     LinearSchedule,
@@ -36,9 +36,12 @@ def make_tvi_modules(
     max_length: int | None = 16,
     epsilon: float = 0.0,
     min_scale: float = 1e-3,
+    low_level_prev_action: bool = True,
     **key_overrides,
 ) -> tuple[VariationalNetwork, LowLevelPolicy, HighLevelPolicy]:
     """Build (q, π, η) with the paper's sizes by default (8-layer LSTMs, 128 units, z of 64).
+
+    ``low_level_prev_action=False`` drops a_{t-1} from π's inputs (see :class:`LowLevelPolicy`).
 
     ``key_overrides`` renames tensordict keys: ``observation_key``, ``action_key``,
     ``mask_key``, ``task_key``, ``context_key``, ``prev_action_key``, ``option_b_key``,
@@ -46,12 +49,23 @@ def make_tvi_modules(
     the modules that read or write it.
     """
     known = {
-        "observation_key", "action_key", "mask_key", "task_key", "context_key", "prev_action_key",
-        "option_b_key", "option_z_key", "prev_b_key", "prev_z_key", "option_steps_key",
+        "observation_key",
+        "action_key",
+        "mask_key",
+        "task_key",
+        "context_key",
+        "prev_action_key",
+        "option_b_key",
+        "option_z_key",
+        "prev_b_key",
+        "prev_z_key",
+        "option_steps_key",
     }
     unknown = set(key_overrides) - known
     if unknown:
-        raise TypeError(f"make_tvi_modules got unknown key arguments {sorted(unknown)}; expected some of {sorted(known)}")
+        raise TypeError(
+            f"make_tvi_modules got unknown key arguments {sorted(unknown)}; expected some of {sorted(known)}"
+        )
 
     def pick(*names: str) -> dict:
         return {n: key_overrides[n] for n in names if n in key_overrides}
@@ -59,28 +73,68 @@ def make_tvi_modules(
     sizes = dict(hidden_size=hidden, num_layers=layers, z_dim=z_dim, min_scale=min_scale)
     lengths = dict(min_length=min_length, max_length=max_length)
     q = VariationalNetwork(
-        state_dim, action_dim, **sizes, **lengths, epsilon=epsilon,
+        state_dim,
+        action_dim,
+        **sizes,
+        **lengths,
+        epsilon=epsilon,
         **pick("observation_key", "action_key", "mask_key", "option_b_key", "option_z_key"),
     )
     pi = LowLevelPolicy(
-        state_dim, action_dim, **sizes,
-        **pick("observation_key", "action_key", "prev_action_key", "option_z_key", "mask_key"),
+        state_dim,
+        action_dim,
+        **sizes,
+        use_prev_action=low_level_prev_action,
+        **pick("observation_key", "action_key", "prev_action_key", "option_z_key"),
     )
     eta = HighLevelPolicy(
-        state_dim, action_dim, **sizes, **lengths, context_dim=context_dim, num_tasks=num_tasks,
+        state_dim,
+        action_dim,
+        **sizes,
+        **lengths,
+        context_dim=context_dim,
+        num_tasks=num_tasks,
         task_embedding_dim=task_embedding_dim,
         **pick(
-            "observation_key", "prev_action_key", "prev_z_key", "prev_b_key", "option_steps_key",
-            "option_b_key", "option_z_key", "task_key", "context_key", "mask_key",
+            "observation_key",
+            "prev_action_key",
+            "prev_z_key",
+            "prev_b_key",
+            "option_steps_key",
+            "option_b_key",
+            "option_z_key",
+            "task_key",
+            "context_key",
         ),
     )
     return q, pi, eta
 
 
 __all__ = [
-    "BidirectionalEncoder", "CarryOptionState", "ConstrainedBernoulli", "DiagonalNormal",
-    "EpsilonSchedule", "HierarchicalPolicy", "HighLevelPolicy", "LinearSchedule", "LowLevelPolicy",
-    "OptionNormal", "OptionTermination", "PreviousStepInputs", "RecurrentCore", "SplitHead",
-    "VariationalNetwork", "WarmupSchedule", "constrained_starts", "hold", "keys", "make_tvi_modules",
-    "option_index", "shift_in_time", "start_positions", "steps_in_option", "termination_force",
+    "BidirectionalEncoder",
+    "CarryOptionState",
+    "ConstrainedBernoulli",
+    "DiagonalNormal",
+    "EpsilonSchedule",
+    "HierarchicalPolicy",
+    "HighLevelPolicy",
+    "LinearSchedule",
+    "LowLevelPolicy",
+    "OptionNormal",
+    "OptionTermination",
+    "PreviousStepInputs",
+    "RecurrentCore",
+    "SplitHead",
+    "VariationalNetwork",
+    "WarmupSchedule",
+    "constrained_starts",
+    "hold",
+    "keys",
+    "make_tvi_modules",
+    "open_loop_rollout",
+    "option_index",
+    "shift_in_time",
+    "start_positions",
+    "steps_in_option",
+    "termination_force",
 ]

@@ -19,7 +19,9 @@ from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.variational import VariationalNetwork
 from tvirl.objectives.utils import (
     LearnedBaseline,
+    LeaveOneOutBaseline,
     RunningBaseline,
+    _autocast,
     external_in_keys,
     masked_sum,
     reinforce_loss,
@@ -42,11 +44,23 @@ class TVILoss(LossModule):
         kl_weight: β, the weight of the −log q term (paper: 0.01).
         option_weight: w, the weight of the η terms (paper: 0.01 early, then 1; set
             ``loss.option_weight`` from a :class:`~tvirl.modules.WarmupSchedule`).
-        baseline: ``"running"`` (EMA of the per-step return × length) or ``"learned"``
-            (an MLP on q's pooled features, trained by ``loss_baseline``).
+        baseline: ``"running"`` (EMA of the per-step return × length), ``"learned"``
+            (an MLP on q's pooled features, trained by ``loss_baseline``) or
+            ``"leave_one_out"`` (with ``num_samples`` > 1: each sample's baseline is the mean
+            return of the trajectory's other samples — far lower variance, since it removes
+            how hard the trajectory itself is).
         baseline_decay: EMA decay of the running baseline.
         normalize_advantage: divide advantages by their batch std (lower variance, rescales
             the termination head's step size).
+        credit: ``"trajectory"`` — every b_t's score is weighted by its trajectory's advantage
+            R_i − baseline_i; ``"reward_to_go"`` — b_t's score by the return from step t on
+            (Σ_{s≥t} r_s − baseline × remaining steps): still unbiased (earlier terms do not
+            depend on b_t) and lower variance.
+        num_samples: K segmentations ζ ~ q drawn per trajectory (the batch is stacked K times);
+            every loss term averages over them.
+        autocast_dtype: e.g. ``torch.bfloat16``: run the LSTMs under ``torch.autocast`` (heads,
+            log-probs and parameters stay float32). About 2-3x faster on CPUs with AMX/AVX512-BF16
+            and on GPUs; ``None`` (default) is full float32.
 
     Sampling: ``deterministic_sampling_mode`` is RANDOM — the loss always samples ζ from q
     (ε exploration as set on q, ``q.epsilon``).
@@ -81,9 +95,18 @@ class TVILoss(LossModule):
     default_keys = _AcceptedKeys
     deterministic_sampling_mode = ExplorationType.RANDOM
     out_keys = [
-        "loss_low_level", "loss_high_level", "loss_kl", "loss_reinforce", "mean_option_length",
-        "termination_rate", "log_prob_low_level", "log_prob_high_level", "log_prob_variational",
-        "objective", "baseline", "advantage_std",
+        "loss_low_level",
+        "loss_high_level",
+        "loss_kl",
+        "loss_reinforce",
+        "mean_option_length",
+        "termination_rate",
+        "log_prob_low_level",
+        "log_prob_high_level",
+        "log_prob_variational",
+        "objective",
+        "baseline",
+        "advantage_std",
     ]
 
     def __init__(
@@ -97,23 +120,46 @@ class TVILoss(LossModule):
         baseline: str = "running",
         baseline_decay: float = 0.9,
         normalize_advantage: bool = False,
+        credit: str = "trajectory",
+        num_samples: int = 1,
+        autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        if (variational.min_length, variational.max_length) != (high_level.min_length, high_level.max_length):
+            raise ValueError(
+                "q and η must share the option-length bounds (the same constrained process): q has "
+                f"min/max {variational.min_length}/{variational.max_length}, η has "
+                f"{high_level.min_length}/{high_level.max_length}"
+            )
+        if credit not in ("trajectory", "reward_to_go"):
+            raise ValueError(f"credit must be 'trajectory' or 'reward_to_go', got {credit!r}")
+        self.credit = credit
+        self.autocast_dtype = autocast_dtype
         self.variational, self.low_level, self.high_level = variational, low_level, high_level
         self.kl_weight, self.option_weight = float(kl_weight), float(option_weight)
         self.normalize_advantage = normalize_advantage
-        if baseline == "running":
+        if num_samples < 1 or (baseline == "leave_one_out") != (num_samples > 1):
+            raise ValueError(
+                f"baseline='leave_one_out' needs num_samples > 1 and is the only baseline for it; "
+                f"got baseline={baseline!r}, num_samples={num_samples}"
+            )
+        self.num_samples = int(num_samples)
+        if baseline == "leave_one_out":
+            self.baseline = LeaveOneOutBaseline(num_samples)
+        elif baseline == "running":
             self.baseline = RunningBaseline(baseline_decay)
         elif baseline == "learned":
-            self.baseline = LearnedBaseline(variational.encoder.lstm.hidden_size * 2)
+            self.baseline = LearnedBaseline(variational.encoder.hidden_size * 2)
             self.out_keys = [*self.out_keys, "loss_baseline"]
         else:
-            raise ValueError(f"baseline must be 'running' or 'learned', got {baseline!r}")
+            raise ValueError(f"baseline must be 'running', 'learned' or 'leave_one_out', got {baseline!r}")
         self._previous = self._make_previous()
 
     def _make_previous(self) -> PreviousStepInputs:
         k = self.tensor_keys
-        return PreviousStepInputs(k.action, k.option_b, k.option_z, k.prev_action, k.prev_b, k.prev_z, k.option_steps)
+        return PreviousStepInputs(
+            k.action, k.option_b, k.option_z, k.prev_action, k.prev_b, k.prev_z, k.option_steps
+        )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._previous = self._make_previous()
@@ -124,9 +170,9 @@ class TVILoss(LossModule):
         k = self.tensor_keys
         hidden = [*self.low_level.core.hidden_keys, *self.high_level.core.hidden_keys]
         produced = [*self._previous.out_keys, *hidden]
-        return external_in_keys([self.variational, self.low_level, self.high_level], produced) + (
-            [k.mask] if k.mask not in self.variational.encoder.in_keys else []
-        )
+        keys = external_in_keys([self.variational, self.low_level, self.high_level], produced)
+        extra = [key for key in (k.action, k.mask) if key not in keys]
+        return keys + extra
 
     def _check_keys(self) -> None:
         k, q, pi, eta = self.tensor_keys, self.variational, self.low_level, self.high_level
@@ -156,7 +202,14 @@ class TVILoss(LossModule):
         mask = td.get(k.mask, None)
         if mask is None:
             mask = torch.ones(td.shape, dtype=torch.bool, device=td.device)
-        with set_exploration_type(ExplorationType.RANDOM), set_recurrent_mode(True):
+        if self.num_samples > 1:  # K segmentations of every trajectory, stacked along the batch
+            td = torch.cat([td] * self.num_samples, 0)
+            mask = mask.repeat(self.num_samples, 1)
+        with (
+            set_exploration_type(ExplorationType.RANDOM),
+            set_recurrent_mode(True),
+            _autocast(td.device, self.autocast_dtype),
+        ):
             td = self.variational(td)
             td = self._previous(td)
             lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
@@ -173,17 +226,27 @@ class TVILoss(LossModule):
         step_return = torch.where(mask, (lp_pi + w * lp_eta - beta * (lp_q_b + lp_q_z)).detach(), 0.0)
         returns, lengths = step_return.sum(-1), mask.sum(-1)
         out = {}
-        if isinstance(self.baseline, LearnedBaseline):
-            per_step = self.baseline(td.get(self.variational.encoder.out_keys[0]), mask)
-            baseline = per_step.detach() * lengths
-            out["loss_baseline"] = (per_step - returns / lengths.clamp(min=1)).pow(2).mean()
+        if isinstance(self.baseline, LeaveOneOutBaseline):
+            per_step_baseline = returns.new_zeros(())  # reported as 0; the baseline is per sample
+        elif isinstance(self.baseline, LearnedBaseline):
+            predicted = self.baseline(td.get(self.variational.encoder.out_keys[0]), mask)
+            per_step_baseline = predicted.detach().unsqueeze(-1)
+            out["loss_baseline"] = (predicted - returns / lengths.clamp(min=1)).pow(2).mean()
         else:
-            baseline = self.baseline(returns, lengths)
-        advantage = returns - baseline
-        if self.normalize_advantage and advantage.numel() > 1:
-            advantage = advantage / advantage.std().clamp(min=1e-6)
-        log_q_b = torch.where(mask, lp_q_b, 0.0).sum(-1)
-        loss_reinforce = reinforce_loss(log_q_b, advantage, n)
+            per_step_baseline = self.baseline(returns.sum(), lengths.sum())
+        if self.credit == "reward_to_go":
+            to_go = step_return.flip(-1).cumsum(-1).flip(-1)
+            remaining = mask.flip(-1).cumsum(-1).flip(-1)
+        else:
+            to_go, remaining = returns.unsqueeze(-1).expand_as(step_return), lengths.unsqueeze(-1)
+        if isinstance(self.baseline, LeaveOneOutBaseline):
+            baseline = self.baseline(to_go.expand_as(step_return))
+        else:
+            baseline = per_step_baseline * remaining
+        advantage = torch.where(mask, to_go - baseline, 0.0)
+        if self.normalize_advantage and n > 1:
+            advantage = advantage / advantage[mask].std().clamp(min=1e-6)
+        loss_reinforce = reinforce_loss(torch.where(mask, lp_q_b, 0.0), advantage, n)
 
         b = td.get(k.option_b).bool() & mask
         starts = b.sum().clamp(min=1)
@@ -198,7 +261,7 @@ class TVILoss(LossModule):
             log_prob_high_level=(masked_sum(lp_eta, mask) / n).detach(),
             log_prob_variational=(masked_sum(lp_q_b + lp_q_z, mask) / n).detach(),
             objective=(returns.sum() / n).detach(),
-            baseline=(baseline.sum() / n).detach(),
-            advantage_std=advantage.detach().std() if advantage.numel() > 1 else advantage.detach().abs().sum(),
+            baseline=(per_step_baseline * lengths.unsqueeze(-1)).sum().div(n).detach(),
+            advantage_std=advantage.detach()[mask].std() if n > 1 else advantage.detach().abs().sum(),
         )
         return TensorDict(out, batch_size=[])
