@@ -1,5 +1,6 @@
 # Files of tvirl's scripted-expert recorder (robomimic layout + per-step skill_id and a task
-# attr): state = obs/joint_pos (7) + obs/gripper (1); skill ids kept for evaluation only.
+# attr): state = obs/joint_pos (7) + obs/gripper (1), the gripper already in [-1, 1] as the
+# env reports it (no rescale_gripper, so skills learned offline see the online state layout).
 source: robosuite          # reader name in tvirl.data.sources
 name: robosuite            # stored under <root>/<name>
 root: null                 # default: $TVIRL_DATA_ROOT or ~/.cache/tvirl/datasets
@@ -13,7 +14,6 @@ params:                    # passed to the reader
   train_filter: train
   test_filter: valid
 preprocessing:             # applied in order; recorded in the dataset metadata
-  - {name: rescale_gripper, dims: [-1]}
   - {name: normalize}
   - {name: state_difference_actions}
 split: {test_fraction: 0.1, seed: 0}
