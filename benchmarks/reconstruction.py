@@ -1,0 +1,241 @@
+"""Held-out reconstruction and segmentation of TVI against the baselines (the paper's Table 1).
+
+    OMP_NUM_THREADS=1 python benchmarks/reconstruction.py --out outputs/recon_synthetic \
+        --seeds 0 1 2 --budget 3 model.hidden_size=64 model.num_layers=2 model.z_dim=16
+    python benchmarks/reconstruction.py --out outputs/recon_roboturk --budget 2 \
+        data=roboturk data.path=/path/to/demo.hdf5
+
+Trailing ``key=value`` arguments are Hydra overrides of the ``tvi_offline`` recipe's config
+(``recipes/conf``): ``data=`` picks the dataset, ``model.*`` the network sizes (TVI and the
+flat VAE share them), ``optim.lr``, ``train.batch_size`` etc. Every method is fitted on the
+dataset's training split and scored on its held-out split — the same trajectories, all state
+dims, normalised units (the stored data's): MSE over all T states of each trajectory (the first
+is the given start state for every method), mean over trajectories. Where the data have
+ground-truth skills, segmenting methods also get boundary precision/recall/F1 (tolerance
+``--tolerance`` steps, micro-averaged) and NMI/ARI of KMeans clusters of their segment codes
+(k = number of skills). Methods: TVI (recipe trainer, ``--budget`` minutes split between π's
+pretraining and joint training), the flat VAE (as many epochs as TVI's pretrain + joint epochs,
+whole trajectories, within ``--budget`` minutes; same sizes, lr, batch size), flat DMP with the
+least-squares (``ls``) and rollout fits, H-DMP with the paper's acceleration criterion and the
+``combined`` one. Seeds change the learned methods' initialisation and batch order and the
+KMeans seed; the split is the dataset's own. Writes ``results.json``, ``results.md`` and one
+``recon_<method>.png`` per method (first seed) into ``--out`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig, OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+from tvi_utils import make_dataset, make_device, make_trainer  # noqa: E402
+
+from tvirl.baselines import DMP, FlatDMP, HierarchicalDMP, reconstruct_all, score_methods  # noqa: E402
+from tvirl.baselines.flat_vae import FlatVAE  # noqa: E402
+from tvirl.baselines.tvi_adapter import TVIReconstruction  # noqa: E402
+from tvirl.data import contract as C  # noqa: E402
+from tvirl.data.storage import DemonstrationDataset  # noqa: E402
+from tvirl.eval.plots import plot_reconstructions  # noqa: E402
+from tvirl.eval.segmentation import boundaries_from_flags, boundary_scores_many, cluster_scores, cluster_segments  # noqa: E402
+
+METHODS = ("tvi", "flat_vae", "flat_dmp[ls]", "flat_dmp[rollout]", "hdmp[acceleration]", "hdmp[combined]")
+METRICS = ("mse", "boundary_precision", "boundary_recall", "boundary_f1", "nmi", "ari")
+
+
+def compose_config(overrides: list[str]) -> DictConfig:
+    """The tvi_offline recipe's config with Hydra overrides (``data=roboturk``, ``model.*``…)."""
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "conf"), version_base="1.3"):
+        return compose("tvi_offline", overrides=["run_dir=unused", *overrides])
+
+
+def split_states(dataset: DemonstrationDataset, split: str) -> tuple[list[int], list[np.ndarray], list | None]:
+    """Trajectory ids, [T, D] states and (where stored) per-state skill ids of one split."""
+    starts, lengths = dataset.episode_bounds
+    data, ids = dataset.data, dataset.split_ids(split)
+    states, skills = [], [] if dataset.metadata["has_skills"] else None
+    for i in ids:
+        rows = slice(int(starts[i]), int(starts[i] + lengths[i]))
+        obs, last = data[C.OBSERVATION][rows], data[(C.NEXT, C.OBSERVATION)][rows][-1:]
+        states.append(torch.cat([obs, last]).double().numpy())
+        if skills is not None:
+            sid = data[C.SKILL_ID][rows].numpy()
+            skills.append(np.concatenate([sid, sid[-1:]]))
+    return ids, states, skills
+
+
+def train_tvi(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, minutes: float,
+              device: torch.device, pretrain_fraction: float) -> TVIReconstruction:
+    """TVI through the recipe's trainer: π's pretraining for a share of the budget, then joint."""
+    trainer, (q, pi, _) = make_trainer(cfg, dataset, run_dir, device)
+    trainer.progress = False
+    start = time.monotonic()
+    joint_epochs = trainer.joint_epochs
+    trainer.joint_epochs, trainer.max_minutes = 0, minutes * pretrain_fraction
+    trainer.fit()
+    trainer.pretrain_epochs, trainer.joint_epochs = trainer.epoch, joint_epochs
+    trainer.max_minutes = max(minutes - (time.monotonic() - start) / 60, 1e-3)
+    trainer.fit()
+    print(f"  tvi: {trainer.pretrain_epochs} pretrain + {trainer.epoch - trainer.pretrain_epochs} joint epochs, "
+          f"{trainer.update} updates, {(time.monotonic() - start) / 60:.1f} min", flush=True)
+    return TVIReconstruction(q, pi, device=device)
+
+
+def make_methods(cfg: DictConfig, dataset: DemonstrationDataset, train: list[np.ndarray], seed: int,
+                 budget: float, run_dir: Path, device: torch.device, names=METHODS,
+                 pretrain_fraction: float = 0.3) -> dict:
+    """Every method fitted on the training split (learned ones with this seed and budget)."""
+    methods = {}
+    for name in names:
+        t0 = time.monotonic()
+        torch.manual_seed(seed)
+        if name == "tvi":
+            run_cfg = cfg.copy()
+            run_cfg.seed = seed
+            method = train_tvi(run_cfg, dataset, run_dir / f"tvi_seed{seed}", budget, device, pretrain_fraction)
+            method.fit(train)
+        elif name == "flat_vae":
+            method = FlatVAE(hidden=cfg.model.hidden_size, layers=cfg.model.num_layers, z_dim=cfg.model.z_dim,
+                             kl_weight=cfg.loss.pretrain_kl_weight, lr=cfg.optim.lr, grad_clip=cfg.optim.grad_clip,
+                             batch_size=cfg.train.batch_size, epochs=cfg.train.pretrain_epochs + cfg.train.joint_epochs,
+                             max_minutes=budget, seed=seed,
+                             device=device).fit_dataset(dataset)
+            print(f"  flat_vae: {method.epochs_done_} epochs, {len(method.history_)} updates", flush=True)
+        elif name.startswith("flat_dmp["):
+            method = FlatDMP(DMP(regression=name[len("flat_dmp["):-1])).fit(train)
+        elif name.startswith("hdmp["):
+            method = HierarchicalDMP(criterion=name[len("hdmp["):-1]).fit(train)
+        else:
+            raise ValueError(f"unknown method {name!r}; expected some of {METHODS}")
+        methods[name] = method
+        print(f"  fitted {name} in {time.monotonic() - t0:.1f} s", flush=True)
+    return methods
+
+
+def score_seed(methods: dict, test: list[np.ndarray], skills: list | None, seed: int, tolerance: int) -> tuple[dict, dict]:
+    """Per-method metrics on the held-out trajectories, and the reconstructions."""
+    recs = reconstruct_all(methods, test)
+    mse = score_methods(methods, test, recs)
+    lengths = [len(t) for t in test]
+    out = {}
+    for name in methods:
+        m = {"mse": float(mse[name].mean()), "mse_per_trajectory": mse[name].tolist()}
+        bounds = [r.boundaries for r in recs[name]]
+        if skills is not None and bounds[0] is not None:
+            truth = [boundaries_from_flags(np.concatenate([[False], s[1:] != s[:-1]])) for s in skills]
+            b = boundary_scores_many(bounds, truth, tolerance, lengths)
+            m.update(boundary_precision=b.precision, boundary_recall=b.recall, boundary_f1=b.f1)
+            codes = [r.segment_codes for r in recs[name]]
+            k = min(len(np.unique(np.concatenate(skills))), sum(len(c) for c in codes))
+            c = cluster_scores(cluster_segments(bounds, codes, lengths, k, seed), skills)
+            m.update(nmi=c.nmi, ari=c.ari)
+        if bounds[0] is not None:
+            m["segments_per_trajectory"] = float(np.mean([len(b) + 1 for b in bounds]))
+        out[name] = m
+    return out, recs
+
+
+def plot_method(name: str, recs, test, skills, path: Path, num: int = 3) -> None:
+    truth = None
+    if skills is not None:
+        truth = [boundaries_from_flags(np.concatenate([[False], s[1:] != s[:-1]])) for s in skills[:num]]
+    bounds = [r.boundaries if r.boundaries is not None else np.zeros(0, int) for r in recs[:num]]
+    plot_reconstructions(test[:num], [r.states for r in recs[:num]], bounds, truth, path)
+
+
+def run_benchmark(cfg: DictConfig, seeds: list[int], budget: float, out_dir: str | Path, *, names=METHODS,
+                  tolerance: int = 2, max_test: int | None = None, pretrain_fraction: float = 0.3) -> dict:
+    """Fit and score every method over ``seeds``; writes results.json/.md and plots into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = make_device(cfg.device)
+    dataset = make_dataset(cfg)
+    train_ids, train, _ = split_states(dataset, "train")
+    test_ids, test, skills = split_states(dataset, "test")
+    if not test:
+        raise ValueError(f"dataset {dataset.dataset_id} has no held-out trajectories; raise data.split.test_fraction")
+    if max_test is not None:
+        test_ids, test = test_ids[:max_test], test[:max_test]
+        skills = None if skills is None else skills[:max_test]
+    print(f"data: {dataset.dataset_id}: {len(train)} train / {len(test)} held-out trajectories, "
+          f"{test[0].shape[1]} dims, held-out lengths {min(map(len, test))}-{max(map(len, test))} states", flush=True)
+    per_seed: dict[str, list[dict]] = {n: [] for n in names}
+    for seed in seeds:
+        print(f"seed {seed}", flush=True)
+        methods = make_methods(cfg, dataset, train, seed, budget, out_dir / "runs", device, names, pretrain_fraction)
+        scores, recs = score_seed(methods, test, skills, seed, tolerance)
+        for name in names:
+            per_seed[name].append({"seed": seed, "test_ids": list(test_ids), **scores[name]})
+            if seed == seeds[0]:
+                plot_method(name, recs[name], test, skills, out_dir / f"recon_{name.replace('[', '_').replace(']', '')}.png")
+    summary = {}
+    for name, runs in per_seed.items():
+        summary[name] = {}
+        for key in METRICS + ("segments_per_trajectory",):
+            values = [r[key] for r in runs if key in r]
+            if values:
+                summary[name][key] = {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)}
+    results = {
+        "dataset": dataset.dataset_id, "request": dataset.metadata["request"], "train_ids": train_ids,
+        "test_ids": test_ids, "seeds": list(seeds), "budget_minutes": budget, "tolerance": tolerance,
+        "sizes": {"hidden": cfg.model.hidden_size, "layers": cfg.model.num_layers, "z_dim": cfg.model.z_dim},
+        "config": OmegaConf.to_container(cfg, resolve=False), "summary": summary, "per_seed": per_seed,
+    }
+    with open(out_dir / "results.json", "w") as f:
+        json.dump(results, f, indent=1)
+    (out_dir / "results.md").write_text(markdown_table(results))
+    return results
+
+
+def markdown_table(results: dict) -> str:
+    """Mean ± std over seeds of each metric, one row per method ("—": not applicable)."""
+    def cell(stat: dict | None, key: str) -> str:
+        if stat is None or not math.isfinite(stat["mean"]):
+            return "—"
+        return f"{stat['mean']:.3g} ± {stat['std']:.2g}" if key == "mse" else f"{stat['mean']:.2f} ± {stat['std']:.2f}"
+
+    head = ["method", "MSE", "P", "R", "F1", "NMI", "ARI", "segments"]
+    lines = [f"dataset `{results['dataset']}`: {len(results['train_ids'])} train / {len(results['test_ids'])} held-out "
+             f"trajectories; seeds {results['seeds']}; budget {results['budget_minutes']} min per learned run; "
+             f"sizes {results['sizes']}; boundary tolerance ±{results['tolerance']}", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, stats in results["summary"].items():
+        keys = list(METRICS) + ["segments_per_trajectory"]
+        lines.append("| " + " | ".join([name] + [cell(stats.get(k), k) for k in keys]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="folder for results.json/.md and plots")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--budget", type=float, default=5.0, help="minutes per TVI / flat-VAE training run")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--tolerance", type=int, default=2, help="boundary match tolerance (steps)")
+    parser.add_argument("--max-test", type=int, default=None, help="score only the first N held-out trajectories")
+    parser.add_argument("--pretrain-fraction", type=float, default=0.3, help="share of TVI's budget for π pretraining")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args, overrides = parser.parse_known_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if len(args.seeds) < 3:
+        print(f"note: {len(args.seeds)} seed(s); the tables in docs/results.md use at least 3", file=sys.stderr)
+    cfg = compose_config(overrides)
+    results = run_benchmark(cfg, args.seeds, args.budget, args.out, names=args.methods, tolerance=args.tolerance,
+                            max_test=args.max_test, pretrain_fraction=args.pretrain_fraction)
+    print(markdown_table(results))
+    print(f"results in {args.out}")
+
+
+if __name__ == "__main__":
+    main()
