@@ -13,7 +13,8 @@ dims, normalised units (the stored data's): MSE over all T states of each trajec
 is the given start state for every method), mean over trajectories. Where the data have
 ground-truth skills, segmenting methods also get boundary precision/recall/F1 (tolerance
 ``--tolerance`` steps, micro-averaged) and NMI/ARI of KMeans clusters of their segment codes
-(k = number of skills). Methods: TVI (recipe trainer, ``--budget`` minutes split between π's
+(k = number of skills); "code size" is how many numbers a method encodes of a trajectory
+beyond its start state (DMP weights/goals/velocities, options' z and boundaries). Methods: TVI (recipe trainer, ``--budget`` minutes split between π's
 pretraining and joint training), the flat VAE (as many epochs as TVI's pretrain + joint epochs,
 whole trajectories, within ``--budget`` minutes; same sizes, lr, batch size), flat DMP with the
 least-squares (``ls``) and rollout fits, H-DMP with the paper's acceleration criterion and the
@@ -141,8 +142,19 @@ def score_seed(methods: dict, test: list[np.ndarray], skills: list | None, seed:
             m.update(nmi=c.nmi, ari=c.ari)
         if bounds[0] is not None:
             m["segments_per_trajectory"] = float(np.mean([len(b) + 1 for b in bounds]))
+        m["code_size"] = float(np.mean([code_size(methods[name], t, r) for t, r in zip(test, recs[name])]))
         out[name] = m
     return out, recs
+
+
+def code_size(method, trajectory: np.ndarray, rec) -> int:
+    """Numbers the method encodes of a trajectory beyond its start state (DMPs: their own
+    count; learned methods: z per option plus the option boundaries)."""
+    if hasattr(method, "code_size"):
+        return int(method.code_size(trajectory))
+    if rec.segment_codes is None:
+        return int(method.z_dim if hasattr(method, "z_dim") else method.variational.z_dim)
+    return int(rec.segment_codes.size + len(rec.boundaries))
 
 
 def plot_method(name: str, recs, test, skills, path: Path, num: int = 3) -> None:
@@ -181,7 +193,7 @@ def run_benchmark(cfg: DictConfig, seeds: list[int], budget: float, out_dir: str
     summary = {}
     for name, runs in per_seed.items():
         summary[name] = {}
-        for key in METRICS + ("segments_per_trajectory",):
+        for key in METRICS + ("segments_per_trajectory", "code_size"):
             values = [r[key] for r in runs if key in r]
             if values:
                 summary[name][key] = {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)}
@@ -202,15 +214,17 @@ def markdown_table(results: dict) -> str:
     def cell(stat: dict | None, key: str) -> str:
         if stat is None or not math.isfinite(stat["mean"]):
             return "—"
+        if key == "code_size":
+            return f"{stat['mean']:.0f}"
         return f"{stat['mean']:.3g} ± {stat['std']:.2g}" if key == "mse" else f"{stat['mean']:.2f} ± {stat['std']:.2f}"
 
-    head = ["method", "MSE", "P", "R", "F1", "NMI", "ARI", "segments"]
+    head = ["method", "MSE", "P", "R", "F1", "NMI", "ARI", "segments", "code size"]
     lines = [f"dataset `{results['dataset']}`: {len(results['train_ids'])} train / {len(results['test_ids'])} held-out "
              f"trajectories; seeds {results['seeds']}; budget {results['budget_minutes']} min per learned run; "
              f"sizes {results['sizes']}; boundary tolerance ±{results['tolerance']}", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, stats in results["summary"].items():
-        keys = list(METRICS) + ["segments_per_trajectory"]
+        keys = list(METRICS) + ["segments_per_trajectory", "code_size"]
         lines.append("| " + " | ".join([name] + [cell(stats.get(k), k) for k in keys]) + " |")
     return "\n".join(lines) + "\n"
 

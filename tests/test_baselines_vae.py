@@ -35,24 +35,24 @@ def fitted() -> tuple[FlatVAE, list[np.ndarray]]:
     train, test = constant_velocity(rng, 64), constant_velocity(rng, 16)
     # min_scale 0.05: with 1e-3 the near-deterministic steps (π copies a_{t-1}) dominate the
     # gradient and the first action, the only one that needs z, is learnt far more slowly
-    vae = FlatVAE(hidden=16, layers=1, z_dim=2, min_scale=0.05, lr=1e-2, batch_size=16, epochs=100, seed=0)
+    vae = FlatVAE(hidden=16, layers=1, z_dim=2, min_scale=0.05, lr=1e-2, batch_size=16, epochs=60, seed=0)
     return vae.fit(train), test
 
 
 def test_loss_decreases(fitted) -> None:
     vae, _ = fitted
     history = np.array(vae.history_)
-    assert len(history) == 100 * 4  # 64 trajectories in batches of 16, 100 epochs
+    assert len(history) == 60 * 4  # 64 trajectories in batches of 16, 60 epochs
     assert np.all(np.isfinite(history))
     assert history[-20:].mean() < history[:20].mean() - 2.0
 
 
 def test_reconstructs_constant_velocity(fitted) -> None:
-    """Held-out lines: MSE below 0.15 (normalised units) and below 20% of staying at s_0."""
+    """Held-out lines: MSE below 0.12 and below 20% of the MSE of staying at s_0 (0.54)."""
     vae, test = fitted
     mse = score_methods({"vae": vae}, test)["vae"]
     stay = np.mean([np.mean((t - t[0]) ** 2) for t in test])
-    assert mse.mean() < 0.15
+    assert mse.mean() < 0.12
     assert mse.mean() < 0.2 * stay
 
 

@@ -67,6 +67,11 @@ def test_summary_values(results) -> None:
     assert s["flat_dmp[rollout]"]["mse"]["std"] == 0.0
     assert s["flat_dmp[rollout]"]["mse"]["mean"] < 0.05
     assert s["hdmp[combined]"]["mse"]["mean"] < s["flat_dmp[ls]"]["mse"]["mean"]
+    # numbers encoded per trajectory: 8 dims x (15 weights + goal + start velocity); one z of 2
+    assert s["flat_dmp[ls]"]["code_size"]["mean"] == 8 * 17
+    assert s["flat_vae"]["code_size"]["mean"] == 2
+    tvi = s["tvi"]
+    assert tvi["code_size"]["mean"] == pytest.approx(3 * tvi["segments_per_trajectory"]["mean"] - 1)
 
 
 def test_outputs_written(results) -> None:
