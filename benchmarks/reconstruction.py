@@ -40,18 +40,18 @@ from omegaconf import DictConfig, OmegaConf
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
-from tvi_utils import make_dataset, make_device, make_trainer  # noqa: E402
+from tvi_utils import make_dataset, make_device, make_trainer
 
-from tvirl.baselines import DMP, FlatDMP, HierarchicalDMP, reconstruct_all, score_methods  # noqa: E402
-from tvirl.baselines.flat_vae import FlatVAE  # noqa: E402
-from tvirl.baselines.tvi_adapter import TVIReconstruction  # noqa: E402
-from tvirl.data import contract as C  # noqa: E402
-from tvirl.data.storage import DemonstrationDataset  # noqa: E402
-from tvirl.eval.plots import plot_reconstructions  # noqa: E402
-from tvirl.eval.segmentation import boundaries_from_flags, boundary_scores_many, cluster_scores, cluster_segments  # noqa: E402
+from tvirl.baselines import DMP, FlatDMP, HierarchicalDMP, reconstruct_all, score_methods
+from tvirl.baselines.flat_vae import FlatVAE
+from tvirl.baselines.tvi_adapter import TVIReconstruction
+from tvirl.data import contract as C
+from tvirl.data.storage import DemonstrationDataset
+from tvirl.eval.plots import plot_reconstructions
+from tvirl.eval.segmentation import boundaries_from_flags, boundary_scores_many, cluster_scores, cluster_segments
 
 METHODS = ("tvi", "flat_vae", "flat_dmp[ls]", "flat_dmp[rollout]", "hdmp[acceleration]", "hdmp[combined]")
-METRICS = ("mse", "boundary_precision", "boundary_recall", "boundary_f1", "nmi", "ari")
+METRICS = ("mse", "train_mse", "boundary_precision", "boundary_recall", "boundary_f1", "nmi", "ari")
 
 
 def compose_config(overrides: list[str]) -> DictConfig:
@@ -166,8 +166,13 @@ def plot_method(name: str, recs, test, skills, path: Path, num: int = 3) -> None
 
 
 def run_benchmark(cfg: DictConfig, seeds: list[int], budget: float, out_dir: str | Path, *, names=METHODS,
-                  tolerance: int = 2, max_test: int | None = None, pretrain_fraction: float = 0.3) -> dict:
-    """Fit and score every method over ``seeds``; writes results.json/.md and plots into ``out_dir``."""
+                  tolerance: int = 2, max_test: int | None = None, pretrain_fraction: float = 0.3,
+                  score_train: int = 0) -> dict:
+    """Fit and score every method over ``seeds``; writes results.json/.md and plots into ``out_dir``.
+
+    ``score_train`` > 0 also scores the first that many training trajectories (``train_mse``:
+    how well a method fits data it was trained on, which the authors' evaluation reported).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     device = make_device(cfg.device)
@@ -186,6 +191,9 @@ def run_benchmark(cfg: DictConfig, seeds: list[int], budget: float, out_dir: str
         print(f"seed {seed}", flush=True)
         methods = make_methods(cfg, dataset, train, seed, budget, out_dir / "runs", device, names, pretrain_fraction)
         scores, recs = score_seed(methods, test, skills, seed, tolerance)
+        if score_train:
+            for name, mse in score_methods(methods, train[:score_train]).items():
+                scores[name]["train_mse"] = float(mse.mean())
         for name in names:
             per_seed[name].append({"seed": seed, "test_ids": list(test_ids), **scores[name]})
             if seed == seeds[0]:
@@ -216,12 +224,13 @@ def markdown_table(results: dict) -> str:
             return "—"
         if key == "code_size":
             return f"{stat['mean']:.0f}"
-        return f"{stat['mean']:.3g} ± {stat['std']:.2g}" if key == "mse" else f"{stat['mean']:.2f} ± {stat['std']:.2f}"
+        return f"{stat['mean']:.3g} ± {stat['std']:.2g}" if key.endswith("mse") else f"{stat['mean']:.2f} ± {stat['std']:.2f}"
 
-    head = ["method", "MSE", "P", "R", "F1", "NMI", "ARI", "segments", "code size"]
-    lines = [f"dataset `{results['dataset']}`: {len(results['train_ids'])} train / {len(results['test_ids'])} held-out "
-             f"trajectories; seeds {results['seeds']}; budget {results['budget_minutes']} min per learned run; "
-             f"sizes {results['sizes']}; boundary tolerance ±{results['tolerance']}", "",
+    head = ["method", "MSE", "train MSE", "P", "R", "F1", "NMI", "ARI", "segments", "code size"]
+    caption = (f"dataset `{results['dataset']}`: {len(results['train_ids'])} train / {len(results['test_ids'])} "
+               f"held-out trajectories; seeds {results['seeds']}; budget {results['budget_minutes']} min per learned "
+               f"run; sizes {results['sizes']}; boundary tolerance ±{results['tolerance']}")
+    lines = [caption, "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, stats in results["summary"].items():
         keys = list(METRICS) + ["segments_per_trajectory", "code_size"]
@@ -238,6 +247,7 @@ def main() -> None:
     parser.add_argument("--tolerance", type=int, default=2, help="boundary match tolerance (steps)")
     parser.add_argument("--max-test", type=int, default=None, help="score only the first N held-out trajectories")
     parser.add_argument("--pretrain-fraction", type=float, default=0.3, help="share of TVI's budget for π pretraining")
+    parser.add_argument("--score-train", type=int, default=0, help="also score the first N training trajectories")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     args, overrides = parser.parse_known_args()
     if args.threads:
@@ -246,7 +256,8 @@ def main() -> None:
         print(f"note: {len(args.seeds)} seed(s); the tables in docs/results.md use at least 3", file=sys.stderr)
     cfg = compose_config(overrides)
     results = run_benchmark(cfg, args.seeds, args.budget, args.out, names=args.methods, tolerance=args.tolerance,
-                            max_test=args.max_test, pretrain_fraction=args.pretrain_fraction)
+                            max_test=args.max_test, pretrain_fraction=args.pretrain_fraction,
+                            score_train=args.score_train)
     print(markdown_table(results))
     print(f"results in {args.out}")
 

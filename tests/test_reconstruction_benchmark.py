@@ -35,7 +35,7 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path, objec
     out = tmp_path_factory.mktemp("recon")
     bench = load_benchmark()
     cfg = bench.compose_config([*TINY, f"data.root={out / 'datasets'}", "device=cpu"])
-    return bench.run_benchmark(cfg, [0, 1], budget=0.02, out_dir=out / "bench"), out / "bench", bench
+    return bench.run_benchmark(cfg, [0, 1], budget=0.02, out_dir=out / "bench", score_train=3), out / "bench", bench
 
 
 def test_same_trajectories_for_every_method(results) -> None:
@@ -57,6 +57,7 @@ def test_summary_values(results) -> None:
     s = res["summary"]
     for name, stats in s.items():
         assert math.isfinite(stats["mse"]["mean"]) and stats["mse"]["n"] == 2
+        assert math.isfinite(stats["train_mse"]["mean"]) and stats["train_mse"]["n"] == 2
     # segmenting methods have boundary and cluster scores; flat ones do not
     for name in ("tvi", "hdmp[acceleration]", "hdmp[combined]"):
         for key in ("boundary_f1", "boundary_precision", "boundary_recall", "nmi", "ari"):

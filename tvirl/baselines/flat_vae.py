@@ -79,7 +79,7 @@ class FlatVAE(PolicyRollout):
         self.state_dim_ = state_dim
         return self.loss
 
-    def fit(self, train_trajectories: Sequence[np.ndarray]) -> "FlatVAE":
+    def fit(self, train_trajectories: Sequence[np.ndarray]) -> FlatVAE:
         """Train on [T, D] state arrays (stored in a temporary dataset for the batcher)."""
         trajs = check_trajectories(train_trajectories, "train trajectory", self.min_length)
         source = SourceData(
@@ -91,7 +91,7 @@ class FlatVAE(PolicyRollout):
             dataset = DemonstrationDataset.from_source_data("train", source, {"source": "memory"}, root=root)
             return self.fit_dataset(dataset)
 
-    def fit_dataset(self, dataset: DemonstrationDataset, split: str = "train") -> "FlatVAE":
+    def fit_dataset(self, dataset: DemonstrationDataset, split: str = "train") -> FlatVAE:
         """Train on a stored dataset's split (actions must be state differences)."""
         meta = dataset.metadata
         if meta["observation_dim"] != meta["action_dim"]:

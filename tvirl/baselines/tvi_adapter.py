@@ -109,7 +109,7 @@ class TVIReconstruction(PolicyRollout):
         self.device, self.batch_size = torch.device(device), batch_size
         self.state_dim_ = state_dim
 
-    def fit(self, train_trajectories: Sequence[np.ndarray]) -> "TVIReconstruction":
+    def fit(self, train_trajectories: Sequence[np.ndarray]) -> TVIReconstruction:
         """Validate the training data's dims; the model is already trained."""
         super().fit(train_trajectories)
         action_dim = self.low_level.action_dim
