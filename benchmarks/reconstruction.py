@@ -109,7 +109,7 @@ def make_methods(cfg: DictConfig, dataset: DemonstrationDataset, train: list[np.
             method = FlatVAE(hidden=cfg.model.hidden_size, layers=cfg.model.num_layers, z_dim=cfg.model.z_dim,
                              kl_weight=cfg.loss.pretrain_kl_weight, lr=cfg.optim.lr, grad_clip=cfg.optim.grad_clip,
                              batch_size=cfg.train.batch_size, epochs=cfg.train.pretrain_epochs + cfg.train.joint_epochs,
-                             max_minutes=budget, seed=seed,
+                             max_minutes=budget, seed=seed, min_scale=cfg.model.min_scale,
                              device=device).fit_dataset(dataset)
             print(f"  flat_vae: {method.epochs_done_} epochs, {len(method.history_)} updates", flush=True)
         elif name.startswith("flat_dmp["):

@@ -41,6 +41,7 @@ def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
         "num_tasks": meta["num_tasks"] if meta["num_tasks"] > 1 else 0,
         "min_length": int(min_length),
         "max_length": None if max_length is None else int(max_length),
+        "min_scale": float(cfg.model.min_scale),
     }
 
 
