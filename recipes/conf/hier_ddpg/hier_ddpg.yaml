@@ -1,0 +1,83 @@
+# python recipes/hier_ddpg.py method=<tvi|flat_rl|flat_il|hrl|hrl_init> env.task=<Task> [checkpoint=<TVI run>]
+#   [train=smoke] [key=value ...]   (train=<name> merges conf/hier_ddpg/train/<name>.yaml first)
+defaults:
+  - _self_
+  - train: default           # conf/hier_ddpg/train/<name>.yaml (smoke: the pipeline in < 2 min)
+
+method: tvi
+checkpoint: null             # TVI run dir or checkpoint.pt: required by tvi; gives every method its sizes,
+                             # normalisation and (flat_il, hrl_init) demonstrations
+data:                        # demonstrations (flat_il, hrl_init) in conf/data/robosuite.yaml's layout;
+  path: null                 # null: the checkpoint's dataset (and its normalisation statistics)
+  source: robosuite
+  name: robosuite_demos
+  root: null
+  params: {strict: true, obs_keys: [joint_pos, gripper], context_keys: [robot_state, object_state],
+           use_actions: true, filter_key: null, train_filter: train, test_filter: valid}
+  preprocessing:
+    - {name: rescale_gripper, dims: [-1]}
+    - {name: normalize}
+    - {name: state_difference_actions}
+  split: {test_fraction: 0.1, seed: 0}
+  rebuild: false
+env:
+  task: Lift
+  robot: Sawyer
+  max_steps: 500             # episode length; reaching it truncates (bootstrapped), never terminates
+  reward_shaping: true
+  max_joint_velocity: 1.0    # rad/s at command 1
+  control_freq: 20           # Hz; must match the demonstrations' frame rate
+  gripper_step: 0.1          # gripper-value change per step that maps to command 1 (only its sign acts)
+model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods)
+  hidden_size: 128           # paper: 8-layer LSTMs, 128 units, z of 64
+  num_layers: 8
+  z_dim: 64
+  option_length: [10, 26]
+critic:
+  hidden_size: 256
+  num_layers: 2
+collector:
+  total_frames: 100000       # env-step budget
+  frames_per_batch: 500
+  warmup_frames: 2000        # frames collected (with the exploring policy) before the first update
+  num_workers: 1             # >1: MultiSyncCollector, one process per env
+replay_buffer:
+  size: 1000000
+  batch_size: 64             # DDPG paper
+optim:
+  actor_lr: 1.0e-4           # DDPG paper
+  critic_lr: 1.0e-3
+  critic_weight_decay: 1.0e-2
+  updates_per_frame: 1.0     # gradient steps per collected frame
+  grad_clip: 10.0
+loss:
+  gamma: 0.99
+  tau: 0.001                 # SoftUpdate: target <- (1 - tau) target + tau online
+  loss_function: l2
+exploration:                 # Ornstein-Uhlenbeck on the env command (DDPG paper: theta 0.15, sigma 0.2)
+  theta: 0.15
+  sigma: 0.2
+  dt: 1.0
+  eps_init: 1.0              # noise scale, annealed linearly to eps_end over annealing_frames
+  eps_end: 1.0
+  annealing_frames: 1000000
+bc:                          # behaviour cloning (flat_il; hrl_init's low level)
+  updates: 2000
+  batch_size: 16
+  lr: 1.0e-3
+eval:
+  episodes: 10               # paper: 100
+  every_frames: 10000
+  seed: 10000                # episode i starts from seed + i (the same states for every method)
+checkpoint_every_frames: 10000
+seed: 0
+device: auto
+threads: null
+resume: false                # continue run_dir from its last state (replay buffer, step count, optimisers)
+run_dir: outputs/hier_ddpg/${env.task}/${method}/seed${seed}
+hydra:
+  run:
+    dir: ${run_dir}
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,3 @@
+# @package _global_
+# The settings of conf/hier_ddpg.yaml as they are.
+{}

@@ -1,0 +1,160 @@
+"""Fine-tune learned skills with DDPG on a robosuite task, or train the paper's RL baselines.
+
+    python recipes/hier_ddpg.py method=tvi checkpoint=outputs/tvi_offline/lift env.task=Lift
+    python recipes/hier_ddpg.py method=flat_rl env.task=Lift train=smoke
+    python recipes/hier_ddpg.py method=flat_il checkpoint=<TVI run>      # BC on its demos, then DDPG
+    python recipes/hier_ddpg.py run_dir=outputs/x resume=true            # continue an interrupted run
+
+Methods: tvi (η, π from the checkpoint), flat_rl, flat_il, hrl (random η, π), hrl_init (π
+behaviour-cloned with z = 0, random η); see docs/hier_ddpg.md. Results: ``<run_dir>/metrics.json``
+(N seeded deterministic evaluation episodes every ``eval.every_frames``) and
+``<run_dir>/learning_curve.png``; ``<run_dir>/state.pt`` + ``replay_buffer/`` for ``resume=true``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from hier_ddpg_utils import (  # noqa: E402
+    check_config, env_factory, env_kwargs, env_signature, make_collector, make_device, make_exploration,
+    make_loss, make_models, make_optimizers, make_replay_buffer,
+)
+
+from tvirl.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from tvirl.envs import RobosuiteEnv  # noqa: E402
+from tvirl.rl import Evaluator  # noqa: E402
+from tvirl.rl.curves import plot_learning_curves  # noqa: E402
+
+
+@hydra.main(config_path="conf/hier_ddpg", config_name="hier_ddpg", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    try:
+        check_config(cfg)
+        run(cfg)
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
+        sys.exit(f"error: {err}")
+
+
+def run(cfg: DictConfig) -> None:
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = make_device(cfg.device)
+    run_dir = Path(cfg.run_dir)
+    state_path, buffer_dir, metrics_path = run_dir / "state.pt", run_dir / "replay_buffer", run_dir / "metrics.json"
+    if state_path.exists() and not cfg.resume:
+        raise FileExistsError(f"{state_path} exists: pass resume=true to continue, or another run_dir")
+    if cfg.resume and not state_path.exists():
+        raise FileNotFoundError(f"resume=true but {state_path} does not exist")
+
+    base_env = RobosuiteEnv(**env_kwargs(cfg))
+    models = make_models(cfg, env_signature(base_env, cfg), device)
+    actor = models.actor
+    env_fn = env_factory(cfg, models.joint_map, actor.make_tensordict_primer())
+    eval_env = env_fn(base=base_env)
+    policy = make_exploration(cfg, actor, eval_env.action_spec, device)
+    loss, target_updater = make_loss(cfg, models)
+    actor_optim, critic_optim = make_optimizers(cfg, loss)
+    buffer = make_replay_buffer(cfg, device)
+    evaluator = Evaluator(eval_env, cfg.eval.episodes, cfg.env.max_steps, cfg.eval.seed)
+    frames, history = 0, []
+    if cfg.resume:
+        state = load_checkpoint(state_path, device)
+        loss.load_state_dict(state["loss"])
+        policy.load_state_dict(state["policy"])
+        actor_optim.load_state_dict(state["actor_optim"])
+        critic_optim.load_state_dict(state["critic_optim"])
+        buffer.loads(buffer_dir)
+        frames, history = int(state["frames"]), list(state["history"])
+        torch.set_rng_state(state["rng"])
+        print(f"resumed {run_dir} at {frames} frames ({len(buffer)} transitions in the replay buffer)")
+    remaining = cfg.collector.total_frames - frames
+    if remaining < cfg.collector.frames_per_batch:
+        print(f"nothing left to do: {frames} of {cfg.collector.total_frames} frames done")
+        return
+    collector = make_collector(cfg, env_fn, policy, remaining)
+    collector.set_seed(cfg.seed + frames)
+    print(f"{cfg.method} on {cfg.env.task}: {cfg.collector.total_frames} frames, {cfg.collector.num_workers} "
+          f"worker(s), device {device}; model {models.info['model']}")
+
+    def save() -> None:
+        buffer.dumps(buffer_dir)
+        save_checkpoint({"loss": loss.state_dict(), "policy": policy.state_dict(),
+                         "actor_optim": actor_optim.state_dict(), "critic_optim": critic_optim.state_dict(),
+                         "frames": frames, "history": history, "rng": torch.get_rng_state(),
+                         "config": OmegaConf.to_container(cfg, resolve=True)}, state_path)
+
+    def record(train: dict) -> None:
+        history.append({"frames": frames, **train, **evaluator(actor)})
+        write_results(cfg, models.info, history, metrics_path, run_dir)
+        print(json.dumps(history[-1]))
+
+    if frames == 0:
+        record({})
+    next_eval = (frames // cfg.eval.every_frames + 1) * cfg.eval.every_frames
+    next_save = (frames // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
+    start, updates_done, train = time.time(), 0, {}
+    for data in collector:
+        data = data.reshape(-1)
+        buffer.extend(data.to(device))
+        frames += data.numel()
+        policy[-1].step(data.numel())
+        done = data.get(("next", "done")).squeeze(-1)
+        if done.any():
+            train["train/episode_reward"] = float(data.get(("next", "episode_reward"))[done].mean())
+        if frames >= cfg.collector.warmup_frames:
+            for _ in range(max(1, int(data.numel() * cfg.optim.updates_per_frame))):
+                losses = update(cfg, loss, buffer.sample().to(device), actor_optim, critic_optim)
+                target_updater.step()
+                updates_done += 1
+            train.update({k: float(v) for k, v in losses.items()})
+            collector.update_policy_weights_()
+        if frames >= next_eval or frames >= cfg.collector.total_frames:
+            train["train/fps"] = frames / max(time.time() - start, 1e-9)
+            train["train/updates"] = updates_done
+            record(dict(train))
+            next_eval += cfg.eval.every_frames
+        if frames >= next_save or frames >= cfg.collector.total_frames:
+            save()
+            next_save += cfg.checkpoint_every_frames
+    collector.shutdown()
+    eval_env.close()
+    print(f"results in {run_dir}")
+
+
+def update(cfg, loss, batch, actor_optim, critic_optim) -> dict:
+    """One DDPG step: both losses are backpropagated before either optimiser steps (the actor
+    loss reads a detached copy of the critic, the critic's target the target networks)."""
+    values = loss(batch)
+    actor_optim.zero_grad()
+    critic_optim.zero_grad()
+    (values["loss_value"] + values["loss_actor"]).backward()
+    for optim in (critic_optim, actor_optim):
+        params = [p for group in optim.param_groups for p in group["params"]]
+        torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
+        optim.step()
+    return {"train/loss_value": values["loss_value"].detach(), "train/loss_actor": values["loss_actor"].detach(),
+            "train/pred_value": values["pred_value"].detach().mean()}
+
+
+def write_results(cfg: DictConfig, info: dict, history: list[dict], path: Path, run_dir: Path) -> None:
+    final = history[-1]
+    metrics = {"method": cfg.method, "task": cfg.env.task, "seed": cfg.seed, "info": info,
+               "final": {k: final[k] for k in ("frames", "eval/reward", "eval/success_rate")}, "history": history}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(metrics, indent=1))
+    tmp.replace(path)
+    plot_learning_curves({cfg.method: [history]}, run_dir / "learning_curve.png", title=f"{cfg.env.task}: {cfg.method}")
+
+
+if __name__ == "__main__":
+    main()

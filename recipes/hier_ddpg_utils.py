@@ -1,0 +1,179 @@
+"""Factories of the hier_ddpg recipe: env, actors per method, critic, loss, collector, buffer."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import CatTensors, Compose, InitTracker, RewardSum, TensorDictPrimer, TransformedEnv
+from torchrl.modules import OrnsteinUhlenbeckProcessModule
+from torchrl.objectives import DDPGLoss, SoftUpdate
+
+from tvirl.data.sampler import TrajectoryBatcher
+from tvirl.data.storage import DemonstrationDataset, load_dataset
+from tvirl.envs import ACTION_DIM, TASKS, RobosuiteEnv, get_task
+from tvirl.modules import make_tvi_modules
+from tvirl.rl import (
+    PI_DELTA, DeterministicActor, EnvSignature, FlatActor, HierarchicalActor, JointSpaceMap,
+    PreviousStateDifference, behaviour_clone, check_dataset, load_tvi_init, make_critic,
+)
+
+METHODS = ("tvi", "flat_rl", "flat_il", "hrl", "hrl_init")
+HIERARCHICAL = ("tvi", "hrl", "hrl_init")
+
+
+def make_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Refuse unknown methods/tasks and missing inputs before anything is built."""
+    if cfg.method not in METHODS:
+        raise ValueError(f"unknown method {cfg.method!r}; expected one of {list(METHODS)}")
+    if cfg.env.task not in TASKS:
+        raise ValueError(f"unknown task {cfg.env.task!r}; expected one of {sorted(TASKS)}")
+    if cfg.method == "tvi" and not cfg.checkpoint:
+        raise ValueError("method=tvi needs checkpoint=<TVI run dir or checkpoint.pt>")
+    if cfg.method in ("flat_il", "hrl_init") and not (cfg.checkpoint or cfg.data.path):
+        raise ValueError(f"method={cfg.method} needs demonstrations: data=<data config> or a checkpoint=<TVI run> "
+                         "whose dataset is used")
+    if cfg.collector.frames_per_batch < 1 or cfg.collector.total_frames < cfg.collector.frames_per_batch:
+        raise ValueError("collector.total_frames must be >= collector.frames_per_batch >= 1")
+
+
+# ----------------------------------------------------------------------------- env
+def env_kwargs(cfg: DictConfig) -> dict:
+    e = cfg.env
+    return dict(task=e.task, robot=e.robot, max_steps=e.max_steps, reward_shaping=e.reward_shaping,
+                max_joint_velocity=e.max_joint_velocity, control_freq=e.control_freq)
+
+
+def env_signature(env: RobosuiteEnv, cfg: DictConfig) -> EnvSignature:
+    """What offline artefacts must match: the env's dims (context = robot + object state), task, rates."""
+    spec = env.observation_spec
+    context_dim = spec["robot_state"].shape[-1] + spec["object_state"].shape[-1]
+    return EnvSignature(cfg.env.task, get_task(cfg.env.task).task_id, spec["observation"].shape[-1], ACTION_DIM,
+                        context_dim, float(cfg.env.control_freq), float(cfg.env.max_joint_velocity),
+                        float(cfg.env.gripper_step))
+
+
+def make_env(kwargs: dict, joint_map: JointSpaceMap, primer: TensorDictPrimer, seed: int | None = None,
+             base: RobosuiteEnv | None = None) -> TransformedEnv:
+    """robosuite env in the dataset's units: normalised observation, ``context`` (robot + object
+    state), realised ``prev_action``, the actor's recurrent state primer, episode rewards."""
+    env = TransformedEnv(base if base is not None else RobosuiteEnv(**kwargs, seed=seed), Compose(
+        InitTracker(),
+        joint_map.observation_norm(),
+        CatTensors(["robot_state", "object_state"], "context", del_keys=False),
+        PreviousStateDifference(),
+        primer.clone(),
+        RewardSum(),
+    ))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def env_factory(cfg: DictConfig, joint_map: JointSpaceMap, primer: TensorDictPrimer, seed: int | None = None):
+    return functools.partial(make_env, env_kwargs(cfg), joint_map, primer, seed)
+
+
+# -------------------------------------------------------------------------- models
+@dataclass
+class Models:
+    actor: TensorDictModuleBase        # deterministic actor (step mode), writes "action"
+    critic: TensorDictModuleBase
+    joint_map: JointSpaceMap
+    dataset: DemonstrationDataset | None
+    info: dict
+
+
+def demo_dataset(cfg: DictConfig, tvi_dataset: DemonstrationDataset | None) -> DemonstrationDataset | None:
+    if cfg.data.path:
+        return load_dataset(OmegaConf.to_container(cfg.data, resolve=True))
+    return tvi_dataset
+
+
+def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Models:
+    """The method's actor (initialised as the method says) and a fresh critic; every method gets
+    the same sizes (the checkpoint's when one is given, else ``cfg.model``)."""
+    tvi = load_tvi_init(cfg.checkpoint, sig) if cfg.checkpoint else None
+    dataset = demo_dataset(cfg, tvi.dataset if tvi else None)
+    if tvi is not None:
+        joint_map, model = tvi.joint_map, dict(tvi.model)
+        if dataset is not tvi.dataset:
+            check_dataset(dataset, sig, "data")
+    else:
+        kw = dict(state_dim=sig.state_dim, control_freq=sig.control_freq,
+                  max_joint_velocity=sig.max_joint_velocity, gripper_step=sig.gripper_step)
+        joint_map = check_dataset(dataset, sig, "data") if dataset is not None else JointSpaceMap.identity(**kw)
+        min_len, max_len = cfg.model.option_length
+        model = dict(state_dim=sig.state_dim, action_dim=sig.action_dim, hidden=cfg.model.hidden_size,
+                     layers=cfg.model.num_layers, z_dim=cfg.model.z_dim, context_dim=sig.context_dim,
+                     num_tasks=0, min_length=int(min_len), max_length=None if max_len is None else int(max_len))
+    info = {"model": model, "normalisation": "dataset" if (tvi or dataset) else "identity"}
+    if cfg.method in HIERARCHICAL:
+        if cfg.method == "tvi":
+            eta, pi = tvi.eta, tvi.pi
+        else:
+            _, pi, eta = make_tvi_modules(**model, action_key=PI_DELTA)
+        actor = HierarchicalActor(eta, pi, joint_map)
+    else:
+        actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden=model["hidden"], layers=model["layers"],
+                          context_dim=model["context_dim"])
+    actor = actor.to(device)
+    if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:
+        batcher = TrajectoryBatcher(dataset, "train", cfg.bc.batch_size, None, seed=cfg.seed, device=device)
+        target, z_dim = (actor, None) if cfg.method == "flat_il" else (actor.low_level, model["z_dim"])
+        losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr, z_dim=z_dim)
+        info["bc_loss"] = [losses[0], losses[-1]]
+        print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
+    critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,
+                         hidden=cfg.critic.hidden_size, layers=cfg.critic.num_layers).to(device)
+    return Models(DeterministicActor(actor), critic, joint_map, dataset, info)
+
+
+def make_exploration(cfg: DictConfig, actor: TensorDictModuleBase, action_spec, device) -> TensorDictSequential:
+    """Actor + OU noise on the env command (the DDPG paper's θ=0.15, σ=0.2, dt=1)."""
+    x = cfg.exploration
+    ou = OrnsteinUhlenbeckProcessModule(spec=action_spec, theta=x.theta, sigma=x.sigma, dt=x.dt,
+                                        eps_init=x.eps_init, eps_end=x.eps_end,
+                                        annealing_num_steps=x.annealing_frames, device=device)
+    return TensorDictSequential(actor, ou)
+
+
+def make_loss(cfg: DictConfig, models: Models) -> tuple[DDPGLoss, SoftUpdate]:
+    """DDPG with target actor and critic (TD(0), bootstrapping through truncation, not termination)."""
+    loss = DDPGLoss(models.actor, models.critic, loss_function=cfg.loss.loss_function, delay_actor=True,
+                    delay_value=True)
+    loss.make_value_estimator(gamma=cfg.loss.gamma)
+    return loss, SoftUpdate(loss, tau=cfg.loss.tau)
+
+
+def make_optimizers(cfg: DictConfig, loss: DDPGLoss) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
+    o = cfg.optim
+    actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=o.actor_lr)
+    critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=o.critic_lr,
+                              weight_decay=o.critic_weight_decay)
+    return actor, critic
+
+
+def make_replay_buffer(cfg: DictConfig, device: torch.device) -> TensorDictReplayBuffer:
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size, device=device),
+                                  batch_size=cfg.replay_buffer.batch_size)
+
+
+def make_collector(cfg: DictConfig, env_fn, policy, frames: int):
+    """``Collector`` for one worker, ``MultiSyncCollector`` (one process per env) otherwise."""
+    common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=frames)
+    if cfg.collector.num_workers > 1:
+        return MultiSyncCollector([env_fn] * cfg.collector.num_workers, policy, **common)
+    return Collector(env_fn, policy, **common)

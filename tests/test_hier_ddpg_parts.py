@@ -1,0 +1,103 @@
+"""Downstream DDPG parts without robosuite: units map, TD targets through truncation, targets."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.objectives import DDPGLoss, SoftUpdate
+
+from tvirl.data.contract import Trajectory
+from tvirl.data.transforms import Normalize, RescaleGripper
+from tvirl.rl import DeltaToCommand, JointSpaceMap
+from tvirl.rl.normalization import ARM_DOF
+
+
+def fitted_preprocessing(rng: np.random.Generator) -> tuple[list[dict], np.ndarray]:
+    obs = rng.normal(size=(50, 8)) * 0.3
+    obs[:, -1] = rng.uniform(-0.9, 0.3, size=50)
+    traj = Trajectory(observation=obs.astype(np.float32), action=None, task=0, source="test")
+    rescale, norm = RescaleGripper(dims=[-1]), Normalize()
+    rescale.fit([traj])
+    norm.fit([rescale(traj)])
+    fitted = [rescale.config(), norm.config(), {"name": "state_difference_actions"}]
+    return fitted, norm(rescale(traj)).observation
+
+
+def test_joint_map_composes_the_fitted_preprocessing_and_derives_joint_velocities():
+    rng = np.random.default_rng(0)
+    fitted, expected = fitted_preprocessing(rng)
+    m = JointSpaceMap.from_preprocessing(fitted, state_dim=8, control_freq=20, max_joint_velocity=2.0)
+    # the raw observations are recovered from the normalised ones with the composed map
+    raw = torch.as_tensor(expected) * m.obs_scale + m.obs_loc
+    norm = m.observation_norm()
+    out = norm._apply_transform(raw)
+    assert torch.allclose(out, torch.as_tensor(expected), atol=1e-5)
+    # a joint velocity v (rad/s) is a per-step change v / control_freq rad, i.e. v / 20 / scale
+    v = torch.tensor([0.1, -0.2, 0.05, 0.0, 0.3, -0.1, 0.2])
+    delta = torch.zeros(8)
+    delta[:ARM_DOF] = v / 20.0 / m.obs_scale[:ARM_DOF]
+    command = DeltaToCommand(m, "delta")(TensorDict({"delta": delta}, []))["action"]
+    assert torch.allclose(torch.atanh(command[:ARM_DOF]) * 2.0, v, atol=1e-5)  # small signal: command = v / v_max
+    assert torch.allclose(m.command_to_delta(command), delta, atol=1e-4)
+    # gripper: a change of one gripper_step in the env's gripper value commands 1 before the tanh
+    assert math.isclose(float(m.gain[-1] * 0.1 / m.obs_scale[-1]), 1.0, rel_tol=1e-5)
+
+
+def test_joint_map_refuses_downsampled_datasets():
+    with pytest.raises(ValueError, match="downsample"):
+        JointSpaceMap.from_preprocessing([{"name": "downsample", "factor": 20}], state_dim=8, control_freq=20,
+                                         max_joint_velocity=1.0)
+
+
+class _Critic(nn.Module):
+    def forward(self, obs, action):
+        return (obs * 2.0).sum(-1, keepdim=True) + action.sum(-1, keepdim=True)
+
+
+def tiny_loss(gamma: float = 0.9) -> DDPGLoss:
+    actor = TensorDictModule(nn.Linear(2, 1), in_keys=["observation"], out_keys=["action"])
+    with torch.no_grad():
+        actor.module.weight.fill_(1.0)
+        actor.module.bias.zero_()
+    critic = TensorDictModule(_Critic(), in_keys=["observation", "action"], out_keys=["state_action_value"])
+    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss.make_value_estimator(gamma=gamma)
+    return loss
+
+
+def test_td_target_bootstraps_through_truncation_not_termination():
+    loss = tiny_loss(gamma=0.9)
+    obs = torch.tensor([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]])
+    nxt = torch.tensor([[1.0, 2.0], [3.0, 4.0], [0.5, 0.5]])
+    terminated = torch.tensor([[False], [True], [False]])
+    truncated = torch.tensor([[True], [False], [False]])
+    batch = TensorDict({
+        "observation": obs, "action": torch.zeros(3, 1),
+        "next": {"observation": nxt, "reward": torch.tensor([[1.0], [2.0], [3.0]]),
+                 "terminated": terminated, "truncated": truncated, "done": terminated | truncated},
+    }, [3])
+    target = loss.value_estimator.value_estimate(batch, target_params=loss._cached_target_params).squeeze(-1)
+    # Q'(s', mu'(s')) = 2 * sum(s') + sum(s') (actor: a = sum of s')
+    q_next = 3.0 * nxt.sum(-1)
+    expected = torch.tensor([1.0 + 0.9 * q_next[0], 2.0, 3.0 + 0.9 * q_next[2]])
+    assert torch.allclose(target, expected, atol=1e-5), (target, expected)
+
+
+def test_soft_update_moves_targets_by_tau():
+    loss = tiny_loss()
+    updater = SoftUpdate(loss, tau=0.25)
+    target_before = loss.target_actor_network_params.clone()
+    with torch.no_grad():
+        for p in loss.actor_network_params.values(True, True):
+            p.add_(1.0)
+    online = loss.actor_network_params.clone()
+    updater.step()
+    for key, value in loss.target_actor_network_params.items(True, True):
+        want = 0.75 * target_before[key] + 0.25 * online[key]
+        assert torch.allclose(value, want), key

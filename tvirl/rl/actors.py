@@ -1,0 +1,127 @@
+"""Deterministic recurrent actors for DDPG: the flat baseline and the TVI hierarchy (η → π).
+
+Both read the normalised ``observation``, the realised previous state difference
+``prev_action`` (see :class:`~tvirl.rl.transforms.PreviousStateDifference`) and, where the
+policy has one, the task ``context``; both write a normalised state difference and, through
+:class:`~tvirl.rl.normalization.DeltaToCommand`, the env command ``action`` in [-1, 1]. In
+step mode (collection, DDPG updates on transitions) the LSTM state is read from the
+tensordict and the new one written under ``"next"``, so the replay buffer stores every
+transition with the recurrent state it was acted from; under
+``torchrl.modules.set_recurrent_mode(True)`` whole ``[B, T]`` sequences run from a zero state
+(behaviour cloning on demonstrations).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import TensorDictPrimer
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from tvirl.modules import CarryOptionState, HighLevelPolicy, LowLevelPolicy
+from tvirl.modules import keys as K
+from tvirl.modules.recurrent import RecurrentCore
+from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
+
+FLAT_STATE = (("recurrent_state", "flat_h"), ("recurrent_state", "flat_c"))
+FLAT_DELTA = ("flat", "delta")
+PI_DELTA = ("pi", "delta")
+
+
+class FlatActor(TensorDictSequential):
+    """A causal LSTM over ``concat(s_t, a_{t-1}[, context])`` and a linear state-difference head.
+
+    The same core as π and η (:class:`~tvirl.modules.recurrent.RecurrentCore`), so flat and
+    hierarchical methods share sizes.
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        joint_map: JointSpaceMap,
+        *,
+        hidden: int = 128,
+        layers: int = 8,
+        context_dim: int = 0,
+        observation_key: NestedKey = K.OBSERVATION,
+        prev_action_key: NestedKey = K.PREV_ACTION,
+        context_key: NestedKey = K.CONTEXT,
+        action_key: NestedKey = K.ACTION,
+        mask_key: NestedKey | None = K.MASK,
+    ) -> None:
+        in_keys = [observation_key, prev_action_key] + ([context_key] if context_dim else [])
+        core = RecurrentCore(in_keys, state_dim + action_dim + context_dim, ("flat", "features"), FLAT_STATE,
+                             hidden_size=hidden, num_layers=layers, mask_key=mask_key)
+        head = TensorDictModule(nn.Linear(hidden, action_dim), in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
+        super().__init__(core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
+        self.delta_key, self.action_dim = FLAT_DELTA, action_dim
+
+    @property
+    def core(self) -> RecurrentCore:
+        return self.module[0]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        return self.core.make_tensordict_primer()
+
+
+class HierarchicalActor(TensorDictSequential):
+    """η picks (b_t, z_t), π maps z_t to a state difference, then the env command; the option
+    state (b, z, counter) is carried under ``"next"`` as in
+    :class:`~tvirl.modules.HierarchicalPolicy` (``prev_action`` comes from the env).
+
+    ``pi`` must write its action at :data:`PI_DELTA` (``make_tvi_modules(action_key=PI_DELTA)``).
+    """
+
+    def __init__(self, eta: HighLevelPolicy, pi: LowLevelPolicy, joint_map: JointSpaceMap,
+                 action_key: NestedKey = K.ACTION) -> None:
+        if pi.action_key != PI_DELTA:
+            raise ValueError(f"π must write its action at {PI_DELTA}, not {pi.action_key}")
+        carry = CarryOptionState(
+            action_key=pi.action_key, option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
+            option_steps_key=eta.option_steps_key, prev_action_key=pi.prev_action_key,
+            prev_b_key=eta.prev_b_key, prev_z_key=eta.prev_z_key,
+        )
+        super().__init__(eta, pi, DeltaToCommand(joint_map, pi.action_key, action_key), carry)
+        self.delta_key, self.action_dim = pi.action_key, pi.action_dim
+
+    @property
+    def high_level(self) -> HighLevelPolicy:
+        return self.module[0]
+
+    @property
+    def low_level(self) -> LowLevelPolicy:
+        return self.module[1]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """η's and π's LSTM states and the option state (all 0 after a reset)."""
+        eta, pi = self.high_level, self.low_level
+        specs = {}
+        for core in (eta.core, pi.core):
+            shape = (core.lstm.num_layers, core.lstm.hidden_size)
+            specs.update({key: Unbounded(shape=shape) for key in core.hidden_keys})
+        specs[eta.prev_z_key] = Unbounded(shape=(eta.z_dim,))
+        specs[eta.prev_b_key] = Unbounded(shape=(), dtype=torch.bool)
+        specs[eta.option_steps_key] = Unbounded(shape=(), dtype=torch.int64)
+        return TensorDictPrimer(Composite(specs), expand_specs=True)
+
+
+class DeterministicActor(TensorDictModuleBase):
+    """Runs ``actor`` under DETERMINISTIC interaction (greedy b, mean z, mean action), so a
+    collector's RANDOM mode only switches on the exploration module that follows it."""
+
+    def __init__(self, actor: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.actor = actor
+        self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return self.actor(tensordict)
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        return self.actor.make_tensordict_primer()

@@ -1,0 +1,60 @@
+"""Behaviour cloning of a recurrent actor on demonstrations (the ``flat_il`` and ``hrl_init``
+initialisations): masked MSE between the actor's state difference and the demonstrated one,
+on whole ``[B, T]`` trajectories run in recurrent mode from a zero state (exact, as online)."""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import set_recurrent_mode
+
+from tvirl.modules import keys as K
+from tvirl.modules.hierarchical import shift_in_time
+
+
+def prepare_demo_batch(batch: TensorDictBase, z_dim: int | None = None) -> TensorDictBase:
+    """Add a_{t-1} (``prev_action``) and, for π alone, a constant option z = 0."""
+    batch.set(K.PREV_ACTION, shift_in_time(batch.get(K.ACTION), batch.batch_dims - 1))
+    if z_dim is not None:
+        batch.set(K.OPTION_Z, batch.get(K.OBSERVATION).new_zeros(*batch.batch_size, z_dim))
+    return batch
+
+
+def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch: TensorDictBase) -> torch.Tensor:
+    """Masked mean squared error of the actor's state difference against the demonstration."""
+    with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = actor(batch.clone(False))
+    error = (out.get(delta_key) - batch.get(K.ACTION)).pow(2).mean(-1)
+    mask = batch.get(K.MASK).to(error.dtype)
+    return (error * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def behaviour_clone(
+    actor: torch.nn.Module,
+    delta_key,
+    batches: Iterable[TensorDictBase],
+    *,
+    updates: int,
+    lr: float,
+    z_dim: int | None = None,
+    grad_clip: float = 10.0,
+) -> list[float]:
+    """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
+    :class:`~tvirl.data.sampler.TrajectoryBatcher`); returns the losses."""
+    params = [p for p in actor.parameters() if p.requires_grad]
+    optim = torch.optim.Adam(params, lr=lr)
+    losses: list[float] = []
+    while len(losses) < updates:
+        for batch in batches:
+            loss = bc_loss(actor, delta_key, prepare_demo_batch(batch, z_dim))
+            optim.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, grad_clip)
+            optim.step()
+            losses.append(loss.item())
+            if len(losses) >= updates:
+                break
+    return losses

@@ -1,0 +1,124 @@
+"""Units adapter between the offline dataset and the robosuite env.
+
+TVI modules work in the dataset's units: the observation went through the fitted
+preprocessing (``rescale_gripper`` then ``normalize``) and actions are state differences
+``a_t = s_{t+1} - s_t`` in those normalised units. The env takes joint-velocity commands in
+[-1, 1]. :class:`JointSpaceMap` holds the composed affine observation map and the
+state-difference → command gains derived from ``control_freq`` and ``max_joint_velocity``:
+
+* arm joint j:  Δq_j = a_j · σ_j  (rad per step),  v_j = Δq_j · control_freq  (rad/s),
+  command_j = v_j / max_joint_velocity, i.e. ``gain_j = σ_j · control_freq / max_joint_velocity``;
+* gripper:      Δg = a_g · σ_g · (high − low) / 2 (change of the env's gripper value per step),
+  command_g = Δg / ``gripper_step`` (robosuite's gripper driver only uses the command's sign).
+
+Every actor ends with :class:`DeltaToCommand` (``tanh(gain · a)``: linear for small steps,
+saturating smoothly at the env's bounds), so all methods act in the same units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs import ObservationNorm
+
+ARM_DOF = 7
+
+
+@dataclass(frozen=True)
+class JointSpaceMap:
+    """``normalised = (raw - obs_loc) / obs_scale``; ``command = tanh(gain * delta)``."""
+
+    obs_loc: torch.Tensor
+    obs_scale: torch.Tensor
+    gain: torch.Tensor
+
+    @classmethod
+    def from_preprocessing(
+        cls,
+        fitted: list[dict],
+        *,
+        state_dim: int,
+        control_freq: float,
+        max_joint_velocity: float,
+        gripper_step: float = 0.1,
+    ) -> "JointSpaceMap":
+        """Compose a dataset's fitted preprocessing list (its metadata ``preprocessing``).
+
+        Only ``rescale_gripper``, ``normalize`` (of ``observation``) and
+        ``state_difference_actions`` keep the env's step-by-step units; anything else (e.g.
+        ``downsample``) changes the time base and is refused.
+        """
+        loc = torch.zeros(state_dim, dtype=torch.float64)
+        scale = torch.ones(state_dim, dtype=torch.float64)  # normalised = (raw - loc) / scale
+        seen = set()
+        for spec in fitted:
+            name = spec.get("name")
+            if name == "rescale_gripper":
+                for d, low, high in zip(spec["dims"], spec["low"], spec["high"]):
+                    span = high - low if high - low > 1e-12 else 1.0
+                    # x' = 2 (x - low) / span - 1  <=>  x' = (x - (low + span / 2)) / (span / 2)
+                    loc[d], scale[d] = loc[d] + (low + span / 2) * scale[d], scale[d] * span / 2
+            elif name == "normalize":
+                if "observation" not in spec.get("fields", ["observation"]):
+                    continue
+                stats = spec["stats"]["observation"]
+                mean = torch.tensor(stats["mean"], dtype=torch.float64)
+                std = torch.tensor(stats["std"], dtype=torch.float64)
+                if mean.numel() != state_dim:
+                    raise ValueError(f"normalize stats have {mean.numel()} dims, the env state has {state_dim}")
+                loc, scale = loc + mean * scale, scale * std
+            elif name == "state_difference_actions":
+                pass
+            else:
+                raise ValueError(
+                    f"preprocessing step {name!r} changes the dataset's time base or units; the env "
+                    "runs one stored step per control step (expected only rescale_gripper, "
+                    "normalize, state_difference_actions)"
+                )
+            seen.add(name)
+        if fitted and "state_difference_actions" not in seen:
+            raise ValueError("the dataset's actions are not state differences (state_difference_actions)")
+        gain = scale * control_freq / max_joint_velocity
+        gain[ARM_DOF:] = scale[ARM_DOF:] / gripper_step
+        f32 = torch.get_default_dtype()
+        return cls(loc.to(f32), scale.to(f32), gain.to(f32))
+
+    @classmethod
+    def identity(
+        cls, *, state_dim: int, control_freq: float, max_joint_velocity: float, gripper_step: float = 0.1
+    ) -> "JointSpaceMap":
+        """Raw env units (no dataset): actions are raw state differences per step."""
+        return cls.from_preprocessing(
+            [], state_dim=state_dim, control_freq=control_freq,
+            max_joint_velocity=max_joint_velocity, gripper_step=gripper_step,
+        )
+
+    def observation_norm(self, key: NestedKey = "observation") -> ObservationNorm:
+        """The env transform that puts observations in the dataset's normalised units."""
+        return ObservationNorm(loc=self.obs_loc.clone(), scale=self.obs_scale.clone(), in_keys=[key],
+                               standard_normal=True)
+
+    def command_to_delta(self, command: torch.Tensor) -> torch.Tensor:
+        """Inverse of :class:`DeltaToCommand` (for demonstrations and tests)."""
+        command = command.clamp(-1 + 1e-6, 1 - 1e-6)
+        return torch.atanh(command) / self.gain.to(command)
+
+
+class _Tanh(nn.Module):
+    def __init__(self, gain: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("gain", gain.clone())
+
+    def forward(self, delta: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(delta * self.gain)
+
+
+class DeltaToCommand(TensorDictModule):
+    """Writes the env command ``action_key`` from a normalised state difference ``delta_key``."""
+
+    def __init__(self, joint_map: JointSpaceMap, delta_key: NestedKey, action_key: NestedKey = "action") -> None:
+        super().__init__(_Tanh(joint_map.gain), in_keys=[delta_key], out_keys=[action_key])
