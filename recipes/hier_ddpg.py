@@ -56,6 +56,7 @@ def run(cfg: DictConfig) -> None:
     if cfg.resume and not state_path.exists():
         raise FileNotFoundError(f"resume=true but {state_path} does not exist")
 
+    run_dir.mkdir(parents=True, exist_ok=True)
     base_env = RobosuiteEnv(**env_kwargs(cfg))
     models = make_models(cfg, env_signature(base_env, cfg), device)
     actor = models.actor

@@ -1,0 +1,142 @@
+"""The hier_ddpg recipe on robosuite Lift: TVI checkpoint loading, every method's smoke run,
+resume, and the errors for bad input. A tiny TVI checkpoint is trained once per session on
+three recorded scripted-expert Lift demonstrations."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from tvirl.checkpoint import load_tvi_modules
+from tvirl.envs import RobosuiteEnv, collect_demos
+from tvirl.modules import HierarchicalPolicy
+from tvirl.rl import PI_DELTA, DeterministicActor, HierarchicalActor, IncompatibleCheckpointError, load_tvi_init
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+from hier_ddpg import run  # noqa: E402
+from hier_ddpg_utils import check_config, env_kwargs, env_signature, make_env, make_replay_buffer  # noqa: E402
+from tvi_utils import make_dataset, make_trainer  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tvi_run(tmp_path_factory) -> Path:
+    """A TVI run dir trained (tiny sizes, a few updates) on 3 recorded Lift demonstrations."""
+    root = tmp_path_factory.mktemp("tvi")
+    os.environ["TVIRL_DATA_ROOT"] = str(root / "datasets")
+    demos = root / "lift.hdf5"
+    collect_demos("Lift", 3, str(demos), seed=0, progress=False, env_kwargs={"max_steps": 200})
+    overrides = ["data=robosuite", f"data.path={demos}", "data.split.test_fraction=0.34", "train=smoke",
+                 "train.batches_per_epoch=2", "train.batch_size=2", "model.hidden_size=8", "model.z_dim=4",
+                 "model.option_length=[3,6]", "logger.backend=", f"run_dir={root / 'run'}"]
+    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
+        cfg = compose("tvi_offline", overrides=overrides)
+    trainer, _ = make_trainer(cfg, make_dataset(cfg), root / "run", torch.device("cpu"))
+    trainer.progress = False
+    trainer.fit()
+    return root / "run"
+
+
+def ddpg_config(run_dir: Path, *overrides: str):
+    with initialize_config_dir(config_dir=str(RECIPES / "conf" / "hier_ddpg"), version_base="1.3"):
+        return compose("hier_ddpg", overrides=["train=smoke", f"run_dir={run_dir}", *overrides])
+
+
+def test_tvi_checkpoint_gives_the_offline_models_actions(tvi_run: Path):
+    cfg = ddpg_config(tvi_run.parent / "unused", "method=tvi", f"checkpoint={tvi_run}")
+    base = RobosuiteEnv(**env_kwargs(cfg))
+    init = load_tvi_init(tvi_run, env_signature(base, cfg))
+    actor = DeterministicActor(HierarchicalActor(init.eta, init.pi, init.joint_map))
+    env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), seed=3, base=base)
+    with torch.no_grad():
+        rollout = env.rollout(6, actor)
+    obs = rollout["observation"]
+    # the env feeds the realised normalised state difference as a_{t-1}, and the LSTM state is carried
+    assert torch.equal(rollout["prev_action"][0], torch.zeros(8))
+    assert torch.allclose(rollout["prev_action"][1:], obs[1:] - obs[:-1], atol=1e-6)
+    for key in (("recurrent_state", "pi_h"), ("recurrent_state", "eta_c")):
+        assert torch.equal(rollout[key][1:], rollout["next", key][:-1])
+        assert rollout[key][1:].abs().sum() > 0
+    # the offline model (load_tvi_modules + HierarchicalPolicy) on the same inputs, step by step
+    (_, pi0, eta0), _ = load_tvi_modules(tvi_run)
+    offline = HierarchicalPolicy(eta0, pi0)
+    carried = rollout[0].select(("option", "prev_z"), ("option", "prev_b"), ("option", "steps"), "recurrent_state")
+    assert all(v.float().abs().sum() == 0 for v in carried.values(True, True))  # the primer's zeros
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for t in range(rollout.shape[0]):
+            step = rollout[t].select("observation", "context", "prev_action").update(carried)
+            out = offline(step)
+            assert torch.allclose(out["action"], rollout[t][PI_DELTA], atol=1e-6), t
+            assert torch.equal(out["option", "b"], rollout[t]["option", "b"])
+            carried = out["next"].exclude("prev_action")
+    env.close()
+
+
+@pytest.mark.parametrize("method", ["tvi", "flat_rl", "flat_il", "hrl", "hrl_init"])
+def test_smoke_run_writes_metrics_and_curve(tvi_run: Path, tmp_path: Path, method: str):
+    run_dir = tmp_path / method
+    run(ddpg_config(run_dir, f"method={method}", f"checkpoint={tvi_run}"))
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert [h["frames"] for h in metrics["history"]] == [0, 40, 80]
+    assert metrics["final"]["frames"] == 80 and 0.0 <= metrics["final"]["eval/success_rate"] <= 1.0
+    assert metrics["history"][-1]["train/updates"] == 20  # 0.25 updates per frame after 40 warm-up frames
+    assert all(torch.isfinite(torch.tensor(h["eval/reward"])) for h in metrics["history"])
+    assert metrics["info"]["model"]["hidden"] == 8  # every method takes the checkpoint's sizes
+    assert (run_dir / "learning_curve.png").stat().st_size > 0
+    if method in ("flat_il", "hrl_init"):
+        first, last = metrics["info"]["bc_loss"]
+        assert last < first
+
+
+def test_resume_continues_with_buffer_and_step_count(tvi_run: Path, tmp_path: Path):
+    run_dir = tmp_path / "resumed"
+    run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=40", "eval.every_frames=40"))
+    with pytest.raises(FileExistsError, match="resume=true"):
+        run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=80"))
+    run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=80", "eval.every_frames=40", "resume=true"))
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert [h["frames"] for h in metrics["history"]] == [0, 40, 80]
+    state = torch.load(run_dir / "state.pt", weights_only=True)
+    assert state["frames"] == 80
+    cfg = ddpg_config(run_dir, "method=flat_rl")
+    buffer = make_replay_buffer(cfg, torch.device("cpu"))
+    buffer.loads(run_dir / "replay_buffer")
+    assert len(buffer) == 80  # 40 restored + 40 collected after resuming
+
+
+def test_bad_input_fails_before_training(tvi_run: Path, tmp_path: Path):
+    with pytest.raises(ValueError, match="unknown method 'ddqn'"):
+        run_checked(ddpg_config(tmp_path / "a", "method=ddqn"))
+    with pytest.raises(ValueError, match="unknown task 'Lifts'"):
+        run_checked(ddpg_config(tmp_path / "b", "env.task=Lifts"))
+    with pytest.raises(ValueError, match="method=tvi needs checkpoint"):
+        run_checked(ddpg_config(tmp_path / "c", "method=tvi"))
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        run_checked(ddpg_config(tmp_path / "d", "method=tvi", f"checkpoint={tmp_path / 'nope'}"))
+    with pytest.raises(IncompatibleCheckpointError, match="context_dim"):  # Lift skills on PickPlaceCan
+        run_checked(ddpg_config(tmp_path / "e", "method=tvi", f"checkpoint={tvi_run}", "env.task=PickPlaceCan"))
+    with pytest.raises(IncompatibleCheckpointError, match="control_freq"):
+        run_checked(ddpg_config(tmp_path / "f", "method=tvi", f"checkpoint={tvi_run}", "env.control_freq=10"))
+    assert not any((tmp_path / d / "state.pt").exists() for d in "abcdef")
+
+
+def run_checked(cfg) -> None:
+    check_config(cfg)
+    run(cfg)
+
+
+def test_cli_reports_bad_input(tmp_path: Path):
+    env = {**os.environ, "PYTHONPATH": str(RECIPES.parent), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, str(RECIPES / "hier_ddpg.py"), "train=smoke", "method=ddqn",
+                           f"run_dir={tmp_path}"], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode != 0
+    assert "error: unknown method 'ddqn'; expected one of ['tvi', 'flat_rl', 'flat_il', 'hrl', 'hrl_init']" in done.stderr
