@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from pathlib import Path
-
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
@@ -14,6 +12,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import CatTensors, Compose, InitTracker, RewardSum, TensorDictPrimer, TransformedEnv
 from torchrl.modules import OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
@@ -175,5 +174,8 @@ def make_collector(cfg: DictConfig, env_fn, policy, frames: int):
     """``Collector`` for one worker, ``MultiSyncCollector`` (one process per env) otherwise."""
     common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=frames)
     if cfg.collector.num_workers > 1:
-        return MultiSyncCollector([env_fn] * cfg.collector.num_workers, policy, **common)
+        # workers keep their own copy of the weights and take new ones at update_policy_weights_()
+        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+        return MultiSyncCollector([env_fn] * cfg.collector.num_workers, policy, weight_sync_schemes=schemes,
+                                  **common)
     return Collector(env_fn, policy, **common)
