@@ -20,10 +20,10 @@ from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
-from hier_ddpg_utils import env_factory, make_collector, make_exploration  # noqa: E402
+from hier_ddpg_utils import env_factory, make_collector, make_exploration
 
-from tvirl.envs import RobosuiteEnv  # noqa: E402
-from tvirl.rl import DeterministicActor, FlatActor, JointSpaceMap  # noqa: E402
+from tvirl.envs import RobosuiteEnv
+from tvirl.rl import DeterministicActor, FlatActor, JointSpaceMap
 
 
 def config(args) -> OmegaConf:

@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tvirl.rl.curves import plot_learning_curves  # noqa: E402
+from tvirl.rl.curves import plot_learning_curves
 
 METHODS = ("flat_rl", "flat_il", "hrl", "hrl_init", "tvi")
 NAMES = {"flat_rl": "Flat RL", "flat_il": "Flat IL + RL", "hrl": "HRL", "hrl_init": "HRL with init", "tvi": "TVI (ours)"}
@@ -43,7 +43,7 @@ def run_cell(task: str, method: str, seed: int, args, extra: list[str]) -> dict 
         cmd.append("resume=true")
     print(" ".join(cmd), flush=True)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         print(f"FAILED {task}/{method}/seed{seed}:\n{done.stderr[-2000:]}", flush=True)
         return None

@@ -24,15 +24,24 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from hier_ddpg_utils import (  # noqa: E402
-    check_config, env_factory, env_kwargs, env_signature, make_collector, make_device, make_exploration,
-    make_loss, make_models, make_optimizers, make_replay_buffer,
+from hier_ddpg_utils import (
+    check_config,
+    env_factory,
+    env_kwargs,
+    env_signature,
+    make_collector,
+    make_device,
+    make_exploration,
+    make_loss,
+    make_models,
+    make_optimizers,
+    make_replay_buffer,
 )
 
-from tvirl.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
-from tvirl.envs import RobosuiteEnv  # noqa: E402
-from tvirl.rl import Evaluator  # noqa: E402
-from tvirl.rl.curves import plot_learning_curves  # noqa: E402
+from tvirl.checkpoint import load_checkpoint, save_checkpoint
+from tvirl.envs import RobosuiteEnv
+from tvirl.rl import Evaluator
+from tvirl.rl.curves import plot_learning_curves
 
 
 @hydra.main(config_path="conf/hier_ddpg", config_name="hier_ddpg", version_base="1.3")

@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import CatTensors, Compose, InitTracker, RewardSum, TensorDictPrimer, TransformedEnv
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    InitTracker,
+    RewardSum,
+    TensorDictPrimer,
+    TransformedEnv,
+)
 from torchrl.modules import OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import DDPGLoss, SoftUpdate
 from torchrl.weight_update import SharedMemWeightSyncScheme
@@ -19,8 +27,17 @@ from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.envs import ACTION_DIM, TASKS, RobosuiteEnv, get_task
 from tvirl.modules import make_tvi_modules
 from tvirl.rl import (
-    PI_DELTA, DeterministicActor, EnvSignature, FlatActor, HierarchicalActor, JointSpaceMap,
-    PreviousStateDifference, behaviour_clone, check_dataset, load_tvi_init, make_critic,
+    PI_DELTA,
+    DeterministicActor,
+    EnvSignature,
+    FlatActor,
+    HierarchicalActor,
+    JointSpaceMap,
+    PreviousStateDifference,
+    behaviour_clone,
+    check_dataset,
+    load_tvi_init,
+    make_critic,
 )
 
 METHODS = ("tvi", "flat_rl", "flat_il", "hrl", "hrl_init")
@@ -51,8 +68,8 @@ def check_config(cfg: DictConfig) -> None:
 # ----------------------------------------------------------------------------- env
 def env_kwargs(cfg: DictConfig) -> dict:
     e = cfg.env
-    return dict(task=e.task, robot=e.robot, max_steps=e.max_steps, reward_shaping=e.reward_shaping,
-                max_joint_velocity=e.max_joint_velocity, control_freq=e.control_freq)
+    return {"task": e.task, "robot": e.robot, "max_steps": e.max_steps, "reward_shaping": e.reward_shaping,
+                "max_joint_velocity": e.max_joint_velocity, "control_freq": e.control_freq}
 
 
 def env_signature(env: RobosuiteEnv, cfg: DictConfig) -> EnvSignature:
@@ -111,13 +128,13 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
         if dataset is not tvi.dataset:
             check_dataset(dataset, sig, "data")
     else:
-        kw = dict(state_dim=sig.state_dim, control_freq=sig.control_freq,
-                  max_joint_velocity=sig.max_joint_velocity, gripper_step=sig.gripper_step)
+        kw = {"state_dim": sig.state_dim, "control_freq": sig.control_freq,
+                  "max_joint_velocity": sig.max_joint_velocity, "gripper_step": sig.gripper_step}
         joint_map = check_dataset(dataset, sig, "data") if dataset is not None else JointSpaceMap.identity(**kw)
         min_len, max_len = cfg.model.option_length
-        model = dict(state_dim=sig.state_dim, action_dim=sig.action_dim, hidden=cfg.model.hidden_size,
-                     layers=cfg.model.num_layers, z_dim=cfg.model.z_dim, context_dim=sig.context_dim,
-                     num_tasks=0, min_length=int(min_len), max_length=None if max_len is None else int(max_len))
+        model = {"state_dim": sig.state_dim, "action_dim": sig.action_dim, "hidden": cfg.model.hidden_size,
+                     "layers": cfg.model.num_layers, "z_dim": cfg.model.z_dim, "context_dim": sig.context_dim,
+                     "num_tasks": 0, "min_length": int(min_len), "max_length": None if max_len is None else int(max_len)}
     info = {"model": model, "normalisation": "dataset" if (tvi or dataset) else "identity"}
     if cfg.method in HIERARCHICAL:
         if cfg.method == "tvi":
@@ -172,7 +189,7 @@ def make_replay_buffer(cfg: DictConfig, device: torch.device) -> TensorDictRepla
 
 def make_collector(cfg: DictConfig, env_fn, policy, frames: int):
     """``Collector`` for one worker, ``MultiSyncCollector`` (one process per env) otherwise."""
-    common = dict(frames_per_batch=cfg.collector.frames_per_batch, total_frames=frames)
+    common = {"frames_per_batch": cfg.collector.frames_per_batch, "total_frames": frames}
     if cfg.collector.num_workers > 1:
         # workers keep their own copy of the weights and take new ones at update_policy_weights_()
         schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}

@@ -18,14 +18,26 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tvirl.checkpoint import load_tvi_modules
 from tvirl.envs import RobosuiteEnv, collect_demos
 from tvirl.modules import HierarchicalPolicy
-from tvirl.rl import PI_DELTA, DeterministicActor, HierarchicalActor, IncompatibleCheckpointError, load_tvi_init
+from tvirl.rl import (
+    PI_DELTA,
+    DeterministicActor,
+    HierarchicalActor,
+    IncompatibleCheckpointError,
+    load_tvi_init,
+)
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
-from hier_ddpg import run  # noqa: E402
-from hier_ddpg_utils import check_config, env_kwargs, env_signature, make_env, make_replay_buffer  # noqa: E402
-from tvi_utils import make_dataset, make_trainer  # noqa: E402
+from hier_ddpg import run
+from hier_ddpg_utils import (
+    check_config,
+    env_kwargs,
+    env_signature,
+    make_env,
+    make_replay_buffer,
+)
+from tvi_utils import make_dataset, make_trainer
 
 
 @pytest.fixture(scope="session")
@@ -137,6 +149,6 @@ def run_checked(cfg) -> None:
 def test_cli_reports_bad_input(tmp_path: Path):
     env = {**os.environ, "PYTHONPATH": str(RECIPES.parent), "OMP_NUM_THREADS": "1"}
     done = subprocess.run([sys.executable, str(RECIPES / "hier_ddpg.py"), "train=smoke", "method=ddqn",
-                           f"run_dir={tmp_path}"], capture_output=True, text=True, env=env, timeout=300)
+                           f"run_dir={tmp_path}"], capture_output=True, text=True, env=env, timeout=300, check=False)
     assert done.returncode != 0
     assert "error: unknown method 'ddqn'; expected one of ['tvi', 'flat_rl', 'flat_il', 'hrl', 'hrl_init']" in done.stderr

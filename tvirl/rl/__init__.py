@@ -1,10 +1,22 @@
 """Downstream RL with learned skills: units adapters, actors, critics, initialisations, evaluation."""
 
-from tvirl.rl.actors import FLAT_DELTA, PI_DELTA, DeterministicActor, FlatActor, HierarchicalActor
+from tvirl.rl.actors import (
+    FLAT_DELTA,
+    PI_DELTA,
+    DeterministicActor,
+    FlatActor,
+    HierarchicalActor,
+)
 from tvirl.rl.bc import bc_loss, behaviour_clone, prepare_demo_batch
 from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator
-from tvirl.rl.init import EnvSignature, IncompatibleCheckpointError, TVIInit, check_dataset, load_tvi_init
+from tvirl.rl.init import (
+    EnvSignature,
+    IncompatibleCheckpointError,
+    TVIInit,
+    check_dataset,
+    load_tvi_init,
+)
 from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
 from tvirl.rl.transforms import PreviousStateDifference
 

@@ -4,7 +4,7 @@ on whole ``[B, T]`` trajectories run in recurrent mode from a zero state (exact,
 
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import torch
 from tensordict import TensorDictBase

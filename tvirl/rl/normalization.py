@@ -45,7 +45,7 @@ class JointSpaceMap:
         control_freq: float,
         max_joint_velocity: float,
         gripper_step: float = 0.1,
-    ) -> "JointSpaceMap":
+    ) -> JointSpaceMap:
         """Compose a dataset's fitted preprocessing list (its metadata ``preprocessing``).
 
         Only ``rescale_gripper``, ``normalize`` (of ``observation``) and
@@ -90,7 +90,7 @@ class JointSpaceMap:
     @classmethod
     def identity(
         cls, *, state_dim: int, control_freq: float, max_joint_velocity: float, gripper_step: float = 0.1
-    ) -> "JointSpaceMap":
+    ) -> JointSpaceMap:
         """Raw env units (no dataset): actions are raw state differences per step."""
         return cls.from_preprocessing(
             [], state_dim=state_dim, control_freq=control_freq,
