@@ -76,7 +76,7 @@ def run(cfg: DictConfig) -> None:
     actor_optim, critic_optim = make_optimizers(cfg, loss)
     buffer = make_replay_buffer(cfg, device)
     evaluator = Evaluator(eval_env, cfg.eval.episodes, cfg.env.max_steps, cfg.eval.seed)
-    frames, history = 0, []
+    frames, history, updates_done = 0, [], 0
     if cfg.resume:
         state = load_checkpoint(state_path, device)
         loss.load_state_dict(state["loss"])
@@ -85,6 +85,7 @@ def run(cfg: DictConfig) -> None:
         critic_optim.load_state_dict(state["critic_optim"])
         buffer.loads(buffer_dir)
         frames, history = int(state["frames"]), list(state["history"])
+        updates_done = int(state.get("updates", 0))
         torch.set_rng_state(state["rng"])
         print(f"resumed {run_dir} at {frames} frames ({len(buffer)} transitions in the replay buffer)")
     remaining = cfg.collector.total_frames - frames
@@ -100,7 +101,7 @@ def run(cfg: DictConfig) -> None:
         buffer.dumps(buffer_dir)
         save_checkpoint({"loss": loss.state_dict(), "policy": policy.state_dict(),
                          "actor_optim": actor_optim.state_dict(), "critic_optim": critic_optim.state_dict(),
-                         "frames": frames, "history": history, "rng": torch.get_rng_state(),
+                         "frames": frames, "updates": updates_done, "history": history, "rng": torch.get_rng_state(),
                          "config": OmegaConf.to_container(cfg, resolve=True)}, state_path)
 
     def record(train: dict) -> None:
@@ -112,7 +113,7 @@ def run(cfg: DictConfig) -> None:
         record({})
     next_eval = (frames // cfg.eval.every_frames + 1) * cfg.eval.every_frames
     next_save = (frames // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
-    start, updates_done, train = time.time(), 0, {}
+    start, train = time.time(), {}
     for data in collector:
         data = data.reshape(-1)
         buffer.extend(data.to(device))
@@ -123,7 +124,8 @@ def run(cfg: DictConfig) -> None:
             train["train/episode_reward"] = float(data.get(("next", "episode_reward"))[done].mean())
         if frames >= cfg.collector.warmup_frames:
             for _ in range(max(1, int(data.numel() * cfg.optim.updates_per_frame))):
-                losses = update(cfg, loss, buffer.sample().to(device), actor_optim, critic_optim)
+                train_actor = updates_done >= cfg.optim.actor_warmup_updates
+                losses = update(cfg, loss, buffer.sample().to(device), actor_optim, critic_optim, train_actor)
                 target_updater.step()
                 updates_done += 1
             train.update({k: float(v) for k, v in losses.items()})
@@ -141,14 +143,16 @@ def run(cfg: DictConfig) -> None:
     print(f"results in {run_dir}")
 
 
-def update(cfg, loss, batch, actor_optim, critic_optim) -> dict:
+def update(cfg, loss, batch, actor_optim, critic_optim, train_actor: bool = True) -> dict:
     """One DDPG step: both losses are backpropagated before either optimiser steps (the actor
-    loss reads a detached copy of the critic, the critic's target the target networks)."""
+    loss reads a detached copy of the critic, the critic's target the target networks). With
+    ``train_actor=False`` (critic warm-up) only the critic learns."""
     values = loss(batch)
     actor_optim.zero_grad()
     critic_optim.zero_grad()
-    (values["loss_value"] + values["loss_actor"]).backward()
-    for optim in (critic_optim, actor_optim):
+    total = values["loss_value"] + (values["loss_actor"] if train_actor else 0.0)
+    total.backward()
+    for optim in (critic_optim, actor_optim) if train_actor else (critic_optim,):
         params = [p for group in optim.param_groups for p in group["params"]]
         torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
         optim.step()

@@ -56,8 +56,12 @@ def test_joint_map_refuses_downsampled_datasets():
 
 
 class _Critic(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale = nn.Parameter(torch.ones(()))
+
     def forward(self, obs, action):
-        return (obs * 2.0).sum(-1, keepdim=True) + action.sum(-1, keepdim=True)
+        return self.scale * (obs * 2.0).sum(-1, keepdim=True) + action.sum(-1, keepdim=True)
 
 
 def tiny_loss(gamma: float = 0.9) -> DDPGLoss:
@@ -101,3 +105,30 @@ def test_soft_update_moves_targets_by_tau():
     for key, value in loss.target_actor_network_params.items(True, True):
         want = 0.75 * target_before[key] + 0.25 * online[key]
         assert torch.allclose(value, want), key
+
+
+def test_critic_warmup_updates_leave_the_actor_alone():
+    import sys
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+    from hier_ddpg import update
+
+    loss = tiny_loss()
+    actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=0.1)
+    critic_optim = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=0.1)
+    critic_before = loss.value_network_params.clone()
+    cfg = OmegaConf.create({"optim": {"grad_clip": 10.0}})
+    batch = TensorDict({"observation": torch.randn(4, 2), "action": torch.randn(4, 1),
+                        "next": {"observation": torch.randn(4, 2), "reward": torch.randn(4, 1),
+                                 "terminated": torch.zeros(4, 1, dtype=torch.bool),
+                                 "truncated": torch.zeros(4, 1, dtype=torch.bool),
+                                 "done": torch.zeros(4, 1, dtype=torch.bool)}}, [4])
+    before = loss.actor_network_params.clone()
+    update(cfg, loss, batch, actor_optim, critic_optim, train_actor=False)
+    assert all(torch.equal(v, before[k]) for k, v in loss.actor_network_params.items(True, True))
+    assert not all(torch.equal(v, critic_before[k]) for k, v in loss.value_network_params.items(True, True))
+    update(cfg, loss, batch, actor_optim, critic_optim, train_actor=True)
+    assert not all(torch.equal(v, before[k]) for k, v in loss.actor_network_params.items(True, True))

@@ -49,6 +49,7 @@ optim:
   critic_lr: 1.0e-3
   critic_weight_decay: 1.0e-2
   updates_per_frame: 1.0     # gradient steps per collected frame
+  actor_warmup_updates: 1000 # critic-only updates first, so an initialised actor is not moved by a random critic
   grad_clip: 10.0
 loss:
   gamma: 0.99

@@ -19,6 +19,7 @@ replay_buffer:
   batch_size: 16
 optim:
   updates_per_frame: 0.25
+  actor_warmup_updates: 5
 bc:
   updates: 10
   batch_size: 4
