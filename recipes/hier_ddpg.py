@@ -79,6 +79,11 @@ def run(cfg: DictConfig) -> None:
     frames, history, updates_done = 0, [], 0
     if cfg.resume:
         state = load_checkpoint(state_path, device)
+        for key in ("method", "checkpoint"):
+            if state["config"].get(key) != cfg.get(key):
+                raise ValueError(f"{state_path} was made with {key}={state['config'].get(key)!r}, not {cfg.get(key)!r}")
+        if state["config"]["env"] != OmegaConf.to_container(cfg.env, resolve=True):
+            raise ValueError(f"{state_path} was made with env {state['config']['env']}, not {dict(cfg.env)}")
         loss.load_state_dict(state["loss"])
         policy.load_state_dict(state["policy"])
         actor_optim.load_state_dict(state["actor_optim"])
@@ -113,7 +118,7 @@ def run(cfg: DictConfig) -> None:
         record({})
     next_eval = (frames // cfg.eval.every_frames + 1) * cfg.eval.every_frames
     next_save = (frames // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
-    start, train = time.time(), {}
+    start, start_frames, train = time.time(), frames, {}
     for data in collector:
         data = data.reshape(-1)
         buffer.extend(data.to(device))
@@ -131,7 +136,7 @@ def run(cfg: DictConfig) -> None:
             train.update({k: float(v) for k, v in losses.items()})
             collector.update_policy_weights_()
         if frames >= next_eval or frames >= cfg.collector.total_frames:
-            train["train/fps"] = frames / max(time.time() - start, 1e-9)
+            train["train/fps"] = (frames - start_frames) / max(time.time() - start, 1e-9)  # incl. updates, evals
             train["train/updates"] = updates_done
             record(dict(train))
             next_eval += cfg.eval.every_frames

@@ -114,6 +114,8 @@ def test_resume_continues_with_buffer_and_step_count(tvi_run: Path, tmp_path: Pa
     run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=40", "eval.every_frames=40"))
     with pytest.raises(FileExistsError, match="resume=true"):
         run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=80"))
+    with pytest.raises(ValueError, match="method='flat_rl', not 'hrl'"):
+        run(ddpg_config(run_dir, "method=hrl", "collector.total_frames=80", "resume=true"))
     run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=80", "eval.every_frames=40", "resume=true"))
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert [h["frames"] for h in metrics["history"]] == [0, 40, 80]
