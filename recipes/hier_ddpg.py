@@ -66,10 +66,10 @@ def run(cfg: DictConfig) -> None:
         raise FileNotFoundError(f"resume=true but {state_path} does not exist")
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    base_env = RobosuiteEnv(**env_kwargs(cfg))
+    base_env = RobosuiteEnv(**env_kwargs(cfg), seed=cfg.eval.seed)  # seeded from its first reset on
     models = make_models(cfg, env_signature(base_env, cfg), device)
     actor = models.actor
-    env_fn = env_factory(cfg, models.joint_map, actor.make_tensordict_primer())
+    env_fn = env_factory(cfg, models.joint_map, actor.make_tensordict_primer(), seed=cfg.seed)
     eval_env = env_fn(base=base_env)
     policy = make_exploration(cfg, actor, eval_env.action_spec, device)
     loss, target_updater = make_loss(cfg, models)
