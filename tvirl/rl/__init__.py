@@ -10,15 +10,15 @@ from tvirl.rl.actors import (
 from tvirl.rl.bc import bc_loss, behaviour_clone, prepare_demo_batch
 from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator
-from tvirl.rl.init import (
+from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
+from tvirl.rl.transforms import PreviousStateDifference
+from tvirl.rl.tvi_init import (
     EnvSignature,
     IncompatibleCheckpointError,
     TVIInit,
     check_dataset,
     load_tvi_init,
 )
-from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
-from tvirl.rl.transforms import PreviousStateDifference
 
 __all__ = [
     "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "FlatActor",
