@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 from tvirl.envs import (
     SKILL_IDS,
@@ -49,6 +49,20 @@ def test_specs_and_keys(lift_env):
     np.testing.assert_allclose(td["observation"][:7].numpy(), lift_env.suite_env.robots[0]._joint_positions, atol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def can_env():
+    env = RobosuiteEnv("PickPlaceCan", max_steps=400, seed=0)
+    yield env
+    env.close()
+
+
+def test_reset_observation_is_complete(can_env):
+    can_env.set_seed(0)
+    state = can_env.reset()["object_state"]
+    # Can_to_robot0_eef_pos, _quat, Can_pos, Can_quat: robosuite's own reset leaves the first 7 at 0
+    assert state.shape == (14,) and bool((state[:3] != 0).all()) and float(state[3:7].norm()) > 0.99
+
+
 def test_timeout_is_truncated_not_terminated(lift_env):
     lift_env.max_steps = 6
     try:
@@ -82,6 +96,12 @@ def test_set_seed_reproducible(lift_env):
         first.append((td["object_state"].clone(), td["observation"].clone()))
     assert torch.equal(first[0][0], first[1][0]) and torch.equal(first[0][1], first[1][1])
     assert not torch.allclose(first[0][0][:3], first[2][0][:3])  # cube placed elsewhere
+    # another instance (e.g. in a worker process) builds the same model: same seed, same episode
+    other = RobosuiteEnv("Lift", seed=7)
+    td = other.reset()
+    td = other.step(td.set("action", action))["next"]
+    other.close()
+    assert torch.equal(td["object_state"], first[0][0]) and torch.equal(td["observation"], first[0][1])
 
 
 def test_constant_action_moves_joints_at_commanded_rate(lift_env):
@@ -134,10 +154,8 @@ def test_lift_expert_succeeds_with_ordered_phases(lift_env):
         assert np.abs(ep.actions).max() <= 1.0
 
 
-def test_pick_place_can_expert_uses_all_phases():
-    env = RobosuiteEnv("PickPlaceCan", max_steps=400)
-    ep = run_episode(env, WaypointExpert(env), seed=0)
-    env.close()
+def test_pick_place_can_expert_uses_all_phases(can_env):
+    ep = run_episode(can_env, WaypointExpert(can_env), seed=0)
     assert ep.success
     _check_phases(ep.skill_id, list(SKILLS))
 
@@ -161,3 +179,19 @@ def test_offscreen_frames_to_gif(tmp_path):
 def test_frames_need_offscreen_renderer(lift_env):
     with pytest.raises(RuntimeError, match="offscreen=True"):
         lift_env.render_frame()
+
+
+def test_expert_aborts_when_the_object_is_lost(can_env):
+    expert = WaypointExpert(can_env)
+    can_env.set_seed(0)
+    td = can_env.reset()
+    while expert.phase < SKILL_IDS["transport"]:
+        td = step_mdp(can_env.step(expert(td)))
+    assert not expert.done and not expert.aborted
+    sim = can_env.suite_env.sim
+    joint = sim.model.get_joint_qpos_addr("Can_joint0")
+    sim.data.qpos[joint[0] : joint[0] + 3] += [0.0, 0.0, -0.3]  # the can falls out of the grasp
+    sim.forward()
+    expert(td)
+    assert expert.done and expert.aborted
+    assert torch.equal(td["action"][:7], torch.zeros(7))  # holds still instead of chasing it

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
+import torch
+from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.envs import TensorDictPrimer
-from torchrl.modules import ProbabilisticActor
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, set_recurrent_mode
 
 from tvirl.modules import keys as K
 from tvirl.modules.distributions import DiagonalNormal
@@ -15,7 +20,9 @@ from tvirl.modules.recurrent import RecurrentCore, SplitHead
 class LowLevelPolicy(ProbabilisticActor):
     """π: a causal LSTM over ``concat(s_t, a_{t-1}, z_t)`` and a diagonal Normal action head.
 
-    Reads ``observation_key``, ``prev_action_key`` (a_{t-1}, 0 at t = 0) and ``option_z_key``;
+    Reads ``observation_key``, ``prev_action_key`` (a_{t-1}, 0 at t = 0; not read with
+    ``use_prev_action=False``, which makes π(a_t | s_{≤t}, z_{≤t}) lean on z rather than on
+    the previous action) and ``option_z_key``;
     writes ``(<ns>, "features")``, ``(<ns>, "loc")``, ``(<ns>, "scale")``, then samples
     ``action_key`` with ``action_log_prob``. Step mode (default) carries the LSTM state in
     ``state_keys`` (written at ``("next", key)``; see :meth:`make_tensordict_primer`);
@@ -36,21 +43,19 @@ class LowLevelPolicy(ProbabilisticActor):
         action_key: NestedKey = K.ACTION,
         prev_action_key: NestedKey = K.PREV_ACTION,
         option_z_key: NestedKey = K.OPTION_Z,
-        mask_key: NestedKey | None = K.MASK,
         state_keys: tuple[NestedKey, NestedKey] = K.PI_STATE,
         namespace: str = "pi",
-        pack: bool = True,
+        use_prev_action: bool = True,
     ) -> None:
         ns = namespace
+        inputs = [observation_key, prev_action_key, option_z_key] if use_prev_action else [observation_key, option_z_key]
         core = RecurrentCore(
-            [observation_key, prev_action_key, option_z_key],
-            state_dim + action_dim + z_dim,
+            inputs,
+            state_dim + (action_dim if use_prev_action else 0) + z_dim,
             (ns, "features"),
             state_keys,
             hidden_size=hidden_size,
             num_layers=num_layers,
-            mask_key=mask_key,
-            pack=pack,
         )
         head = TensorDictModule(
             SplitHead(hidden_size, [("loc", action_dim), ("scale", action_dim)], min_scale),
@@ -66,6 +71,7 @@ class LowLevelPolicy(ProbabilisticActor):
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
         self.action_key, self.prev_action_key = action_key, prev_action_key
+        self.observation_key, self.option_z_key = observation_key, option_z_key
         self.loc_key = (ns, "loc")
         self.action_dim, self.z_dim = action_dim, z_dim
 
@@ -76,3 +82,48 @@ class LowLevelPolicy(ProbabilisticActor):
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """Primer for π's LSTM state (the hierarchical policy adds a_{t-1} and z)."""
         return self.core.make_tensordict_primer()
+
+
+def open_loop_rollout(
+    policy: LowLevelPolicy,
+    initial_observation: torch.Tensor,
+    option_z: torch.Tensor,
+    transition: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+) -> TensorDict:
+    """Roll π out open-loop from s_0 with given options z_{0:T-1} (``[B, T, Z]``), in O(T).
+
+    a_t is π's mean action (DETERMINISTIC) and ``s_{t+1} = transition(s_t, a_t)`` (default
+    ``s_t + a_t``, i.e. state-difference actions); π's LSTM state is carried one step at a
+    time (never re-running the prefix). Returns a ``[B, T]`` TensorDict with the policy's
+    observation and action keys (s_t and a_t).
+    """
+    transition = transition if transition is not None else torch.add
+    B, T = option_z.shape[:2]
+    obs_key, z_key = policy.observation_key, policy.option_z_key
+    hidden_keys = policy.core.hidden_keys
+    state = TensorDict(
+        {
+            obs_key: initial_observation,
+            policy.prev_action_key: initial_observation.new_zeros(B, policy.action_dim),
+        },
+        batch_size=[B],
+    )
+    observations, actions = [], []
+    with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False), torch.no_grad():
+        for t in range(T):
+            state.set(z_key, option_z[:, t])
+            policy(state)
+            obs, action = state.get(obs_key), state.get(policy.action_key)
+            observations.append(obs)
+            actions.append(action)
+            carried = {key: state.get(("next", *_as_tuple(key))) for key in hidden_keys}
+            state = TensorDict(
+                {obs_key: transition(obs, action), policy.prev_action_key: action, **carried}, batch_size=[B]
+            )
+    return TensorDict(
+        {obs_key: torch.stack(observations, 1), policy.action_key: torch.stack(actions, 1)}, batch_size=[B, T]
+    )
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)

@@ -22,6 +22,12 @@ def external_in_keys(modules: Iterable[TensorDictModuleBase], produced: Iterable
     return sorted(reads - writes, key=str)
 
 
+def _autocast(device: torch.device | None, dtype: torch.dtype | None) -> torch.autocast:
+    """``torch.autocast`` for ``dtype`` on ``device`` (disabled when ``dtype`` is None)."""
+    device_type = torch.device(device).type if device is not None else "cpu"
+    return torch.autocast(device_type, dtype=dtype, enabled=dtype is not None)
+
+
 def masked_sum(value: Tensor, mask: Tensor) -> Tensor:
     """Sum of ``value`` over valid steps (``mask`` True), zeros elsewhere (NaN-safe)."""
     return torch.where(mask, value, torch.zeros_like(value)).sum()
@@ -34,7 +40,7 @@ def reinforce_loss(log_prob: Tensor, advantage: Tensor, normaliser: Tensor | flo
 
 
 class RunningBaseline(nn.Module):
-    """Exponential running mean of the per-step return; a trajectory's baseline is that mean
+    """Exponential running mean of the per-step return. A trajectory's baseline is that mean
     times its number of valid steps (returns are sums over steps, so they scale with length)."""
 
     def __init__(self, decay: float = 0.9) -> None:
@@ -45,13 +51,14 @@ class RunningBaseline(nn.Module):
         self.register_buffer("mean", torch.zeros(()))
         self.register_buffer("initialised", torch.zeros((), dtype=torch.bool))
 
-    def forward(self, returns: Tensor, lengths: Tensor) -> Tensor:
-        """Baseline per trajectory (from past batches; the first batch initialises it)."""
-        per_step = returns.detach().sum() / lengths.sum().clamp(min=1)
+    def forward(self, total_return: Tensor, num_steps: Tensor) -> Tensor:
+        """The per-step baseline from past batches (the first batch initialises it), then
+        update the mean with this batch (in training mode)."""
+        per_step = total_return.detach() / num_steps.clamp(min=1)
         if not bool(self.initialised):
             self.mean.copy_(per_step)
             self.initialised.fill_(True)
-        baseline = self.mean * lengths
+        baseline = self.mean.clone()
         if self.training:
             self.mean.mul_(self.decay).add_((1 - self.decay) * per_step)
         return baseline
@@ -70,3 +77,24 @@ class LearnedBaseline(nn.Module):
         m = mask.unsqueeze(-1).to(features.dtype)
         pooled = (features.detach() * m).sum(-2) / m.sum(-2).clamp(min=1)
         return self.net(pooled).squeeze(-1)
+
+
+class LeaveOneOutBaseline(nn.Module):
+    """The leave-one-out (RLOO) baseline of K segmentations sampled for every trajectory.
+
+    Rows are stacked as K copies of the batch (``[K * B, ...]``); a sample's baseline is the mean
+    return of the other K − 1 samples of the same trajectory. It is unbiased (independent of the
+    sample it scores) and removes what makes one trajectory easier than another, leaving in the
+    advantage only what the sampled terminations changed.
+    """
+
+    def __init__(self, num_samples: int) -> None:
+        super().__init__()
+        if num_samples < 2:
+            raise ValueError(f"a leave-one-out baseline needs num_samples >= 2, got {num_samples}")
+        self.num_samples = num_samples
+
+    def forward(self, returns: Tensor) -> Tensor:
+        shaped = returns.reshape(self.num_samples, -1, *returns.shape[1:])
+        others = (shaped.sum(0, keepdim=True) - shaped) / (self.num_samples - 1)
+        return others.reshape(returns.shape)
