@@ -52,11 +52,10 @@ class FlatActor(TensorDictSequential):
         prev_action_key: NestedKey = K.PREV_ACTION,
         context_key: NestedKey = K.CONTEXT,
         action_key: NestedKey = K.ACTION,
-        mask_key: NestedKey | None = K.MASK,
     ) -> None:
         in_keys = [observation_key, prev_action_key] + ([context_key] if context_dim else [])
         core = RecurrentCore(in_keys, state_dim + action_dim + context_dim, ("flat", "features"), FLAT_STATE,
-                             hidden_size=hidden, num_layers=layers, mask_key=mask_key)
+                             hidden_size=hidden, num_layers=layers)
         head = TensorDictModule(nn.Linear(hidden, action_dim), in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
         super().__init__(core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
         self.delta_key, self.action_dim = FLAT_DELTA, action_dim
