@@ -76,17 +76,6 @@ def plot_reconstructions(
     return _save(fig, path)
 
 
-def plot_curves(history: dict[str, Sequence[float]], path: str | Path, title: str = "") -> Path:
-    """One panel per logged series (e.g. training losses per step)."""
-    names = list(history)
-    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.2 * len(names)), squeeze=False)
-    for name, ax in zip(names, axes[:, 0]):
-        ax.plot(history[name], lw=1.0)
-        ax.set_ylabel(name, fontsize=8)
-    axes[0, 0].set_title(title)
-    return _save(fig, path)
-
-
 def _save(fig: plt.Figure, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -90,6 +90,36 @@ class CarryOptionState(TensorDictModuleBase):
         return tensordict
 
 
+def carry_option_state(high_level: HighLevelPolicy, low_level: LowLevelPolicy) -> CarryOptionState:
+    """The :class:`CarryOptionState` that matches η's and π's keys."""
+    return CarryOptionState(
+        action_key=low_level.action_key,
+        option_b_key=high_level.option_b_key,
+        option_z_key=high_level.option_z_key,
+        option_steps_key=high_level.option_steps_key,
+        prev_action_key=low_level.prev_action_key,
+        prev_b_key=high_level.prev_b_key,
+        prev_z_key=high_level.prev_z_key,
+    )
+
+
+def recurrent_state_specs(
+    high_level: HighLevelPolicy, low_level: LowLevelPolicy, prev_action: bool = True
+) -> dict:
+    """Specs of everything a hierarchical rollout carries: η's and π's LSTM states, z_{t-1},
+    b_{t-1}, the option counter and (unless the env supplies it) a_{t-1}."""
+    specs = {}
+    for core in (high_level.core, low_level.core):
+        shape = (core.lstm.num_layers, core.lstm.hidden_size)
+        specs.update({key: Unbounded(shape=shape) for key in core.hidden_keys})
+    if prev_action:
+        specs[low_level.prev_action_key] = Unbounded(shape=(low_level.action_dim,))
+    specs[high_level.prev_z_key] = Unbounded(shape=(high_level.z_dim,))
+    specs[high_level.prev_b_key] = Unbounded(shape=(), dtype=torch.bool)
+    specs[high_level.option_steps_key] = Unbounded(shape=(), dtype=torch.int64)
+    return specs
+
+
 class HierarchicalPolicy(TensorDictSequential):
     """η → π → carry, for ``env.rollout`` and torchrl collectors (step mode).
 
@@ -100,15 +130,7 @@ class HierarchicalPolicy(TensorDictSequential):
     """
 
     def __init__(self, high_level: HighLevelPolicy, low_level: LowLevelPolicy) -> None:
-        carry = CarryOptionState(
-            action_key=low_level.action_key,
-            option_b_key=high_level.option_b_key,
-            option_z_key=high_level.option_z_key,
-            option_steps_key=high_level.option_steps_key,
-            prev_action_key=low_level.prev_action_key,
-            prev_b_key=high_level.prev_b_key,
-            prev_z_key=high_level.prev_z_key,
-        )
+        carry = carry_option_state(high_level, low_level)
         super().__init__(high_level, low_level, carry)
 
     @property
@@ -121,15 +143,7 @@ class HierarchicalPolicy(TensorDictSequential):
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """One primer for η's and π's LSTM states and the option state (all reset to 0)."""
-        eta, pi = self.high_level, self.low_level
-        specs = {}
-        for core in (eta.core, pi.core):
-            shape = (core.lstm.num_layers, core.lstm.hidden_size)
-            specs.update({key: Unbounded(shape=shape) for key in core.hidden_keys})
-        specs[pi.prev_action_key] = Unbounded(shape=(pi.action_dim,))
-        specs[eta.prev_z_key] = Unbounded(shape=(eta.z_dim,))
-        specs[eta.prev_b_key] = Unbounded(shape=(), dtype=torch.bool)
-        specs[eta.option_steps_key] = Unbounded(shape=(), dtype=torch.int64)
+        specs = recurrent_state_specs(self.high_level, self.low_level)
         return TensorDictPrimer(specs, expand_specs=True)
 
 

@@ -13,16 +13,16 @@ transition with the recurrent state it was acted from; under
 
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Composite
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from tvirl.modules import CarryOptionState, HighLevelPolicy, LowLevelPolicy
+from tvirl.modules import HighLevelPolicy, LowLevelPolicy
+from tvirl.modules.hierarchical import carry_option_state, recurrent_state_specs
 from tvirl.modules import keys as K
 from tvirl.modules.recurrent import RecurrentCore
 from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
@@ -80,11 +80,7 @@ class HierarchicalActor(TensorDictSequential):
                  action_key: NestedKey = K.ACTION) -> None:
         if pi.action_key != PI_DELTA:
             raise ValueError(f"π must write its action at {PI_DELTA}, not {pi.action_key}")
-        carry = CarryOptionState(
-            action_key=pi.action_key, option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
-            option_steps_key=eta.option_steps_key, prev_action_key=pi.prev_action_key,
-            prev_b_key=eta.prev_b_key, prev_z_key=eta.prev_z_key,
-        )
+        carry = carry_option_state(eta, pi)
         super().__init__(eta, pi, DeltaToCommand(joint_map, pi.action_key, action_key), carry)
         self.delta_key, self.action_dim = pi.action_key, pi.action_dim
 
@@ -98,14 +94,7 @@ class HierarchicalActor(TensorDictSequential):
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """η's and π's LSTM states and the option state (all 0 after a reset)."""
-        eta, pi = self.high_level, self.low_level
-        specs = {}
-        for core in (eta.core, pi.core):
-            shape = (core.lstm.num_layers, core.lstm.hidden_size)
-            specs.update({key: Unbounded(shape=shape) for key in core.hidden_keys})
-        specs[eta.prev_z_key] = Unbounded(shape=(eta.z_dim,))
-        specs[eta.prev_b_key] = Unbounded(shape=(), dtype=torch.bool)
-        specs[eta.option_steps_key] = Unbounded(shape=(), dtype=torch.int64)
+        specs = recurrent_state_specs(self.high_level, self.low_level, prev_action=False)
         return TensorDictPrimer(Composite(specs), expand_specs=True)
 
 
