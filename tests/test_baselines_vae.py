@@ -10,7 +10,7 @@ from tvirl.baselines import score_methods
 from tvirl.baselines.flat_vae import FlatVAE
 from tvirl.baselines.tvi_adapter import TVIReconstruction, states_to_batch
 from tvirl.data import contract as C
-from tvirl.eval.reconstruction import infer_options, open_loop_rollout
+from tvirl.eval.reconstruction import infer_options, reconstruct_states
 from tvirl.modules import make_tvi_modules
 from tvirl.objectives import SkillVAELoss
 from tvirl.objectives.flat_vae import FlatVAELoss
@@ -33,16 +33,16 @@ def fitted() -> tuple[FlatVAE, list[np.ndarray]]:
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     train, test = constant_velocity(rng, 64), constant_velocity(rng, 16)
-    # min_scale 0.05: π can copy a_{t-1}, so only the first action needs z; with TVI's floor
-    # of 1e-3 the same 240 updates gave a held-out MSE of 0.157, with 0.05 0.082 (measured)
-    vae = FlatVAE(hidden=16, layers=1, z_dim=2, min_scale=0.05, lr=1e-2, batch_size=16, epochs=60, seed=0)
+    # min_scale 0.05: π can copy a_{t-1}, so only the first action needs z, and a tighter
+    # scale floor lets that one action's error dominate (measured: worse held-out MSE)
+    vae = FlatVAE(hidden=16, layers=1, z_dim=2, min_scale=0.05, lr=3e-3, batch_size=16, epochs=100, seed=0)
     return vae.fit(train), test
 
 
 def test_loss_decreases(fitted) -> None:
     vae, _ = fitted
     history = np.array(vae.history_)
-    assert len(history) == 60 * 4  # 64 trajectories in batches of 16, 60 epochs
+    assert len(history) == 100 * 4  # 64 trajectories in batches of 16, 100 epochs
     assert np.all(np.isfinite(history))
     assert history[-20:].mean() < history[:20].mean() - 2.0
 
@@ -98,7 +98,7 @@ def test_tvi_adapter_matches_eval_rollout() -> None:
     batch = states_to_batch(trajs[:1])
     options = infer_options(q, batch)
     b, z = options.get(q.option_b_key)[0], options.get(q.option_z_key)
-    expected = open_loop_rollout(pi, batch.get(C.OBSERVATION)[:, 0], z)[0].double().numpy()
+    expected = reconstruct_states(pi, batch.get(C.OBSERVATION)[:, 0], z)[0].double().numpy()
     np.testing.assert_allclose(recs[0].states, expected, atol=1e-6)
     np.testing.assert_array_equal(recs[0].boundaries, np.flatnonzero(b.numpy())[1:])
     assert recs[0].boundaries.size >= 2  # 11 steps in options of at most 5

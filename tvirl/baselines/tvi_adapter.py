@@ -18,7 +18,7 @@ from tensordict import TensorDict
 
 from tvirl.baselines.base import Reconstruction, ReconstructionBaseline
 from tvirl.data import contract as C
-from tvirl.eval.reconstruction import infer_options, open_loop_rollout
+from tvirl.eval.reconstruction import infer_options, reconstruct_states
 from tvirl.modules import LowLevelPolicy, VariationalNetwork
 
 
@@ -72,7 +72,7 @@ class PolicyRollout(ReconstructionBaseline):
             chunk = trajs[first : first + self.batch_size]
             batch = states_to_batch(chunk, self.device)
             z, starts = self.options(batch)
-            predicted = open_loop_rollout(self.low_level, batch.get(C.OBSERVATION)[:, 0], z).cpu().double()
+            predicted = reconstruct_states(self.low_level, batch.get(C.OBSERVATION)[:, 0], z).cpu().double()
             for row, traj in enumerate(chunk):
                 n = len(traj) - 1
                 states = predicted[row, : n + 1].numpy()
