@@ -67,6 +67,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--precision", choices=["fp32", "bf16", "both"], default="both")
+    parser.add_argument("--num-samples", type=int, default=1,
+                        help="segmentations per trajectory (>1: leave-one-out baseline, as the recipe's default 2)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -88,7 +90,8 @@ def main() -> None:
     for precision in precisions:
         dtype = torch.bfloat16 if precision == "bf16" else None
         losses = (
-            ("tvi_joint_update", TVILoss(q, pi, eta, autocast_dtype=dtype)),
+            ("tvi_joint_update", TVILoss(q, pi, eta, autocast_dtype=dtype, num_samples=args.num_samples,
+                                          baseline="leave_one_out" if args.num_samples > 1 else "running")),
             ("skill_vae_update", SkillVAELoss(q, pi, autocast_dtype=dtype)),
         )
         for name, loss in losses:

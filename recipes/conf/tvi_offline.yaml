@@ -16,8 +16,8 @@ loss:
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5
   pretrain_kl_weight: 0.01
-  num_samples: 2             # segmentations sampled per trajectory
-  baseline: leave_one_out    # REINFORCE baseline: leave_one_out (needs num_samples > 1) | running | learned
+  num_samples: 1             # segmentations sampled per trajectory (K > 1 costs K x per update)
+  baseline: running          # REINFORCE baseline: running | learned | leave_one_out (needs num_samples > 1)
   credit: reward_to_go       # b_t scored by the return from t on (or: trajectory)
 autocast: null               # bf16: LSTMs under bfloat16 autocast (about 2x faster on AMX CPUs / GPUs)
 exploration:                 # epsilon-greedy on b, epsilon-scaled z noise, linear decay
