@@ -17,7 +17,7 @@ from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import shift_in_time
 from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.variational import VariationalNetwork
-from tvirl.objectives.utils import _autocast, masked_sum
+from tvirl.objectives.utils import _autocast, check_key_pairs, masked_sum
 
 
 def random_segment_starts(
@@ -111,12 +111,7 @@ class SkillVAELoss(LossModule):
             ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
             ("option_z", k.option_z, "low_level.option_z_key", pi.option_z_key),
         ]
-        for name, loss_key, module_attr, module_key in pairs:
-            if loss_key != module_key:
-                raise KeyError(
-                    f"SkillVAELoss key '{name}' is {loss_key!r} but {module_attr} is {module_key!r}; "
-                    f"call loss.set_keys({name}={module_key!r}) or build the modules with matching keys"
-                )
+        check_key_pairs("SkillVAELoss", pairs)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

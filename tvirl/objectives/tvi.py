@@ -22,6 +22,7 @@ from tvirl.objectives.utils import (
     LeaveOneOutBaseline,
     RunningBaseline,
     _autocast,
+    check_key_pairs,
     external_in_keys,
     masked_sum,
     reinforce_loss,
@@ -186,12 +187,7 @@ class TVILoss(LossModule):
             ("prev_b", k.prev_b, "high_level.prev_b_key", eta.prev_b_key),
             ("option_steps", k.option_steps, "high_level.option_steps_key", eta.option_steps_key),
         ]
-        for name, loss_key, module_attr, module_key in pairs:
-            if loss_key != module_key:
-                raise KeyError(
-                    f"TVILoss key '{name}' is {loss_key!r} but {module_attr} is {module_key!r}; "
-                    f"call loss.set_keys({name}={module_key!r}) or build the modules with matching keys"
-                )
+        check_key_pairs("TVILoss", pairs)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

@@ -28,6 +28,19 @@ def _autocast(device: torch.device | None, dtype: torch.dtype | None) -> torch.a
     return torch.autocast(device_type, dtype=dtype, enabled=dtype is not None)
 
 
+def check_key_pairs(loss_name: str, pairs: Iterable[tuple[str, NestedKey, str, NestedKey]]) -> None:
+    """Raise a KeyError naming both sides when a loss key differs from its module's key.
+
+    ``pairs``: (loss key name, loss key, module attribute, module key).
+    """
+    for name, loss_key, module_attr, module_key in pairs:
+        if loss_key != module_key:
+            raise KeyError(
+                f"{loss_name} key '{name}' is {loss_key!r} but {module_attr} is {module_key!r}; "
+                f"call loss.set_keys({name}={module_key!r}) or build the modules with matching keys"
+            )
+
+
 def masked_sum(value: Tensor, mask: Tensor) -> Tensor:
     """Sum of ``value`` over valid steps (``mask`` True), zeros elsewhere (NaN-safe)."""
     return torch.where(mask, value, torch.zeros_like(value)).sum()
