@@ -37,6 +37,7 @@ def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
         "layers": cfg.model.num_layers,
         "z_dim": cfg.model.z_dim,
         "low_level_prev_action": cfg.model.low_level_prev_action,
+        "low_level_memoryless": cfg.model.low_level_memoryless,
         "context_dim": meta["context_dim"],
         "num_tasks": meta["num_tasks"] if meta["num_tasks"] > 1 else 0,
         "min_length": int(min_length),

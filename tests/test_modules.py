@@ -298,3 +298,18 @@ def test_pi_without_previous_action_ignores_it():
         assert torch.equal(pi.get_dist(seq.copy()).mean, first)
     out = open_loop_rollout(pi, torch.randn(B, S), torch.randn(B, T, Z), transition=lambda s, a: s)
     assert out.shape == (B, T)
+
+
+def test_memoryless_pi_has_no_history():
+    _, pi, _ = tiny(low_level_prev_action=False, low_level_memoryless=True)
+    B, T = 2, 6
+    seq = TensorDict({"observation": torch.randn(B, T, S), ("option", "z"): torch.randn(B, T, Z)}, [B, T])
+    with set_recurrent_mode(True):
+        first = pi.get_dist(seq.copy()).mean
+        seq["observation"][:, :3] = torch.randn(B, 3, S)  # change the past only
+        second = pi.get_dist(seq.copy()).mean
+    assert not torch.allclose(first[:, :3], second[:, :3])
+    torch.testing.assert_close(first[:, 3:], second[:, 3:])
+    z = seq["option", "z"][:, :1].expand(B, T, Z)
+    out = open_loop_rollout(pi, seq["observation"][:, 0], z, transition=lambda s, a: s)
+    torch.testing.assert_close(out["action"][:, 1], out["action"][:, 0])  # same state and z, no memory

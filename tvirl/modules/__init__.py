@@ -37,11 +37,13 @@ def make_tvi_modules(
     epsilon: float = 0.0,
     min_scale: float = 1e-3,
     low_level_prev_action: bool = True,
+    low_level_memoryless: bool = False,
     **key_overrides,
 ) -> tuple[VariationalNetwork, LowLevelPolicy, HighLevelPolicy]:
     """Build (q, π, η) with the paper's sizes by default (8-layer LSTMs, 128 units, z of 64).
 
-    ``low_level_prev_action=False`` drops a_{t-1} from π's inputs (see :class:`LowLevelPolicy`).
+    ``low_level_prev_action=False`` drops a_{t-1} from π's inputs, ``low_level_memoryless=True``
+    its history (see :class:`LowLevelPolicy`).
 
     ``key_overrides`` renames tensordict keys: ``observation_key``, ``action_key``,
     ``mask_key``, ``task_key``, ``context_key``, ``prev_action_key``, ``option_b_key``,
@@ -85,6 +87,7 @@ def make_tvi_modules(
         action_dim,
         **sizes,
         use_prev_action=low_level_prev_action,
+        memoryless=low_level_memoryless,
         **pick("observation_key", "action_key", "prev_action_key", "option_z_key"),
     )
     eta = HighLevelPolicy(

@@ -22,7 +22,8 @@ class LowLevelPolicy(ProbabilisticActor):
 
     Reads ``observation_key``, ``prev_action_key`` (a_{t-1}, 0 at t = 0; not read with
     ``use_prev_action=False``, which makes π(a_t | s_{≤t}, z_{≤t}) lean on z rather than on
-    the previous action) and ``option_z_key``;
+    the previous action) and ``option_z_key``; ``memoryless=True`` gives π(a_t | s_t, z_t)
+    without history (see :class:`~tvirl.modules.recurrent.RecurrentCore`);
     writes ``(<ns>, "features")``, ``(<ns>, "loc")``, ``(<ns>, "scale")``, then samples
     ``action_key`` with ``action_log_prob``. Step mode (default) carries the LSTM state in
     ``state_keys`` (written at ``("next", key)``; see :meth:`make_tensordict_primer`);
@@ -46,6 +47,7 @@ class LowLevelPolicy(ProbabilisticActor):
         state_keys: tuple[NestedKey, NestedKey] = K.PI_STATE,
         namespace: str = "pi",
         use_prev_action: bool = True,
+        memoryless: bool = False,
     ) -> None:
         ns = namespace
         inputs = [observation_key, prev_action_key, option_z_key] if use_prev_action else [observation_key, option_z_key]
@@ -56,6 +58,7 @@ class LowLevelPolicy(ProbabilisticActor):
             state_keys,
             hidden_size=hidden_size,
             num_layers=num_layers,
+            memoryless=memoryless,
         )
         head = TensorDictModule(
             SplitHead(hidden_size, [("loc", action_dim), ("scale", action_dim)], min_scale),

@@ -65,7 +65,8 @@ class RecurrentCore(TensorDictModuleBase):
     ``is_init`` → zeros) and writes the new state at ``("next", key)``. Recurrent mode runs whole
     ``[B, T]`` sequences from a zero state (each row starts a trajectory); right padding cannot
     reach valid steps of a causal LSTM, so no mask is needed (and padded runs use oneDNN, which
-    is several times faster on CPU than packed sequences).
+    is several times faster on CPU than packed sequences). ``memoryless=True`` starts every step
+    from a zero state (a feed-forward network of the same shape: no history reaches the output).
     """
 
     def __init__(
@@ -77,8 +78,10 @@ class RecurrentCore(TensorDictModuleBase):
         *,
         hidden_size: int = 128,
         num_layers: int = 8,
+        memoryless: bool = False,
     ) -> None:
         super().__init__()
+        self.memoryless = memoryless
         self.input_keys = list(in_keys)
         self.hidden_keys = tuple(hidden_keys)
         self.in_keys = [*self.input_keys, *self.hidden_keys, "is_init"]
@@ -89,8 +92,9 @@ class RecurrentCore(TensorDictModuleBase):
         x = concat_inputs(tensordict, self.input_keys)
         if recurrent_mode():
             lead = x.shape[:-2]
-            y = self.lstm(x.reshape(-1, *x.shape[-2:]))[0]
-            tensordict.set(self.out_keys[0], y.reshape(*lead, *y.shape[-2:]))
+            sequences = x.reshape(-1, 1, x.shape[-1]) if self.memoryless else x.reshape(-1, *x.shape[-2:])
+            y = self.lstm(sequences)[0]
+            tensordict.set(self.out_keys[0], y.reshape(*x.shape[:-1], y.shape[-1]))
             return tensordict
         lead = x.shape[:-1]
         h, c = self._state(tensordict, lead, x)
@@ -110,7 +114,9 @@ class RecurrentCore(TensorDictModuleBase):
                 value = x.new_zeros(*lead, *shape)
             state.append(value)
         is_init = tensordict.get("is_init", None)
-        if is_init is not None:
+        if self.memoryless:
+            state = [s * 0 for s in state]
+        elif is_init is not None:
             keep = ~is_init.reshape(*lead, 1, 1)
             state = [s * keep for s in state]
         return tuple(s.reshape(-1, *shape).transpose(0, 1).contiguous() for s in state)
