@@ -45,11 +45,12 @@ def test_skills_have_their_shapes() -> None:
     np.testing.assert_allclose(path[-1], goal)
     np.testing.assert_allclose(path[4], 0.5 * goal, atol=1e-12)  # symmetric profile: halfway at mid-time
     source = read_source("synthetic", num_trajectories=50, seed=1)
+    checked = 0
     for traj in source.trajectories:
-        for skill in (SKILLS.index("hold"),):
-            rows = np.flatnonzero(traj.skill_id[:-1] == skill)
-            if rows.size:
-                np.testing.assert_allclose(np.diff(traj.observation, axis=0)[rows], 0.0, atol=1e-6)
+        rows = np.flatnonzero(traj.skill_id[:-1] == SKILLS.index("hold"))
+        np.testing.assert_allclose(np.diff(traj.observation, axis=0)[rows], 0.0, atol=1e-6)
+        checked += rows.size
+    assert checked > 100  # the hold skill occurs, so the check above is not vacuous
 
 
 def test_configurable_and_deterministic() -> None:
