@@ -38,6 +38,8 @@ def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
         "z_dim": cfg.model.z_dim,
         "low_level_prev_action": cfg.model.low_level_prev_action,
         "low_level_memoryless": cfg.model.low_level_memoryless,
+        "low_level_phase": cfg.model.low_level_phase,
+        "low_level_scale": None if cfg.model.low_level_scale is None else float(cfg.model.low_level_scale),
         "context_dim": meta["context_dim"],
         "num_tasks": meta["num_tasks"] if meta["num_tasks"] > 1 else 0,
         "min_length": int(min_length),

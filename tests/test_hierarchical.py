@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
@@ -43,10 +44,10 @@ class PointEnv(EnvBase):
         torch.manual_seed(seed)
 
 
-def make_policy(min_length=2, max_length=5):
+def make_policy(min_length=2, max_length=5, **kwargs):
     torch.manual_seed(0)
     q, pi, eta = make_tvi_modules(
-        S, A, hidden=8, layers=2, z_dim=Z, min_length=min_length, max_length=max_length
+        S, A, hidden=8, layers=2, z_dim=Z, min_length=min_length, max_length=max_length, **kwargs
     )
     return HierarchicalPolicy(eta, pi)
 
@@ -70,8 +71,9 @@ def test_rollout_respects_option_lengths_and_carries_state():
     assert torch.equal(ro["next", "recurrent_state", "eta_c"][:-1], ro["recurrent_state", "eta_c"][1:])
 
 
-def test_step_by_step_equals_full_sequence():
-    policy = make_policy()
+@pytest.mark.parametrize("pi_kwargs", [{}, {"low_level_phase": True, "low_level_scale": 0.1}])
+def test_step_by_step_equals_full_sequence(pi_kwargs):
+    policy = make_policy(**pi_kwargs)
     eta, pi = policy.high_level, policy.low_level
     env = TransformedEnv(PointEnv(), policy.make_tensordict_primer())
     with set_exploration_type(ExplorationType.RANDOM):

@@ -313,3 +313,31 @@ def test_memoryless_pi_has_no_history():
     z = seq["option", "z"][:, :1].expand(B, T, Z)
     out = open_loop_rollout(pi, seq["observation"][:, 0], z, transition=lambda s, a: s)
     torch.testing.assert_close(out["action"][:, 1], out["action"][:, 0])  # same state and z, no memory
+
+
+def test_pi_option_phase_and_fixed_scale():
+    _, pi, _ = tiny(low_level_phase=True, low_level_scale=0.05, low_level_memoryless=True, low_level_prev_action=False)
+    assert pi.use_phase and not [name for name, _ in pi.named_parameters() if "scale" in name]
+    B, T = 2, 9
+    starts = torch.zeros(B, T, dtype=torch.bool)
+    starts[:, 0] = True
+    starts[0, 4] = starts[1, 6] = True
+    z = torch.randn(B, 1, Z).expand(B, T, Z)  # one z: only the phase tells the steps apart
+    seq = TensorDict({"observation": torch.zeros(B, T, S), ("option", "z"): z, ("option", "b"): starts,
+                      ("option", "steps"): steps_in_option(starts)}, [B, T])
+    with set_recurrent_mode(True):
+        dist = pi.get_dist(seq)
+    horizon = 5  # tiny(): max_length 5
+    expected = torch.tensor([[0, 1, 2, 3, 0, 1, 2, 3, 4], [0, 1, 2, 3, 4, 5, 0, 1, 2]]) / horizon
+    torch.testing.assert_close(seq["pi", "phase"].squeeze(-1), expected)
+    loc = seq["pi", "loc"]
+    torch.testing.assert_close(loc[0, 4], loc[0, 0])  # same state, z and phase 0: same action
+    assert not torch.allclose(loc[0, 1], loc[0, 0])
+    assert torch.equal(seq["pi", "scale"], torch.full_like(loc, 0.05))
+    a = torch.randn(B, T, A)
+    torch.testing.assert_close(dist.log_prob(a), D.Normal(loc, 0.05).log_prob(a).sum(-1))
+    # open loop: the phase comes from the given starts, and is required
+    out = open_loop_rollout(pi, torch.zeros(B, S), z, transition=lambda s, a: s, option_b=starts)
+    torch.testing.assert_close(out["action"], loc)
+    with pytest.raises(ValueError, match="option phase"):
+        open_loop_rollout(pi, torch.zeros(B, S), z)

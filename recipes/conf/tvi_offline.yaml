@@ -11,6 +11,8 @@ model:                       # paper: 8-layer LSTMs, 128 hidden units, z of 64 d
   min_scale: 1.0e-3          # floor of the softplus scales of pi, q and eta
   low_level_prev_action: true  # feed a_{t-1} to pi (the paper's); false makes pi lean on z
   low_level_memoryless: false  # true: pi(a_t | s_t, z_t) without history (z must carry the motion)
+  low_level_phase: false     # true: pi also reads the option phase (steps since the option began)
+  low_level_scale: null      # a fixed action scale for pi (null: learned, softplus + min_scale)
   option_length: [10, 26]    # [min, max] option length in stored steps; a data config may set its own
 loss:
   kl_weight: 0.01            # weight of the -log q term (beta-VAE style)

@@ -72,7 +72,7 @@ class PolicyRollout(ReconstructionBaseline):
             chunk = trajs[first : first + self.batch_size]
             batch = states_to_batch(chunk, self.device)
             z, starts = self.options(batch)
-            predicted = reconstruct_states(self.low_level, batch.get(C.OBSERVATION)[:, 0], z).cpu().double()
+            predicted = reconstruct_states(self.low_level, batch.get(C.OBSERVATION)[:, 0], z, starts).cpu().double()
             for row, traj in enumerate(chunk):
                 n = len(traj) - 1
                 states = predicted[row, : n + 1].numpy()

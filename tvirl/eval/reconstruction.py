@@ -24,9 +24,12 @@ def infer_options(variational: VariationalNetwork, batch: TensorDictBase) -> Ten
         return variational(batch.copy())
 
 
-def reconstruct_states(low_level: LowLevelPolicy, start: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """Open-loop states s_0..s_T [B, T+1, D] from start states [B, D] and options z [B, T, Dz]."""
-    rollout = open_loop_rollout(low_level, start, z)
+def reconstruct_states(
+    low_level: LowLevelPolicy, start: torch.Tensor, z: torch.Tensor, option_b: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Open-loop states s_0..s_T [B, T+1, D] from start states [B, D] and options z [B, T, Dz]
+    (with their starts ``option_b`` [B, T], which a π that reads the option phase needs)."""
+    rollout = open_loop_rollout(low_level, start, z, option_b=option_b)
     states, actions = rollout.get(low_level.observation_key), rollout.get(low_level.action_key)
     return torch.cat([states, states[:, -1:] + actions[:, -1:]], 1)
 

@@ -60,7 +60,7 @@ def evaluate(
         options = infer_options(variational, batch)
         b, z = options.get(variational.option_b_key), options.get(variational.option_z_key)
         if integrate:
-            predicted = reconstruct_states(low_level, batch.get(C.OBSERVATION)[:, 0], z)
+            predicted = reconstruct_states(low_level, batch.get(C.OBSERVATION)[:, 0], z, b)
             errors.append(reconstruction_errors(predicted, batch).cpu())
         mask = batch.get(C.MASK)
         for row in range(batch.shape[0]):

@@ -38,12 +38,16 @@ def make_tvi_modules(
     min_scale: float = 1e-3,
     low_level_prev_action: bool = True,
     low_level_memoryless: bool = False,
+    low_level_phase: bool = False,
+    low_level_scale: float | None = None,
     **key_overrides,
 ) -> tuple[VariationalNetwork, LowLevelPolicy, HighLevelPolicy]:
     """Build (q, π, η) with the paper's sizes by default (8-layer LSTMs, 128 units, z of 64).
 
     ``low_level_prev_action=False`` drops a_{t-1} from π's inputs, ``low_level_memoryless=True``
-    its history (see :class:`LowLevelPolicy`).
+    its history, ``low_level_phase=True`` adds the option phase (steps since the option began,
+    over ``max_length`` or ``2 * min_length``) and ``low_level_scale=σ`` fixes π's action scale
+    (see :class:`LowLevelPolicy`).
 
     ``key_overrides`` renames tensordict keys: ``observation_key``, ``action_key``,
     ``mask_key``, ``task_key``, ``context_key``, ``prev_action_key``, ``option_b_key``,
@@ -88,7 +92,10 @@ def make_tvi_modules(
         **sizes,
         use_prev_action=low_level_prev_action,
         memoryless=low_level_memoryless,
-        **pick("observation_key", "action_key", "prev_action_key", "option_z_key"),
+        use_phase=low_level_phase,
+        phase_horizon=max_length or 2 * min_length,
+        action_scale=low_level_scale,
+        **pick("observation_key", "action_key", "prev_action_key", "option_z_key", "option_b_key", "option_steps_key"),
     )
     eta = HighLevelPolicy(
         state_dim,

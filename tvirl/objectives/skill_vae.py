@@ -16,6 +16,7 @@ from torchrl.objectives import LossModule
 from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import shift_in_time
 from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.options import steps_in_option
 from tvirl.modules.variational import VariationalNetwork
 from tvirl.objectives.utils import _autocast, check_key_pairs, masked_sum
 
@@ -49,13 +50,16 @@ class SkillVAELoss(LossModule):
     @dataclass
     class _AcceptedKeys:
         """Keys (``.set_keys``): ``observation``, ``action``, ``mask``; ``option_z`` and
-        ``prev_action`` are written for π; ``segmentation`` holds given segment starts."""
+        ``prev_action`` (and, for a π that reads the option phase, ``option_b`` and
+        ``option_steps``) are written for π; ``segmentation`` holds given segment starts."""
 
         observation: NestedKey = K.OBSERVATION
         action: NestedKey = K.ACTION
         mask: NestedKey = K.MASK
         option_z: NestedKey = K.OPTION_Z
         prev_action: NestedKey = K.PREV_ACTION
+        option_b: NestedKey = K.OPTION_B
+        option_steps: NestedKey = K.OPTION_STEPS
         segmentation: NestedKey = ("skill", "boundary")
 
     tensor_keys: _AcceptedKeys
@@ -111,6 +115,11 @@ class SkillVAELoss(LossModule):
             ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
             ("option_z", k.option_z, "low_level.option_z_key", pi.option_z_key),
         ]
+        if pi.use_phase:
+            pairs += [
+                ("option_b", k.option_b, "low_level.option_b_key", pi.option_b_key),
+                ("option_steps", k.option_steps, "low_level.option_steps_key", pi.option_steps_key),
+            ]
         check_key_pairs("SkillVAELoss", pairs)
 
     @dispatch
@@ -152,6 +161,9 @@ class SkillVAELoss(LossModule):
 
         td.set(k.option_z, z_seg[seg_id.clamp(min=0)])
         td.set(k.prev_action, shift_in_time(td.get(k.action), 1))
+        if self.low_level.use_phase:
+            td.set(k.option_b, starts)
+            td.set(k.option_steps, steps_in_option(starts))
         with set_recurrent_mode(True), _autocast(td.device, self.autocast_dtype):
             lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
         n = mask.sum().clamp(min=1)

@@ -187,6 +187,11 @@ class TVILoss(LossModule):
             ("prev_b", k.prev_b, "high_level.prev_b_key", eta.prev_b_key),
             ("option_steps", k.option_steps, "high_level.option_steps_key", eta.option_steps_key),
         ]
+        if pi.use_phase:
+            pairs += [
+                ("option_b", k.option_b, "low_level.option_b_key", pi.option_b_key),
+                ("option_steps", k.option_steps, "low_level.option_steps_key", pi.option_steps_key),
+            ]
         check_key_pairs("TVILoss", pairs)
 
     @dispatch
