@@ -115,6 +115,32 @@ def test_reinforce_raises_termination_when_eta_rewards_it(credit, samples):
     assert out["termination_rate"] > 0.5
 
 
+def test_option_cost_lowers_termination_and_only_enters_the_return():
+    q, pi, eta = tiny(min_length=1, max_length=None)
+    data = toy_batch(lengths=(20,) * 8)
+    torch.manual_seed(3)
+    plain = TVILoss(q, pi, eta, kl_weight=1.0, option_weight=1.0, credit="reward_to_go")(data.clone())
+    torch.manual_seed(3)
+    costly = TVILoss(q, pi, eta, kl_weight=1.0, option_weight=1.0, credit="reward_to_go", option_cost=5.0)(data.clone())
+    for key in ("loss_low_level", "loss_high_level", "loss_kl"):  # same samples: the pathwise terms agree
+        torch.testing.assert_close(plain[key], costly[key])
+    starts_per_step = 1 / plain["mean_option_length"]
+    torch.testing.assert_close(costly["objective"], plain["objective"] - 5.0 * starts_per_step)
+    loss = TVILoss(q, pi, eta, kl_weight=1.0, option_weight=0.0, credit="reward_to_go", option_cost=20.0)
+    head = q.head.module.linear
+    optim = torch.optim.SGD([head.bias, head.weight], lr=0.5)
+    before = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
+    for _ in range(15):
+        out = loss(data)
+        optim.zero_grad()
+        out["loss_reinforce"].backward()
+        optim.step()
+    after = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
+    assert after < before - 0.1
+    with pytest.raises(ValueError, match="option_cost"):
+        TVILoss(q, pi, eta, option_cost=-1.0)
+
+
 def test_running_baseline_and_reward_to_go():
     bl = RunningBaseline(decay=0.5)
     assert bl(torch.tensor(10.0), torch.tensor(5)) == 2.0  # first batch initialises

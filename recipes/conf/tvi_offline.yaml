@@ -22,6 +22,7 @@ loss:
   num_samples: 1             # segmentations sampled per trajectory (K > 1 costs K x per update)
   baseline: running          # REINFORCE baseline: running | learned | leave_one_out (needs num_samples > 1)
   credit: reward_to_go       # b_t scored by the return from t on (or: trajectory)
+  option_cost: 0.0           # nats per option start charged to the REINFORCE return (a duration prior)
 autocast: null               # bf16: LSTMs under bfloat16 autocast (about 2x faster on AMX CPUs / GPUs)
 exploration:                 # epsilon-greedy on b, epsilon-scaled z noise, linear decay
   start: 0.3

@@ -65,7 +65,7 @@ class SkillVAELoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
     deterministic_sampling_mode = ExplorationType.RANDOM
-    out_keys = ["loss_low_level", "loss_kl", "log_prob_low_level", "kl", "mean_segment_length"]
+    out_keys = ["loss_low_level", "loss_kl", "log_prob_low_level", "kl", "mean_segment_length", "action_mse"]
 
     def __init__(
         self,
@@ -165,7 +165,8 @@ class SkillVAELoss(LossModule):
             td.set(k.option_b, starts)
             td.set(k.option_steps, steps_in_option(starts))
         with set_recurrent_mode(True), _autocast(td.device, self.autocast_dtype):
-            lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
+            dist = self.low_level.get_dist(td)
+            lp_pi = dist.log_prob(td.get(k.action))
         n = mask.sum().clamp(min=1)
         loss_low_level = -masked_sum(lp_pi, mask) / n
         loss_kl = self.kl_weight * kl.sum() / n
@@ -176,6 +177,7 @@ class SkillVAELoss(LossModule):
                 "log_prob_low_level": (-loss_low_level).detach(),
                 "kl": kl.mean().detach(),
                 "mean_segment_length": (n / rows.numel()).detach().float(),
+                "action_mse": masked_sum((dist.mean.detach().float() - td.get(k.action)).pow(2).mean(-1), mask) / n,
             },
             batch_size=[],
         )

@@ -59,6 +59,10 @@ class TVILoss(LossModule):
             depend on b_t) and lower variance.
         num_samples: K segmentations ζ ~ q drawn per trajectory (the batch is stacked K times);
             every loss term averages over them.
+        option_cost: c ≥ 0 nats charged to the REINFORCE return per option start (a geometric
+            prior on option durations, ``log p(b_t = 1) − log p(b_t = 0) = −c``, on top of η's
+            learned one): η adapts to whatever q does, so without it an extra option costs only
+            what the z it carries is worth. 0 (default) is the paper's objective.
         autocast_dtype: e.g. ``torch.bfloat16``: run the LSTMs under ``torch.autocast`` (heads,
             log-probs and parameters stay float32). About 2-3x faster on CPUs with AMX/AVX512-BF16
             and on GPUs; ``None`` (default) is full float32.
@@ -123,9 +127,13 @@ class TVILoss(LossModule):
         normalize_advantage: bool = False,
         credit: str = "trajectory",
         num_samples: int = 1,
+        option_cost: float = 0.0,
         autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        if option_cost < 0:
+            raise ValueError(f"option_cost must be >= 0, got {option_cost}")
+        self.option_cost = float(option_cost)
         if (variational.min_length, variational.max_length) != (high_level.min_length, high_level.max_length):
             raise ValueError(
                 "q and η must share the option-length bounds (the same constrained process): q has "
@@ -224,7 +232,10 @@ class TVILoss(LossModule):
         loss_high_level = -w * masked_sum(lp_eta, mask) / n
         loss_kl = beta * masked_sum(lp_q_z + lp_q_b.detach(), mask) / n
 
-        step_return = torch.where(mask, (lp_pi + w * lp_eta - beta * (lp_q_b + lp_q_z)).detach(), 0.0)
+        step_value = lp_pi + w * lp_eta - beta * (lp_q_b + lp_q_z)
+        if self.option_cost:
+            step_value = step_value - self.option_cost * td.get(k.option_b).float()
+        step_return = torch.where(mask, step_value.detach(), 0.0)
         returns, lengths = step_return.sum(-1), mask.sum(-1)
         out = {}
         if isinstance(self.baseline, LeaveOneOutBaseline):
