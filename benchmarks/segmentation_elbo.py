@@ -6,7 +6,11 @@ the degenerate ones it collapses to. This script measures that directly: for eac
 trains q's encoder and π as a segment VAE (:class:`~tvirl.objectives.SkillVAELoss`, β = 1, a
 standard-normal prior) under a *fixed* segmentation — the ground truth, one option every
 ``min_length`` steps ("regular", what TVI collapses to) or random lengths in the option-length
-bounds — and prints held-out per-step log π, KL, the bound (log π − KL) and π's action MSE.
+bounds — and prints held-out per-step log π, KL, the bound (log π − KL) and π's action MSE,
+then the bound of each trained model *re-scored under every segmentation*: if the model trained
+on the regular segmentation prefers it while the one trained on the truth prefers the truth,
+the joint optimisation has two self-consistent optima and where it starts decides which one
+it finds.
 
     python benchmarks/segmentation_elbo.py --updates 1500 --threads 1 \
         data.params.num_trajectories=500 data.name=syn500
@@ -96,6 +100,7 @@ def run(cfg: DictConfig, args: argparse.Namespace) -> None:
           f"{args.updates} updates, lr {args.lr}, batch {args.batch_size}; regular = every {every} steps; "
           f"σ (phase_fixed) = {args.sigma}; held-out action variance (mean over dims) "
           f"{float(actions.var(0).mean()):.5f}")
+    cross = []
     print("| π | segmentation | log π / step | KL / step | bound / step | action MSE | minutes |")
     print("|---|---|---|---|---|---|---|")
     for variant in args.variants:
@@ -118,6 +123,23 @@ def run(cfg: DictConfig, args: argparse.Namespace) -> None:
             minutes = (time.perf_counter() - start) / 60
             print(f"| {variant} | {segmentation} | {r['log_prob_low_level']:.2f} | {r['kl']:.2f} | "
                   f"{r['bound']:.2f} | {r['action_mse']:.5f} | {minutes:.1f} |", flush=True)
+            rescored = [evaluate(rescore(loss, other), test, other, every)["bound"] for other in args.segmentations]
+            cross.append((variant, segmentation, rescored))
+    print("\nbound / step of each trained model (rows) re-scored under each segmentation (columns):\n")
+    print("| π | trained on | " + " | ".join(f"scored on {name}" for name in args.segmentations) + " |")
+    print("|---|---|" + "---|" * len(args.segmentations))
+    for variant, segmentation, rescored in cross:
+        print(f"| {variant} | {segmentation} | " + " | ".join(f"{value:.2f}" for value in rescored) + " |")
+
+
+def rescore(loss: SkillVAELoss, segmentation: str) -> SkillVAELoss:
+    """The same q encoder and π under another fixed segmentation (no new parameters)."""
+    if segmentation == "random":
+        return SkillVAELoss(loss.variational, loss.low_level, kl_weight=1.0)
+    other = SkillVAELoss(loss.variational, loss.low_level, kl_weight=1.0, use_segmentation=True)
+    if segmentation == "regular":
+        other.set_keys(segmentation=REGULAR_KEY)
+    return other
 
 
 def main() -> None:

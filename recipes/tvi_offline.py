@@ -4,7 +4,7 @@
     python recipes/tvi_offline.py train=smoke              # the whole pipeline in a minute
     python recipes/tvi_offline.py data=roboturk data.path=/data/demo.hdf5
     python recipes/tvi_offline.py run_dir=outputs/x resume=true   # continue an interrupted run
-    python recipes/tvi_offline.py checkpoint=outputs/x     # evaluate a saved run only
+    python recipes/tvi_offline.py checkpoint=outputs/x     # evaluate a saved run on its own data
 
 Results (held-out split): ``<run_dir>/metrics.json`` and PNG plots; the checkpoint is
 ``<run_dir>/checkpoint.pt``.
@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tvi_utils import make_dataset, make_device, make_trainer  # noqa: E402
 
 from tvirl.checkpoint import load_tvi_modules  # noqa: E402
+from tvirl.data.storage import load_dataset  # noqa: E402
 from tvirl.eval.tvi import evaluate  # noqa: E402
 from tvirl.trainers import NonFiniteLossError  # noqa: E402
 
@@ -40,16 +41,19 @@ def main(cfg: DictConfig) -> None:
         torch.set_num_threads(cfg.threads)
     device = make_device(cfg.device)
     run_dir = Path(cfg.run_dir)
-    dataset = make_dataset(cfg)
+    if cfg.checkpoint:  # evaluate on the dataset the checkpoint was trained on (same request)
+        (q, pi, _), state = load_tvi_modules(cfg.checkpoint, map_location=device)
+        q, pi = q.to(device), pi.to(device)
+        trained_on = state["config"]["dataset"]
+        dataset = load_dataset({**trained_on["request"], "name": trained_on["name"], "root": cfg.data.root})
+    else:
+        dataset = make_dataset(cfg)
     print(f"data: {dataset.dataset_id} ({dataset.metadata['num_trajectories']} trajectories, "
           f"{dataset.metadata['num_transitions']} transitions) at {dataset.data_path}; device: {device}")
     if not dataset.split_ids("test"):
         sys.exit(f"dataset {dataset.dataset_id} has no held-out trajectories to evaluate on; "
                  "raise data.split.test_fraction or add trajectories")
-    if cfg.checkpoint:
-        (q, pi, _), _ = load_tvi_modules(cfg.checkpoint, map_location=device)
-        q, pi = q.to(device), pi.to(device)
-    else:
+    if not cfg.checkpoint:
         trainer, (q, pi, _) = make_trainer(cfg, dataset, run_dir, device)
         if cfg.resume:
             if not trainer.resume():

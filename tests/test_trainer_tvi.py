@@ -101,9 +101,8 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path) 
     assert again.returncode != 0 and "pass resume=true" in again.stderr
     resumed = subprocess.run(cmd + ["resume=true"], capture_output=True, text=True, env=env, timeout=600)
     assert resumed.returncode == 0 and "resumed from" in resumed.stdout and "at epoch 3" in resumed.stdout
-    # evaluating the saved checkpoint alone gives the same metrics
-    evaluated = subprocess.run(cmd[:2] + [f"run_dir={tmp_path / 'eval'}", f"checkpoint={run_dir}",
-                                          "data.params.num_trajectories=200", "data.name=smoke", "train=smoke"],
+    # evaluating the saved checkpoint alone (no data overrides: it uses its own) gives the same metrics
+    evaluated = subprocess.run(cmd[:2] + [f"run_dir={tmp_path / 'eval'}", f"checkpoint={run_dir}", "train=smoke"],
                                capture_output=True, text=True, env=env, timeout=600)
     assert evaluated.returncode == 0, evaluated.stderr[-3000:]
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["boundary_f1"] == metrics["boundary_f1"]
