@@ -50,7 +50,8 @@ def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
 
 def make_losses(cfg: DictConfig, q, pi, eta) -> tuple[SkillVAELoss, TVILoss]:
     autocast = {None: None, "bf16": torch.bfloat16}[cfg.autocast]
-    pretrain = SkillVAELoss(q, pi, kl_weight=cfg.loss.pretrain_kl_weight, autocast_dtype=autocast)
+    pretrain = SkillVAELoss(q, pi, kl_weight=cfg.loss.pretrain_kl_weight, autocast_dtype=autocast,
+                            use_segmentation=bool(cfg.loss.pretrain_on_stored_boundaries))
     joint = TVILoss(
         q, pi, eta, kl_weight=cfg.loss.kl_weight, option_weight=cfg.loss.option_weight[0],
         num_samples=cfg.loss.num_samples, baseline=cfg.loss.baseline, credit=cfg.loss.credit,

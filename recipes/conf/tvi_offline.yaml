@@ -19,6 +19,8 @@ loss:
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5
   pretrain_kl_weight: 0.01
+  pretrain_on_stored_boundaries: false  # diagnostic only: pretrain pi on the stored ("skill", "boundary")
+                             # segments (ground truth on synthetic data: an oracle, not a benchmark setting)
   num_samples: 1             # segmentations sampled per trajectory (K > 1 costs K x per update)
   baseline: running          # REINFORCE baseline: running | learned | leave_one_out (needs num_samples > 1)
   credit: reward_to_go       # b_t scored by the return from t on (or: trajectory)
