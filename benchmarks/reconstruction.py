@@ -18,7 +18,9 @@ beyond its start state (DMP weights/goals/velocities, options' z and boundaries)
 pretraining and joint training), the flat VAE (as many epochs as TVI's pretrain + joint epochs,
 whole trajectories, within ``--budget`` minutes; same sizes, lr, batch size), flat DMP with the
 least-squares (``ls``) and rollout fits, H-DMP with the paper's acceleration criterion and the
-``combined`` one. Seeds change the learned methods' initialisation and batch order and the
+``combined`` one, and two reference rows that encode nothing beyond the start state:
+``hold_start`` (no motion) and ``mean_motion`` (the start state plus the training split's mean
+displacement at each step). Seeds change the learned methods' initialisation and batch order and the
 KMeans seed; the split is the dataset's own. Writes ``results.json``, ``results.md`` and one
 ``recon_<method>.png`` per method (first seed) into ``--out`` and prints the table.
 """
@@ -42,7 +44,8 @@ sys.path.insert(0, str(ROOT / "recipes"))
 
 from tvi_utils import make_dataset, make_device, make_trainer
 
-from tvirl.baselines import DMP, FlatDMP, HierarchicalDMP, reconstruct_all, score_methods
+from tvirl.baselines import (DMP, FlatDMP, HierarchicalDMP, Reconstruction, ReconstructionBaseline,
+                             reconstruct_all, score_methods)
 from tvirl.baselines.flat_vae import FlatVAE
 from tvirl.baselines.tvi_adapter import TVIReconstruction
 from tvirl.data import contract as C
@@ -50,7 +53,47 @@ from tvirl.data.storage import DemonstrationDataset
 from tvirl.eval.plots import plot_reconstructions
 from tvirl.eval.segmentation import boundaries_from_flags, boundary_scores_many, cluster_scores, cluster_segments
 
-METHODS = ("tvi", "flat_vae", "flat_dmp[ls]", "flat_dmp[rollout]", "hdmp[acceleration]", "hdmp[combined]")
+METHODS = ("tvi", "flat_vae", "flat_dmp[ls]", "flat_dmp[rollout]", "hdmp[acceleration]", "hdmp[combined]",
+           "hold_start", "mean_motion")
+
+
+class HoldStart(ReconstructionBaseline):
+    """Reference row: every state is the start state (encodes nothing; what "no motion" scores)."""
+
+    name = "hold_start"
+
+    def reconstruct(self, trajectory: np.ndarray) -> Reconstruction:
+        traj = self._check_fitted(trajectory)
+        return Reconstruction(np.repeat(traj[:1], len(traj), 0))
+
+    def code_size(self, trajectory: np.ndarray) -> int:
+        return 0
+
+
+class MeanMotion(ReconstructionBaseline):
+    """Reference row: the start state plus the training split's mean displacement from the
+    start at each step (a trajectory's last displacement carried past its end). It encodes
+    nothing of the trajectory, so a learned method below it uses what it encodes."""
+
+    name = "mean_motion"
+
+    def fit(self, train_trajectories) -> "MeanMotion":
+        super().fit(train_trajectories)
+        trajs = [np.asarray(t, dtype=np.float64) for t in train_trajectories]
+        width = max(len(t) for t in trajs)
+        disp = [np.concatenate([t - t[:1], np.repeat(t[-1:] - t[:1], width - len(t), 0)]) for t in trajs]
+        self.mean_displacement_ = np.mean(disp, axis=0)
+        return self
+
+    def reconstruct(self, trajectory: np.ndarray) -> Reconstruction:
+        traj = self._check_fitted(trajectory)
+        disp = self.mean_displacement_
+        if len(traj) > len(disp):
+            disp = np.concatenate([disp, np.repeat(disp[-1:], len(traj) - len(disp), 0)])
+        return Reconstruction(traj[:1] + disp[: len(traj)])
+
+    def code_size(self, trajectory: np.ndarray) -> int:
+        return 0
 METRICS = ("mse", "train_mse", "boundary_precision", "boundary_recall", "boundary_f1", "nmi", "ari")
 
 
@@ -116,6 +159,8 @@ def make_methods(cfg: DictConfig, dataset: DemonstrationDataset, train: list[np.
             method = FlatDMP(DMP(regression=name[len("flat_dmp["):-1])).fit(train)
         elif name.startswith("hdmp["):
             method = HierarchicalDMP(criterion=name[len("hdmp["):-1]).fit(train)
+        elif name in ("hold_start", "mean_motion"):
+            method = (HoldStart() if name == "hold_start" else MeanMotion()).fit(train)
         else:
             raise ValueError(f"unknown method {name!r}; expected some of {METHODS}")
         methods[name] = method

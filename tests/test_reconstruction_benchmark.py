@@ -84,3 +84,46 @@ def test_outputs_written(results) -> None:
     assert "| — |" in rows[1]  # flat VAE: no boundaries
     for name in ("tvi", "flat_vae", "flat_dmp_ls", "hdmp_combined"):
         assert (out / f"recon_{name}.png").stat().st_size > 1000
+
+
+def test_reference_rows_scored_like_the_methods(results) -> None:
+    """hold_start and mean_motion encode nothing: their MSE follows from the data alone."""
+    res, out, bench = results
+    cfg = bench.compose_config([*TINY, f"data.root={out.parent / 'datasets'}", "device=cpu"])
+    dataset = bench.make_dataset(cfg)
+    _, train, _ = bench.split_states(dataset, "train")
+    ids, test, _ = bench.split_states(dataset, "test")
+    assert ids == res["test_ids"]
+    s = res["summary"]
+    for name in ("hold_start", "mean_motion"):
+        assert s[name]["code_size"]["mean"] == 0
+        assert s[name]["mse"]["std"] == 0.0 and "boundary_f1" not in s[name]
+    hold = [float(np.mean((t - t[:1]) ** 2)) for t in test]
+    assert res["per_seed"]["hold_start"][0]["mse_per_trajectory"] == pytest.approx(hold)
+    motion = bench.MeanMotion().fit(train)
+    expected = [float(np.mean((motion.reconstruct(t).states - t) ** 2)) for t in test]
+    assert res["per_seed"]["mean_motion"][1]["mse_per_trajectory"] == pytest.approx(expected)
+    assert expected != pytest.approx(hold)
+
+
+def test_reference_rows_values() -> None:
+    bench = load_benchmark()
+    rng = np.random.default_rng(0)
+    train = [np.cumsum(rng.normal(size=(n, 3)), 0) for n in (5, 7)]
+    test = [rng.normal(size=(9, 3)), rng.normal(size=(4, 3))]
+    hold = bench.HoldStart().fit(train)
+    for t in test:
+        rec = hold.reconstruct(t)
+        np.testing.assert_array_equal(rec.states, np.repeat(t[:1], len(t), 0))
+        assert rec.boundaries is None and hold.code_size(t) == 0
+    motion = bench.MeanMotion().fit(train)
+    # displacement from the start, the shorter trajectory's last one carried to step 7
+    d0, d1 = train[0] - train[0][:1], train[1] - train[1][:1]
+    d0 = np.concatenate([d0, np.repeat(d0[-1:], 2, 0)])
+    expected = (d0 + d1) / 2
+    got = motion.reconstruct(test[0]).states
+    np.testing.assert_allclose(got[:7], test[0][:1] + expected)
+    np.testing.assert_allclose(got[7:], np.repeat(test[0][:1] + expected[-1:], 2, 0))  # past the longest
+    np.testing.assert_allclose(motion.reconstruct(test[1]).states, test[1][:1] + expected[:4])
+    with pytest.raises(ValueError, match="state dims"):
+        motion.reconstruct(np.zeros((5, 2)))
