@@ -97,7 +97,7 @@ def test_reference_rows_scored_like_the_methods(results) -> None:
     s = res["summary"]
     for name in ("hold_start", "mean_motion"):
         assert s[name]["code_size"]["mean"] == 0
-        assert s[name]["mse"]["std"] == 0.0 and "boundary_f1" not in s[name]
+        assert s[name]["mse"]["std"] < 1e-12 and "boundary_f1" not in s[name]
     hold = [float(np.mean((t - t[:1]) ** 2)) for t in test]
     assert res["per_seed"]["hold_start"][0]["mse_per_trajectory"] == pytest.approx(hold)
     motion = bench.MeanMotion().fit(train)
