@@ -283,7 +283,10 @@ def markdown_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
+    """The benchmark's flags and the Hydra overrides. ``key=value`` words are overrides wherever
+    they stand, so one right after a list flag (``--methods a b data=mocap``) is not taken for
+    a list item."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="folder for results.json/.md and plots")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -294,7 +297,13 @@ def main() -> None:
     parser.add_argument("--pretrain-fraction", type=float, default=0.3, help="share of TVI's budget for π pretraining")
     parser.add_argument("--score-train", type=int, default=0, help="also score the first N training trajectories")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
-    args, overrides = parser.parse_known_args()
+    overrides = [a for a in argv if "=" in a and not a.startswith("-")]
+    args, unknown = parser.parse_known_args([a for a in argv if a not in overrides])
+    return args, overrides + unknown
+
+
+def main() -> None:
+    args, overrides = parse_args(sys.argv[1:])
     if args.threads:
         torch.set_num_threads(args.threads)
     if len(args.seeds) < 3:

@@ -127,3 +127,18 @@ def test_reference_rows_values() -> None:
     np.testing.assert_allclose(motion.reconstruct(test[1]).states, test[1][:1] + expected[:4])
     with pytest.raises(ValueError, match="state dims"):
         motion.reconstruct(np.zeros((5, 2)))
+
+
+def test_overrides_after_list_flags() -> None:
+    """`key=value` words are Hydra overrides even right after --methods / --seeds."""
+    bench = load_benchmark()
+    args, overrides = bench.parse_args(
+        ["--out", "o", "--seeds", "0", "1", "--methods", "hold_start", "mean_motion", "data=mocap",
+         "data.params.clip_frames=25", "--threads", "1", "model.option_length=[4,8]"]
+    )
+    assert args.seeds == [0, 1] and args.methods == ["hold_start", "mean_motion"] and args.threads == 1
+    assert overrides == ["data=mocap", "data.params.clip_frames=25", "model.option_length=[4,8]"]
+    args, overrides = bench.parse_args(["--out=o", "--budget", "2"])
+    assert str(args.out) == "o" and args.budget == 2.0 and overrides == []
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--out", "o", "--methods", "not_a_method"])
