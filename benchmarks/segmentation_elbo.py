@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
+from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -109,6 +110,7 @@ def run(cfg: DictConfig, args: argparse.Namespace) -> None:
             torch.manual_seed(args.seed)
             loss, optim = make_loss({**base, **options}, segmentation, args.lr)
             start, done = time.perf_counter(), 0
+            bar = tqdm(total=args.updates, desc=f"{variant} on {segmentation}", leave=False, file=sys.stderr)
             while done < args.updates:
                 for batch in train:
                     out = loss(prepare(batch, segmentation, every))
@@ -117,8 +119,10 @@ def run(cfg: DictConfig, args: argparse.Namespace) -> None:
                     torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)
                     optim.step()
                     done += 1
+                    bar.update()
                     if done == args.updates:
                         break
+            bar.close()
             r = evaluate(loss, test, segmentation, every)
             minutes = (time.perf_counter() - start) / 60
             print(f"| {variant} | {segmentation} | {r['log_prob_low_level']:.2f} | {r['kl']:.2f} | "
