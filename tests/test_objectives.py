@@ -81,6 +81,23 @@ def test_gradient_routing_of_each_term():
     )
 
 
+def termination_before_after_reinforce(q, loss, data, updates=15):
+    """Mean termination probability of q before and after SGD on loss_reinforce alone."""
+    head = q.head.module.linear
+    optim = torch.optim.SGD([head.bias, head.weight], lr=0.5)
+
+    def termination():
+        return torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
+
+    before = termination()
+    for _ in range(updates):
+        out = loss(data)
+        optim.zero_grad()
+        out["loss_reinforce"].backward()
+        optim.step()
+    return before, termination(), out
+
+
 def test_reinforce_estimator_sign_unit():
     theta = torch.zeros((), requires_grad=True)
     dist = torch.distributions.Bernoulli(logits=theta.expand(4000))
@@ -102,15 +119,7 @@ def test_reinforce_raises_termination_when_eta_rewards_it(credit, samples):
     loss = TVILoss(q, pi, eta, kl_weight=0.0, option_weight=1.0, credit=credit,
                    num_samples=samples, baseline=baseline)
     data = toy_batch(lengths=(20,) * 8)
-    head = q.head.module.linear
-    optim = torch.optim.SGD([head.bias, head.weight], lr=0.5)
-    before = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
-    for _ in range(15):
-        out = loss(data)
-        optim.zero_grad()
-        out["loss_reinforce"].backward()
-        optim.step()
-    after = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
+    before, after, out = termination_before_after_reinforce(q, loss, data)
     assert after > before + 0.1
     assert out["termination_rate"] > 0.5
 
@@ -127,15 +136,7 @@ def test_option_cost_lowers_termination_and_only_enters_the_return():
     starts_per_step = 1 / plain["mean_option_length"]
     torch.testing.assert_close(costly["objective"], plain["objective"] - 5.0 * starts_per_step)
     loss = TVILoss(q, pi, eta, kl_weight=1.0, option_weight=0.0, credit="reward_to_go", option_cost=20.0)
-    head = q.head.module.linear
-    optim = torch.optim.SGD([head.bias, head.weight], lr=0.5)
-    before = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
-    for _ in range(15):
-        out = loss(data)
-        optim.zero_grad()
-        out["loss_reinforce"].backward()
-        optim.step()
-    after = torch.sigmoid(head(q.encoder(data.copy())["q", "features"])[..., 0]).mean()
+    before, after, _ = termination_before_after_reinforce(q, loss, data)
     assert after < before - 0.1
     with pytest.raises(ValueError, match="option_cost"):
         TVILoss(q, pi, eta, option_cost=-1.0)
