@@ -156,7 +156,10 @@ def main() -> None:
     parser.add_argument("--segmentations", nargs="+", default=list(SEGMENTATIONS), choices=SEGMENTATIONS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None)
-    args, overrides = parser.parse_known_args()
+    argv = sys.argv[1:]
+    overrides = [a for a in argv if "=" in a and not a.startswith("-")]  # Hydra overrides, wherever they stand
+    args, unknown = parser.parse_known_args([a for a in argv if a not in overrides])
+    overrides += unknown
     if args.threads:
         torch.set_num_threads(args.threads)
     defaults = ["model.hidden_size=64", "model.num_layers=2", "model.z_dim=16"]
