@@ -10,6 +10,7 @@ from tvirl.eval.segmentation import (
     aggregate_boundary_scores,
     boundaries_from_flags,
     boundaries_from_labels,
+    boundary_offsets,
     boundary_scores,
     boundary_scores_many,
     cluster_options,
@@ -188,3 +189,13 @@ def test_cluster_segments_labels_steps_with_shared_clusters():
     np.testing.assert_array_equal(labels[1], [a] * 4)
     with pytest.raises(ValueError, match="one of each per trajectory"):
         cluster_segments([[3]], codes, lengths=[5, 4], n_clusters=2)
+
+
+def test_boundary_offsets_are_signed_and_nearest():
+    pred = [[12, 30, 52], [], [5]]
+    true = [[10, 31, 50], [7], [4, 20]]
+    offsets = boundary_offsets(pred, true)
+    assert offsets.tolist() == [2, -1, 2, 1, -15]  # the empty prediction adds nothing
+    assert boundary_offsets([[]], [[3]]).size == 0
+    with pytest.raises(ValueError, match="2 predicted but 1 true"):
+        boundary_offsets([[1], [2]], [[1]])

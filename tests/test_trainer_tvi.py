@@ -95,6 +95,8 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path) 
     for key in ("reconstruction_mse", "boundary_f1", "nmi", "ari", "mean_option_length"):
         assert key in metrics and metrics[key] == metrics[key]  # present and not NaN
     assert 10 <= metrics["mean_option_length"] <= 26  # the option-length bounds hold
+    by_tolerance = metrics["boundary_f1_by_tolerance"]
+    assert by_tolerance["2"] == metrics["boundary_f1"] and by_tolerance["8"] >= by_tolerance["1"]
     for png in ("option_embedding.png", "reconstructions.png"):
         assert (run_dir / png).read_bytes()[:4] == b"\x89PNG"
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)

@@ -152,6 +152,21 @@ def boundary_scores_many(
     )
 
 
+def boundary_offsets(pred_boundaries: Sequence, true_boundaries: Sequence) -> np.ndarray:
+    """Signed offset (predicted − true) of the nearest predicted boundary to every true one, over
+    all trajectories; trajectories without predicted boundaries add nothing. A systematic
+    offset (e.g. starts placed a few steps late) shows here, while F1 at ±tolerance only drops."""
+    if len(pred_boundaries) != len(true_boundaries):
+        raise ValueError(f"{len(pred_boundaries)} predicted but {len(true_boundaries)} true boundary lists")
+    offsets = []
+    for pred, true in zip(pred_boundaries, true_boundaries):
+        pred, true = np.asarray(pred, dtype=int), np.asarray(true, dtype=int)
+        if pred.size and true.size:
+            nearest = np.abs(pred[None, :] - true[:, None]).argmin(1)
+            offsets.append(pred[nearest] - true)
+    return np.concatenate(offsets) if offsets else np.zeros(0, dtype=int)
+
+
 def segments_from_boundaries(boundaries, length: int) -> list[tuple[int, int]]:
     """Half-open spans [start, end) of the segments that the boundaries cut [0, length) into."""
     b = _clean_boundaries(boundaries, "segment", length)

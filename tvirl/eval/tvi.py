@@ -15,6 +15,7 @@ from tvirl.eval.plots import plot_option_embedding, plot_reconstructions
 from tvirl.eval.reconstruction import infer_options, reconstruct_states, reconstruction_errors
 from tvirl.eval.segmentation import (
     boundaries_from_flags,
+    boundary_offsets,
     boundary_scores_many,
     cluster_scores,
     cluster_segments,
@@ -92,6 +93,12 @@ def evaluate(
         scores = boundary_scores_many(pred_bounds, true_bounds, tolerance, lengths)
         metrics.update({f"boundary_{k}": v for k, v in scores.as_dict().items()})
         metrics["boundary_tolerance"] = tolerance
+        metrics["boundary_f1_by_tolerance"] = {
+            str(tol): boundary_scores_many(pred_bounds, true_bounds, tol, lengths).f1 for tol in (1, 2, 3, 5, 8)
+        }
+        offsets = boundary_offsets(pred_bounds, true_bounds)
+        if offsets.size:
+            metrics["boundary_offset_quartiles"] = [float(q) for q in np.percentile(offsets, [25, 50, 75])]
         num_skills = int(len(np.unique(np.concatenate(true_ids))))
         clusters = cluster_segments(pred_bounds, codes, lengths, min(num_skills, sum(len(c) for c in codes)), seed)
         metrics.update(cluster_scores(clusters, true_ids).as_dict())
