@@ -18,7 +18,7 @@ from tvirl.modules.hierarchical import shift_in_time
 from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.options import steps_in_option
 from tvirl.modules.variational import VariationalNetwork
-from tvirl.objectives.utils import _autocast, check_key_pairs, masked_sum
+from tvirl.objectives.utils import _autocast, check_key_pairs, masked_sum, phase_key_pairs
 
 
 def random_segment_starts(
@@ -115,11 +115,7 @@ class SkillVAELoss(LossModule):
             ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
             ("option_z", k.option_z, "low_level.option_z_key", pi.option_z_key),
         ]
-        if pi.use_phase:
-            pairs += [
-                ("option_b", k.option_b, "low_level.option_b_key", pi.option_b_key),
-                ("option_steps", k.option_steps, "low_level.option_steps_key", pi.option_steps_key),
-            ]
+        pairs += phase_key_pairs(k, pi)
         check_key_pairs("SkillVAELoss", pairs)
 
     @dispatch

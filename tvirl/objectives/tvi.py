@@ -25,6 +25,7 @@ from tvirl.objectives.utils import (
     check_key_pairs,
     external_in_keys,
     masked_sum,
+    phase_key_pairs,
     reinforce_loss,
 )
 
@@ -195,11 +196,7 @@ class TVILoss(LossModule):
             ("prev_b", k.prev_b, "high_level.prev_b_key", eta.prev_b_key),
             ("option_steps", k.option_steps, "high_level.option_steps_key", eta.option_steps_key),
         ]
-        if pi.use_phase:
-            pairs += [
-                ("option_b", k.option_b, "low_level.option_b_key", pi.option_b_key),
-                ("option_steps", k.option_steps, "low_level.option_steps_key", pi.option_steps_key),
-            ]
+        pairs += phase_key_pairs(k, pi)
         check_key_pairs("TVILoss", pairs)
 
     @dispatch

@@ -41,6 +41,16 @@ def check_key_pairs(loss_name: str, pairs: Iterable[tuple[str, NestedKey, str, N
             )
 
 
+def phase_key_pairs(keys, low_level) -> list[tuple[str, NestedKey, str, NestedKey]]:
+    """The (option_b, option_steps) key pairs a loss must check when π reads the option phase."""
+    if not low_level.use_phase:
+        return []
+    return [
+        ("option_b", keys.option_b, "low_level.option_b_key", low_level.option_b_key),
+        ("option_steps", keys.option_steps, "low_level.option_steps_key", low_level.option_steps_key),
+    ]
+
+
 def masked_sum(value: Tensor, mask: Tensor) -> Tensor:
     """Sum of ``value`` over valid steps (``mask`` True), zeros elsewhere (NaN-safe)."""
     return torch.where(mask, value, torch.zeros_like(value)).sum()
