@@ -121,17 +121,27 @@ def recurrent_state_specs(
 
 
 class HierarchicalPolicy(TensorDictSequential):
-    """η → π → carry, for ``env.rollout`` and torchrl collectors (step mode).
+    """η → π [→ ``after_low_level`` …] → carry, for ``env.rollout`` and torchrl collectors (step mode).
 
     Reads ``observation`` (+ task/context if η uses them) and the carried state; writes
     ``option_b``, ``option_z``, ``action`` (with their log-probs) and the next carried state.
+    ``after_low_level`` modules run on π's output before the carry (e.g. a map from π's action to
+    an env command); ``prev_action_in_state=False`` leaves a_{t-1} out of the primer, for envs
+    that supply it themselves.
     Use ``set_exploration_type(ExplorationType.DETERMINISTIC)`` for greedy b, mean z and mean
     actions. Counter 0 (a fresh primer after reset) forces a new option at the first step.
     """
 
-    def __init__(self, high_level: HighLevelPolicy, low_level: LowLevelPolicy) -> None:
+    def __init__(
+        self,
+        high_level: HighLevelPolicy,
+        low_level: LowLevelPolicy,
+        *after_low_level: TensorDictModuleBase,
+        prev_action_in_state: bool = True,
+    ) -> None:
         carry = carry_option_state(high_level, low_level)
-        super().__init__(high_level, low_level, carry)
+        super().__init__(high_level, low_level, *after_low_level, carry)
+        self.prev_action_in_state = prev_action_in_state
 
     @property
     def high_level(self) -> HighLevelPolicy:
@@ -143,7 +153,7 @@ class HierarchicalPolicy(TensorDictSequential):
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """One primer for η's and π's LSTM states and the option state (all reset to 0)."""
-        specs = recurrent_state_specs(self.high_level, self.low_level)
+        specs = recurrent_state_specs(self.high_level, self.low_level, prev_action=self.prev_action_in_state)
         return TensorDictPrimer(specs, expand_specs=True)
 
 

@@ -17,12 +17,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Composite
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from tvirl.modules import HighLevelPolicy, LowLevelPolicy
-from tvirl.modules.hierarchical import carry_option_state, recurrent_state_specs
+from tvirl.modules import HierarchicalPolicy, HighLevelPolicy, LowLevelPolicy
 from tvirl.modules import keys as K
 from tvirl.modules.recurrent import RecurrentCore
 from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
@@ -68,7 +66,7 @@ class FlatActor(TensorDictSequential):
         return self.core.make_tensordict_primer()
 
 
-class HierarchicalActor(TensorDictSequential):
+class HierarchicalActor(HierarchicalPolicy):
     """η picks (b_t, z_t), π maps z_t to a state difference, then the env command; the option
     state (b, z, counter) is carried under ``"next"`` as in
     :class:`~tvirl.modules.HierarchicalPolicy` (``prev_action`` comes from the env).
@@ -80,22 +78,8 @@ class HierarchicalActor(TensorDictSequential):
                  action_key: NestedKey = K.ACTION) -> None:
         if pi.action_key != PI_DELTA:
             raise ValueError(f"π must write its action at {PI_DELTA}, not {pi.action_key}")
-        carry = carry_option_state(eta, pi)
-        super().__init__(eta, pi, DeltaToCommand(joint_map, pi.action_key, action_key), carry)
+        super().__init__(eta, pi, DeltaToCommand(joint_map, pi.action_key, action_key), prev_action_in_state=False)
         self.delta_key, self.action_dim = pi.action_key, pi.action_dim
-
-    @property
-    def high_level(self) -> HighLevelPolicy:
-        return self.module[0]
-
-    @property
-    def low_level(self) -> LowLevelPolicy:
-        return self.module[1]
-
-    def make_tensordict_primer(self) -> TensorDictPrimer:
-        """η's and π's LSTM states and the option state (all 0 after a reset)."""
-        specs = recurrent_state_specs(self.high_level, self.low_level, prev_action=False)
-        return TensorDictPrimer(Composite(specs), expand_specs=True)
 
 
 class DeterministicActor(TensorDictModuleBase):
