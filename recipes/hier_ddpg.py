@@ -120,7 +120,7 @@ def run(cfg: DictConfig) -> None:
     next_save = (frames // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
     start, start_frames, train = time.time(), frames, {}
     for data in collector:
-        data = data.reshape(-1)
+        data = data.reshape(cfg.collector.num_workers, -1)  # one row per env
         buffer.extend(data.to(device))
         frames += data.numel()
         policy[-1].step(data.numel())

@@ -9,7 +9,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -19,7 +19,7 @@ from torchrl.envs import (
     TransformedEnv,
 )
 from torchrl.modules import OrnsteinUhlenbeckProcessModule
-from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from tvirl.data.sampler import TrajectoryBatcher
@@ -34,6 +34,7 @@ from tvirl.rl import (
     HierarchicalActor,
     JointSpaceMap,
     PreviousStateDifference,
+    SequenceDDPGLoss,
     behaviour_clone,
     check_dataset,
     load_tvi_init,
@@ -61,6 +62,13 @@ def check_config(cfg: DictConfig) -> None:
     if cfg.method in ("flat_il", "hrl_init") and not (cfg.checkpoint or cfg.data.path):
         raise ValueError(f"method={cfg.method} needs demonstrations: data=<data config> or a checkpoint=<TVI run> "
                          "whose dataset is used")
+    rb = cfg.replay_buffer
+    if not 0 <= rb.burn_in < rb.sequence_length <= rb.batch_size:
+        raise ValueError(f"need 0 <= replay_buffer.burn_in < sequence_length <= batch_size, got {rb.burn_in}, "
+                         f"{rb.sequence_length}, {rb.batch_size}")
+    if rb.sequence_length > cfg.env.max_steps:
+        raise ValueError(f"replay_buffer.sequence_length {rb.sequence_length} is longer than an episode "
+                         f"(env.max_steps {cfg.env.max_steps})")
     if cfg.collector.frames_per_batch < 1 or cfg.collector.total_frames < cfg.collector.frames_per_batch:
         raise ValueError("collector.total_frames must be >= collector.frames_per_batch >= 1")
 
@@ -166,15 +174,17 @@ def make_exploration(cfg: DictConfig, actor: TensorDictModuleBase, action_spec, 
     return TensorDictSequential(actor, ou)
 
 
-def make_loss(cfg: DictConfig, models: Models) -> tuple[DDPGLoss, SoftUpdate]:
-    """DDPG with target actor and critic (TD(0), bootstrapping through truncation, not termination)."""
-    loss = DDPGLoss(models.actor, models.critic, loss_function=cfg.loss.loss_function, delay_actor=True,
-                    delay_value=True)
+def make_loss(cfg: DictConfig, models: Models) -> tuple[SequenceDDPGLoss, SoftUpdate]:
+    """DDPG with target actor and critic (TD(0), bootstrapping through truncation, not termination)
+    on slices of ``replay_buffer.sequence_length`` steps, the first ``burn_in`` outside the actor loss."""
+    rb = cfg.replay_buffer
+    loss = SequenceDDPGLoss(models.actor, models.critic, sequence_length=rb.sequence_length, burn_in=rb.burn_in,
+                            loss_function=cfg.loss.loss_function, delay_actor=True, delay_value=True)
     loss.make_value_estimator(gamma=cfg.loss.gamma)
     return loss, SoftUpdate(loss, tau=cfg.loss.tau)
 
 
-def make_optimizers(cfg: DictConfig, loss: DDPGLoss) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
+def make_optimizers(cfg: DictConfig, loss: SequenceDDPGLoss) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
     o = cfg.optim
     actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=o.actor_lr)
     critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=o.critic_lr,
@@ -183,8 +193,12 @@ def make_optimizers(cfg: DictConfig, loss: DDPGLoss) -> tuple[torch.optim.Optimi
 
 
 def make_replay_buffer(cfg: DictConfig, device: torch.device) -> TensorDictReplayBuffer:
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size, device=device),
-                                  batch_size=cfg.replay_buffer.batch_size)
+    """A ``[steps, workers]`` storage (extend with ``[workers, steps]`` batches) sampled as slices of
+    ``sequence_length`` consecutive steps of one episode; ``batch_size`` counts transitions."""
+    rb = cfg.replay_buffer
+    sampler = SliceSampler(slice_len=rb.sequence_length, traj_key=("collector", "traj_ids"), strict_length=True)
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(rb.size, device=device, ndim=2), sampler=sampler,
+                                  batch_size=rb.batch_size // rb.sequence_length * rb.sequence_length)
 
 
 def make_collector(cfg: DictConfig, env_fn, policy, frames: int):

@@ -1,4 +1,5 @@
-"""Downstream DDPG parts without robosuite: units map, TD targets through truncation, targets."""
+"""Downstream DDPG parts without robosuite: units map, TD targets through truncation, targets,
+the sequence loss of recurrent actors."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
 
 from tvirl.data.contract import Trajectory
 from tvirl.data.transforms import Normalize, RescaleGripper
-from tvirl.rl import DeltaToCommand, JointSpaceMap
+from tvirl.rl import DeltaToCommand, FlatActor, JointSpaceMap, SequenceDDPGLoss, make_critic
+from tvirl.rl.actors import FLAT_STATE
 from tvirl.rl.normalization import ARM_DOF
 
 
@@ -64,13 +66,13 @@ class _Critic(nn.Module):
         return self.scale * (obs * 2.0).sum(-1, keepdim=True) + action.sum(-1, keepdim=True)
 
 
-def tiny_loss(gamma: float = 0.9) -> DDPGLoss:
+def tiny_loss(gamma: float = 0.9) -> SequenceDDPGLoss:
     actor = TensorDictModule(nn.Linear(2, 1), in_keys=["observation"], out_keys=["action"])
     with torch.no_grad():
         actor.module.weight.fill_(1.0)
         actor.module.bias.zero_()
     critic = TensorDictModule(_Critic(), in_keys=["observation", "action"], out_keys=["state_action_value"])
-    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
+    loss = SequenceDDPGLoss(actor, critic, sequence_length=1, delay_actor=True, delay_value=True)
     loss.make_value_estimator(gamma=gamma)
     return loss
 
@@ -132,3 +134,84 @@ def test_critic_warmup_updates_leave_the_actor_alone():
     assert not all(torch.equal(v, critic_before[k]) for k, v in loss.value_network_params.items(True, True))
     update(cfg, loss, batch, actor_optim, critic_optim, train_actor=True)
     assert not all(torch.equal(v, before[k]) for k, v in loss.actor_network_params.items(True, True))
+
+
+def test_sequence_loss_runs_the_recurrent_actor_over_slices_from_their_stored_state():
+    torch.manual_seed(0)
+    N, L, burn_in, gamma = 3, 4, 1, 0.9
+    joint_map = JointSpaceMap.identity(state_dim=8, control_freq=20, max_joint_velocity=1.0)
+    actor = FlatActor(8, 8, joint_map, hidden=8, layers=2)
+    critic = make_critic([8, 8], 8, hidden=16, layers=1, in_keys=("observation", "prev_action"))
+    loss = SequenceDDPGLoss(actor, critic, sequence_length=L, burn_in=burn_in, delay_actor=True, delay_value=True)
+    loss.make_value_estimator(gamma=gamma)
+    # N recorded slices: L + 1 observations each, acted step by step from a random stored state
+    obs, prev = torch.randn(N, L + 1, 8), torch.randn(N, L + 1, 8)
+    state = tuple(torch.randn(N, 2, 8) for _ in FLAT_STATE)
+    steps = []
+    with torch.no_grad():
+        for t in range(L + 1):
+            td = TensorDict({"observation": obs[:, t], "prev_action": prev[:, t]}, [N])
+            td.set(FLAT_STATE[0], state[0])
+            td.set(FLAT_STATE[1], state[1])
+            steps.append(actor(td))
+            state = (td["next", *FLAT_STATE[0]], td["next", *FLAT_STATE[1]])
+        rollout = torch.stack(steps, 1)
+        q = critic(rollout.select("observation", "prev_action", "action"))["state_action_value"].squeeze(-1)
+    played = torch.randn(N, L, 8)  # the (noisy) commands the collector sent
+    reward = torch.randn(N, L, 1)
+    batch = rollout[:, :L].select("observation", "prev_action", "recurrent_state").clone()
+    batch.set("action", played)
+    batch.set("next", TensorDict({"observation": obs[:, 1:], "prev_action": prev[:, 1:], "reward": reward,
+                                  "recurrent_state": rollout[:, 1:]["recurrent_state"],
+                                  "done": torch.zeros(N, L, 1, dtype=torch.bool),
+                                  "terminated": torch.zeros(N, L, 1, dtype=torch.bool),
+                                  "truncated": torch.zeros(N, L, 1, dtype=torch.bool)}, [N, L]))
+    batch["recurrent_state"][:, 1:] = 50.0  # stale stored states inside a slice must not matter
+    batch["next", "recurrent_state"][:, 1:] = 50.0
+    out = loss(batch.reshape(-1))
+    # actor: -Q(s_t, mu(s_t)) over the steps after burn-in, mu from the step-by-step rollout
+    assert torch.allclose(out["loss_actor"], -q[:, burn_in:L].mean(), atol=1e-5)
+    # critic: (Q(s_t, a_t) - r_t - gamma Q'(s_{t+1}, mu'(s_{t+1})))^2 over every step (targets = online at start)
+    with torch.no_grad():
+        pred = critic(batch.select("observation", "prev_action", "action"))["state_action_value"].squeeze(-1)
+    target = reward.squeeze(-1) + gamma * q[:, 1:]
+    assert torch.allclose(out["loss_value"], (pred - target).pow(2).mean(), atol=1e-4)
+    with pytest.raises(ValueError, match="slices of 4 steps"):
+        loss(batch.reshape(-1)[:-1])
+    with pytest.raises(ValueError, match="burn_in"):
+        SequenceDDPGLoss(actor, critic, sequence_length=4, burn_in=4)
+
+
+def test_hierarchical_actor_on_a_recorded_slice_repeats_its_step_by_step_choices():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import set_recurrent_mode
+
+    from tvirl.modules import make_tvi_modules
+    from tvirl.rl import PI_DELTA, HierarchicalActor
+
+    torch.manual_seed(0)
+    N, T = 2, 9
+    joint_map = JointSpaceMap.identity(state_dim=8, control_freq=20, max_joint_velocity=1.0)
+    _, pi, eta = make_tvi_modules(8, 8, hidden=8, layers=2, z_dim=3, context_dim=4, min_length=2, max_length=4,
+                                  action_key=PI_DELTA)
+    actor = HierarchicalActor(eta, pi, joint_map)
+    obs, prev, context = torch.randn(N, T, 8), torch.randn(N, T, 8), torch.randn(N, T, 4)
+    td = actor.make_tensordict_primer().primers.zero((N,))  # what an env reset gives
+    for key in td.keys(True, True):  # a slice from mid-episode: nonzero stored carry
+        if td.get(key).is_floating_point():
+            td.set(key, torch.randn_like(td.get(key)))
+    td.set(("option", "steps"), torch.tensor([2, 1]))
+    steps = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for t in range(T):
+            td.update({"observation": obs[:, t], "prev_action": prev[:, t], "context": context[:, t]})
+            td = actor(td)
+            steps.append(td.exclude("next").clone())
+            td = td["next"].clone()
+        recorded = torch.stack(steps, 1)
+        replay = recorded.select(*[k for k in actor.in_keys if k != "is_init"])
+        with set_recurrent_mode(True):
+            replay = actor(replay)
+    assert recorded["option", "b"].any() and not recorded["option", "b"].all()
+    for key in (("option", "b"), ("option", "z"), PI_DELTA, "action"):
+        assert torch.allclose(replay[key].float(), recorded[key].float(), atol=1e-5), key

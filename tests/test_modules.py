@@ -341,3 +341,38 @@ def test_pi_option_phase_and_fixed_scale():
     torch.testing.assert_close(out["action"], loc)
     with pytest.raises(ValueError, match="option phase"):
         open_loop_rollout(pi, torch.zeros(B, S), z)
+
+
+def test_recurrent_core_sequences_continue_from_the_stored_first_state():
+    from tvirl.modules.recurrent import RecurrentCore
+
+    torch.manual_seed(0)
+    keys = (("rs", "h"), ("rs", "c"))
+    core = RecurrentCore(["x"], 3, "y", keys, hidden_size=6, num_layers=2)
+    B, T = 2, 5
+    x = torch.randn(B, T, 3)
+    h0, c0 = torch.randn(B, 2, 6), torch.randn(B, 2, 6)
+    # the step-by-step rollout from (h0, c0), with the states it acted from stored at every step
+    steps, state = [], (h0, c0)
+    for t in range(T):
+        td = core(TensorDict({"x": x[:, t], "rs": {"h": state[0], "c": state[1]}}, [B]))
+        steps.append(td)
+        state = (td["next", "rs", "h"], td["next", "rs", "c"])
+    stored = torch.stack(steps, 1)
+    expected = stored["y"].clone()
+    stored["rs"] = stored["rs"].clone()
+    stored["rs", "h"][:, 1:] = 100.0  # only the first step's state may matter
+    stored.set("is_init", torch.zeros(B, T, 1, dtype=torch.bool))
+    with set_recurrent_mode(True):
+        out = core(stored.exclude("y", "next"))
+    assert torch.allclose(out["y"], expected, atol=1e-5)
+    # is_init at a row's first step: that row starts from zeros like a fresh episode
+    stored["is_init"][0, 0] = True
+    with set_recurrent_mode(True):
+        out = core(stored.exclude("y", "next"))
+        fresh = core(TensorDict({"x": x[:1]}, [1, T]))
+    assert torch.allclose(out["y"][0], fresh["y"][0], atol=1e-6)
+    assert torch.allclose(out["y"][1], expected[1], atol=1e-5)
+    stored["is_init"][1, 3] = True
+    with set_recurrent_mode(True), pytest.raises(ValueError, match="inside a sequence"):
+        core(stored.exclude("y", "next"))

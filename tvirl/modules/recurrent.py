@@ -63,10 +63,13 @@ class RecurrentCore(TensorDictModuleBase):
 
     Step mode reads/writes the state at ``hidden_keys`` (``[..., layers, hidden]``; absent or
     ``is_init`` → zeros) and writes the new state at ``("next", key)``. Recurrent mode runs whole
-    ``[B, T]`` sequences from a zero state (each row starts a trajectory); right padding cannot
-    reach valid steps of a causal LSTM, so no mask is needed (and padded runs use oneDNN, which
-    is several times faster on CPU than packed sequences). ``memoryless=True`` starts every step
-    from a zero state (a feed-forward network of the same shape: no history reaches the output).
+    ``[B, T]`` sequences, each row from the state stored at its first step (absent → zeros: a
+    demonstration starts a trajectory; present → a slice of a recorded rollout continues from the
+    state it was acted from); rows must not cross an episode start (``is_init`` after step 0).
+    Right padding cannot reach valid steps of a causal LSTM, so no mask is needed (and padded
+    runs use oneDNN, which is several times faster on CPU than packed sequences).
+    ``memoryless=True`` starts every step from a zero state (a feed-forward network of the same
+    shape: no history reaches the output).
     """
 
     def __init__(
@@ -91,9 +94,10 @@ class RecurrentCore(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x = concat_inputs(tensordict, self.input_keys)
         if recurrent_mode():
-            lead = x.shape[:-2]
-            sequences = x.reshape(-1, 1, x.shape[-1]) if self.memoryless else x.reshape(-1, *x.shape[-2:])
-            y = self.lstm(sequences)[0]
+            if self.memoryless:
+                y = self.lstm(x.reshape(-1, 1, x.shape[-1]))[0]
+            else:
+                y = self.lstm(x.reshape(-1, *x.shape[-2:]), self._initial_state(tensordict, x))[0]
             tensordict.set(self.out_keys[0], y.reshape(*x.shape[:-1], y.shape[-1]))
             return tensordict
         lead = x.shape[:-1]
@@ -104,6 +108,23 @@ class RecurrentCore(TensorDictModuleBase):
         for key, value in zip(self.out_keys[1:], (h, c)):
             tensordict.set(key, value.transpose(0, 1).reshape(*lead, *shape))
         return tensordict
+
+    def _initial_state(self, tensordict: TensorDictBase, x: torch.Tensor) -> tuple[torch.Tensor, ...] | None:
+        """Recurrent mode: the stored state at each row's first step (``None``: zeros)."""
+        stored = [tensordict.get(key, None) for key in self.hidden_keys]
+        if any(value is None for value in stored):
+            return None
+        is_init = tensordict.get("is_init", None)
+        if is_init is not None:
+            is_init = is_init.reshape(x.shape[:-1])
+            if bool(is_init[..., 1:].any()):
+                raise ValueError("an episode starts inside a sequence ('is_init' after its first step): "
+                                 "sample slices within episodes")
+            stored = [value[..., 0, :, :] * ~is_init[..., 0, None, None] for value in stored]
+        else:
+            stored = [value[..., 0, :, :] for value in stored]
+        shape = (self.lstm.num_layers, self.lstm.hidden_size)
+        return tuple(value.reshape(-1, *shape).transpose(0, 1).contiguous() for value in stored)
 
     def _state(self, tensordict: TensorDictBase, lead: torch.Size, x: torch.Tensor):
         shape = (self.lstm.num_layers, self.lstm.hidden_size)

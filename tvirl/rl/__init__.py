@@ -1,4 +1,5 @@
-"""Downstream RL with learned skills: units adapters, actors, critics, initialisations, evaluation."""
+"""Downstream RL with learned skills: units adapters, actors, critics, the sequence DDPG loss,
+initialisations, evaluation."""
 
 from tvirl.rl.actors import (
     FLAT_DELTA,
@@ -10,6 +11,7 @@ from tvirl.rl.actors import (
 from tvirl.rl.bc import bc_loss, behaviour_clone, prepare_demo_batch
 from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator
+from tvirl.rl.loss import SequenceDDPGLoss
 from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
 from tvirl.rl.transforms import PreviousStateDifference
 from tvirl.rl.tvi_init import (
@@ -22,6 +24,6 @@ from tvirl.rl.tvi_init import (
 
 __all__ = [
     "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "FlatActor",
-    "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference", "TVIInit",
+    "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference", "SequenceDDPGLoss", "TVIInit",
     "bc_loss", "behaviour_clone", "check_dataset", "load_tvi_init", "make_critic", "prepare_demo_batch",
 ]

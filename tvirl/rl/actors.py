@@ -4,11 +4,12 @@ Both read the normalised ``observation``, the realised previous state difference
 ``prev_action`` (see :class:`~tvirl.rl.transforms.PreviousStateDifference`) and, where the
 policy has one, the task ``context``; both write a normalised state difference and, through
 :class:`~tvirl.rl.normalization.DeltaToCommand`, the env command ``action`` in [-1, 1]. In
-step mode (collection, DDPG updates on transitions) the LSTM state is read from the
+step mode (collection, evaluation) the LSTM state is read from the
 tensordict and the new one written under ``"next"``, so the replay buffer stores every
 transition with the recurrent state it was acted from; under
-``torchrl.modules.set_recurrent_mode(True)`` whole ``[B, T]`` sequences run from a zero state
-(behaviour cloning on demonstrations).
+``torchrl.modules.set_recurrent_mode(True)`` whole ``[B, T]`` sequences run from the state
+stored at their first step (slices of rollouts, :class:`~tvirl.rl.SequenceDDPGLoss`) or from
+zeros (behaviour cloning on demonstrations).
 """
 
 from __future__ import annotations

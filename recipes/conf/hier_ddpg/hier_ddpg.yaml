@@ -43,7 +43,9 @@ collector:
   num_workers: 1             # >1: MultiSyncCollector, one process per env
 replay_buffer:
   size: 1000000
-  batch_size: 64             # DDPG paper
+  batch_size: 64             # transitions per update (DDPG paper), as slices of sequence_length steps
+  sequence_length: 8         # actors run over each slice from its stored recurrent state (BPTT)
+  burn_in: 2                 # first steps of a slice only refresh the stored state (no actor loss)
 optim:
   actor_lr: 1.0e-4           # DDPG paper
   critic_lr: 1.0e-3
