@@ -5,8 +5,9 @@
         -- env.max_steps=200 eval.episodes=20
 
 Each cell runs ``recipes/hier_ddpg.py`` (a run with a finished ``metrics.json`` at the budget is
-reused; an interrupted one is resumed). Writes ``<out>/table.md`` (final evaluation reward and
-success rate, mean ± std over seeds) and ``<out>/curves_<task>.png``; prints the table.
+reused; an interrupted one is resumed). Writes ``<out>/table.md`` (evaluation reward and success
+rate, mean ± std over seeds, at the end and before training) and ``<out>/curves_<task>.png``;
+prints the tables.
 Extra ``key=value`` arguments after ``--`` go to every run.
 """
 
@@ -56,15 +57,17 @@ def cell(values: list[float], fmt: str) -> str:
     return f"{np.mean(values):{fmt}} ± {np.std(values):{fmt}} (n={len(values)})"
 
 
-def table(results: dict, tasks: list[str], methods: list[str], frames: int) -> str:
-    lines = [f"Final evaluation after {frames} env steps: reward | success rate, mean ± std over seeds.", "",
+def table(results: dict, tasks: list[str], methods: list[str], frames: int, index: int = -1) -> str:
+    """Evaluation ``index`` of every run's history (-1: the final one, 0: the initialised actor)."""
+    when = f"Final evaluation after {frames} env steps" if index == -1 else "Evaluation before training (0 env steps)"
+    lines = [f"{when}: reward | success rate, mean ± std over seeds.", "",
              "| Method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
     for method in methods:
         row = []
         for task in tasks:
             runs = results.get((task, method), [])
-            rewards = [r["final"]["eval/reward"] for r in runs]
-            success = [r["final"]["eval/success_rate"] for r in runs]
+            rewards = [r["history"][index]["eval/reward"] for r in runs]
+            success = [r["history"][index]["eval/success_rate"] for r in runs]
             row.append(f"{cell(rewards, '.2f')} \\| {cell(success, '.2f')}")
         lines.append(f"| {NAMES.get(method, method)} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
@@ -93,7 +96,8 @@ def main() -> None:
                     results.setdefault((task, method), []).append(metrics)
         plot_learning_curves({NAMES[m]: [r["history"] for r in results.get((task, m), [])] for m in args.methods},
                              Path(args.out) / f"curves_{task}.png", title=f"{task}: evaluation during training")
-    text = table(results, args.tasks, args.methods, args.frames)
+    text = table(results, args.tasks, args.methods, args.frames) + "\n" + table(results, args.tasks, args.methods,
+                                                                              args.frames, index=0)
     (Path(args.out) / "table.md").write_text(text)
     print(text)
     print(f"table and curves in {args.out}")
