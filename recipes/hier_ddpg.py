@@ -75,7 +75,8 @@ def run(cfg: DictConfig) -> None:
     loss, target_updater = make_loss(cfg, models)
     actor_optim, critic_optim = make_optimizers(cfg, loss)
     buffer = make_replay_buffer(cfg, device)
-    evaluator = Evaluator(eval_env, cfg.eval.episodes, cfg.env.max_steps, cfg.eval.seed)
+    evaluator = Evaluator(eval_env, cfg.eval.episodes, cfg.env.max_steps, cfg.eval.seed, critic=models.critic,
+                          gamma=cfg.loss.gamma)
     frames, history, updates_done = 0, [], 0
     if cfg.resume:
         state = load_checkpoint(state_path, device)

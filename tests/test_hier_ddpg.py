@@ -5,6 +5,7 @@ three recorded scripted-expert Lift demonstrations."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -102,6 +103,12 @@ def test_smoke_run_writes_metrics_and_curve(tvi_run: Path, tmp_path: Path, metho
     assert metrics["final"]["frames"] == 80 and 0.0 <= metrics["final"]["eval/success_rate"] <= 1.0
     assert metrics["history"][-1]["train/updates"] == 20  # 0.25 updates per frame after 40 warm-up frames
     assert all(torch.isfinite(torch.tensor(h["eval/reward"])) for h in metrics["history"])
+    # the critic's value of the first step next to the discounted return (shaped rewards >= 0, 20 steps)
+    first, last = metrics["history"][0], metrics["history"][-1]
+    for h in (first, last):
+        assert 0.99 ** 19 * h["eval/reward"] - 1e-6 <= h["eval/discounted_return"] <= h["eval/reward"] + 1e-6
+    assert first["eval/q_first_step"] != last["eval/q_first_step"]  # the evaluated critic is the trained one
+    assert 0.0 < first["eval/mean_abs_action"] <= 1.0 and 0.0 <= first["eval/saturated_fraction"] <= 1.0
     assert metrics["info"]["model"]["hidden"] == 8  # every method takes the checkpoint's sizes
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     if method in ("flat_il", "hrl_init"):
@@ -154,3 +161,27 @@ def test_cli_reports_bad_input(tmp_path: Path):
                            f"run_dir={tmp_path}"], capture_output=True, text=True, env=env, timeout=300, check=False)
     assert done.returncode != 0
     assert "error: unknown method 'ddqn'; expected one of ['tvi', 'flat_rl', 'flat_il', 'hrl', 'hrl_init']" in done.stderr
+
+
+def test_evaluator_reports_returns_and_how_close_actions_are_to_their_bounds():
+    from tensordict.nn import TensorDictModule
+    from torch import nn
+
+    from tvirl.rl import Evaluator
+
+    class Constant(nn.Module):
+        def __init__(self, value: float) -> None:
+            super().__init__()
+            self.value = value
+
+        def forward(self, observation: torch.Tensor) -> torch.Tensor:
+            return torch.full((*observation.shape[:-1], 8), self.value)
+
+    env = RobosuiteEnv(task="Lift", max_steps=5, seed=0)
+    evaluator = Evaluator(env, num_episodes=2, max_steps=5, seed=3)
+    pushed = evaluator(TensorDictModule(Constant(0.95), in_keys=["observation"], out_keys=["action"]))
+    gentle = evaluator(TensorDictModule(Constant(-0.5), in_keys=["observation"], out_keys=["action"]))
+    env.close()
+    assert pushed["eval/saturated_fraction"] == 1.0 and math.isclose(pushed["eval/mean_abs_action"], 0.95, rel_tol=1e-6)
+    assert gentle["eval/saturated_fraction"] == 0.0 and math.isclose(gentle["eval/mean_abs_action"], 0.5, rel_tol=1e-6)
+    assert pushed["eval/episodes"] == 2 and pushed["eval/reward"] >= 0.0 and "eval/q_first_step" not in pushed

@@ -1,0 +1,33 @@
+"""benchmarks/downstream.py: the Table-2-style summary of a tasks x methods x seeds grid."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_benchmark():
+    spec = importlib.util.spec_from_file_location("downstream_benchmark", ROOT / "benchmarks" / "downstream.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run(start: float, end: float, success: float) -> dict:
+    history = [{"frames": 0, "eval/reward": start, "eval/success_rate": 0.0},
+               {"frames": 100, "eval/reward": end, "eval/success_rate": success}]
+    return {"final": history[-1], "history": history}
+
+
+def test_table_gives_mean_and_std_over_seeds_at_the_end_and_before_training():
+    bench = load_benchmark()
+    results = {("Lift", "tvi"): [run(4.0, 1.0, 0.0), run(2.0, 3.0, 1.0)], ("Lift", "flat_rl"): [run(0.5, 0.5, 0.0)]}
+    final = bench.table(results, ["Lift", "PickPlaceCan"], ["tvi", "flat_rl"], 100)
+    rows = {line.split("|")[1].strip(): line for line in final.splitlines() if line.startswith("| ")}
+    assert "after 100 env steps" in final
+    assert "2.00 ± 1.00 (n=2) \\| 0.50 ± 0.50 (n=2)" in rows["TVI (ours)"]
+    assert "0.50 ± 0.00 (n=1)" in rows["Flat RL"] and rows["Flat RL"].endswith("| — \\| — |")
+    start = bench.table(results, ["Lift"], ["tvi"], 100, index=0)
+    assert "before training" in start and "3.00 ± 1.00 (n=2) \\| 0.00 ± 0.00 (n=2)" in start
