@@ -29,6 +29,7 @@ from hier_ddpg_utils import (
     env_factory,
     env_kwargs,
     env_signature,
+    load_replay_buffer,
     make_collector,
     make_device,
     make_exploration,
@@ -89,7 +90,7 @@ def run(cfg: DictConfig) -> None:
         policy.load_state_dict(state["policy"])
         actor_optim.load_state_dict(state["actor_optim"])
         critic_optim.load_state_dict(state["critic_optim"])
-        buffer.loads(buffer_dir)
+        buffer = load_replay_buffer(cfg, OmegaConf.create(state["config"]), buffer_dir, device)
         frames, history = int(state["frames"]), list(state["history"])
         updates_done = int(state.get("updates", 0))
         torch.set_rng_state(state["rng"])

@@ -194,11 +194,34 @@ def make_optimizers(cfg: DictConfig, loss: SequenceDDPGLoss) -> tuple[torch.opti
 
 def make_replay_buffer(cfg: DictConfig, device: torch.device) -> TensorDictReplayBuffer:
     """A ``[steps, workers]`` storage (extend with ``[workers, steps]`` batches) sampled as slices of
-    ``sequence_length`` consecutive steps of one episode; ``batch_size`` counts transitions."""
+    ``sequence_length`` consecutive steps of one episode; ``batch_size`` counts transitions.
+
+    Its capacity is ``replay_buffer.size`` or the run's whole budget if smaller: the storage is
+    allocated (and saved for ``resume``) at full capacity, several kB per transition with the
+    recurrent states, so a 1e6 buffer for a 3,000-step run would write gigabytes."""
     rb = cfg.replay_buffer
+    capacity = buffer_capacity(cfg)
     sampler = SliceSampler(slice_len=rb.sequence_length, traj_key=("collector", "traj_ids"), strict_length=True)
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(rb.size, device=device, ndim=2), sampler=sampler,
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=device, ndim=2), sampler=sampler,
                                   batch_size=rb.batch_size // rb.sequence_length * rb.sequence_length)
+
+
+def buffer_capacity(cfg: DictConfig) -> int:
+    """Transitions the run can collect: the budget plus one batch of overshoot, at most ``replay_buffer.size``."""
+    return min(cfg.replay_buffer.size, cfg.collector.total_frames + cfg.collector.frames_per_batch)
+
+
+def load_replay_buffer(cfg: DictConfig, saved_cfg: DictConfig, path, device: torch.device) -> TensorDictReplayBuffer:
+    """The buffer a run with ``saved_cfg`` saved at ``path``, grown to this run's capacity when
+    ``resume`` raised the budget (a buffer smaller than its budget never wrapped, so its
+    ``[workers, steps]`` contents are in time order)."""
+    saved = make_replay_buffer(saved_cfg, device)
+    saved.loads(path)
+    if buffer_capacity(saved_cfg) == buffer_capacity(cfg):
+        return saved
+    buffer = make_replay_buffer(cfg, device)
+    buffer.extend(saved[:])
+    return buffer
 
 
 def make_collector(cfg: DictConfig, env_fn, policy, frames: int):

@@ -119,6 +119,9 @@ def test_smoke_run_writes_metrics_and_curve(tvi_run: Path, tmp_path: Path, metho
 def test_resume_continues_with_buffer_and_step_count(tvi_run: Path, tmp_path: Path):
     run_dir = tmp_path / "resumed"
     run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=40", "eval.every_frames=40"))
+    first_part = make_replay_buffer(ddpg_config(run_dir, "collector.total_frames=40"), torch.device("cpu"))
+    first_part.loads(run_dir / "replay_buffer")
+    first_part = first_part[:]  # [workers, steps]
     with pytest.raises(FileExistsError, match="resume=true"):
         run(ddpg_config(run_dir, "method=flat_rl", "collector.total_frames=80"))
     with pytest.raises(ValueError, match="method='flat_rl', not 'hrl'"):
@@ -132,6 +135,9 @@ def test_resume_continues_with_buffer_and_step_count(tvi_run: Path, tmp_path: Pa
     buffer = make_replay_buffer(cfg, torch.device("cpu"))
     buffer.loads(run_dir / "replay_buffer")
     assert len(buffer) == 80  # 40 restored + 40 collected after resuming
+    restored = buffer[:][:, :40]  # the budget grew, so the buffer did: the first run's steps come first
+    assert torch.equal(restored["observation"], first_part["observation"])
+    assert torch.equal(restored["collector", "traj_ids"], first_part["collector", "traj_ids"])
 
 
 def test_bad_input_fails_before_training(tvi_run: Path, tmp_path: Path):
