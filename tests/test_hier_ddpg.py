@@ -185,3 +185,24 @@ def test_evaluator_reports_returns_and_how_close_actions_are_to_their_bounds():
     assert pushed["eval/saturated_fraction"] == 1.0 and math.isclose(pushed["eval/mean_abs_action"], 0.95, rel_tol=1e-6)
     assert gentle["eval/saturated_fraction"] == 0.0 and math.isclose(gentle["eval/mean_abs_action"], 0.5, rel_tol=1e-6)
     assert pushed["eval/episodes"] == 2 and pushed["eval/reward"] >= 0.0 and "eval/q_first_step" not in pushed
+
+
+def test_ddpg_diagnosis_rebuilds_the_runs_initial_and_final_actors(tvi_run: Path, tmp_path: Path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ddpg_diagnosis", RECIPES.parent / "benchmarks" / "ddpg_diagnosis.py")
+    diagnosis = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diagnosis)
+    rtg = diagnosis.discounted_return_to_go(torch.tensor([1.0, 0.0, 2.0]), 0.5)
+    assert torch.allclose(rtg, torch.tensor([1.5, 1.0, 2.0]))
+
+    run_dir = tmp_path / "tvi"
+    run(ddpg_config(run_dir, "method=tvi", f"checkpoint={tvi_run}"))
+    history = json.loads((run_dir / "metrics.json").read_text())["history"]
+    report = diagnosis.diagnose(run_dir, episodes=2)  # the evaluation's 2 episodes, same seeds
+    assert math.isclose(report["initial_actor"]["return"], history[0]["eval/reward"], rel_tol=1e-5)
+    assert math.isclose(report["final_actor"]["return"], history[-1]["eval/reward"], rel_tol=1e-5)
+    assert report["frames"] == 80 and report["updates"] == 20
+    critic = report["final_critic_on_initial_actor"]
+    assert critic["grad_norm_arm"] > 0 and -1.0 <= critic["cosine_grad_command"] <= 1.0
+    assert critic["return_to_go_mean"] > 0  # shaped rewards are positive
