@@ -46,16 +46,16 @@ replay_buffer:
   batch_size: 64             # transitions per update (DDPG paper), as slices of sequence_length steps
   sequence_length: 8         # actors run over each slice from its stored recurrent state (BPTT)
   burn_in: 2                 # first steps of a slice only refresh the stored state (no actor loss)
-optim:
-  actor_lr: 1.0e-4           # DDPG paper
-  critic_lr: 1.0e-3
-  critic_weight_decay: 1.0e-2
+optim:                       # DDPG paper: actor 1e-4, critic 1e-3 with weight decay 1e-2, tau 1e-3; with those
+  actor_lr: 1.0e-5           # the critic stays flat in the action over thousands of updates and Adam turns its
+  critic_lr: 1.0e-3          # vanishing gradient into full steps: every actor is driven to its command bounds
+  critic_weight_decay: 0.0   # (docs/hier_ddpg.md, "Why fine-tuning collapsed")
   updates_per_frame: 1.0     # gradient steps per collected frame
   actor_warmup_updates: 1000 # critic-only updates first, so an initialised actor is not moved by a random critic
   grad_clip: 10.0
 loss:
   gamma: 0.99
-  tau: 0.001                 # SoftUpdate: target <- (1 - tau) target + tau online
+  tau: 0.005                 # SoftUpdate: target <- (1 - tau) target + tau online (DDPG paper 0.001)
   loss_function: l2
 exploration:                 # Ornstein-Uhlenbeck on the env command (DDPG paper: theta 0.15, sigma 0.2)
   theta: 0.15
