@@ -1,12 +1,16 @@
-"""Shared fixtures: a temporary data root and the path of the real files in ../shared/data."""
+"""Shared fixtures: a temporary data root, the path of the real files in ../shared/data, and a
+loader of the scripts in benchmarks/."""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
 
 SYNTHETIC_SMALL = {
     "source": "synthetic",
@@ -31,3 +35,16 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data folder {SHARED_DATA} is absent")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def benchmark_script():
+    """``benchmark_script("downstream")`` imports ``benchmarks/downstream.py`` (scripts, not a package)."""
+
+    def load(name: str) -> ModuleType:
+        spec = importlib.util.spec_from_file_location(f"benchmark_{name}", ROOT / "benchmarks" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load

@@ -2,17 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_benchmark():
-    spec = importlib.util.spec_from_file_location("downstream_benchmark", ROOT / "benchmarks" / "downstream.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+
 
 
 def run(start: float, end: float, success: float) -> dict:
@@ -21,8 +13,8 @@ def run(start: float, end: float, success: float) -> dict:
     return {"final": history[-1], "history": history}
 
 
-def test_table_gives_mean_and_std_over_seeds_at_the_end_and_before_training():
-    bench = load_benchmark()
+def test_table_gives_mean_and_std_over_seeds_at_the_end_and_before_training(benchmark_script):
+    bench = benchmark_script("downstream")
     results = {("Lift", "tvi"): [run(4.0, 1.0, 0.0), run(2.0, 3.0, 1.0)], ("Lift", "flat_rl"): [run(0.5, 0.5, 0.0)]}
     final = bench.table(results, ["Lift", "PickPlaceCan"], ["tvi", "flat_rl"], 100)
     rows = {line.split("|")[1].strip(): line for line in final.splitlines() if line.startswith("| ")}

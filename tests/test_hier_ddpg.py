@@ -187,12 +187,8 @@ def test_evaluator_reports_returns_and_how_close_actions_are_to_their_bounds():
     assert pushed["eval/episodes"] == 2 and pushed["eval/reward"] >= 0.0 and "eval/q_first_step" not in pushed
 
 
-def test_ddpg_diagnosis_rebuilds_the_runs_initial_and_final_actors(tvi_run: Path, tmp_path: Path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("ddpg_diagnosis", RECIPES.parent / "benchmarks" / "ddpg_diagnosis.py")
-    diagnosis = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(diagnosis)
+def test_ddpg_diagnosis_rebuilds_the_runs_initial_and_final_actors(tvi_run: Path, tmp_path: Path, benchmark_script):
+    diagnosis = benchmark_script("ddpg_diagnosis")
     rtg = diagnosis.discounted_return_to_go(torch.tensor([1.0, 0.0, 2.0]), 0.5)
     assert torch.allclose(rtg, torch.tensor([1.5, 1.0, 2.0]))
 

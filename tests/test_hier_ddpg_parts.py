@@ -154,7 +154,7 @@ def test_sequence_loss_runs_the_recurrent_actor_over_slices_from_their_stored_st
             td.set(FLAT_STATE[0], state[0])
             td.set(FLAT_STATE[1], state[1])
             steps.append(actor(td))
-            state = (td["next", *FLAT_STATE[0]], td["next", *FLAT_STATE[1]])
+            state = (td.get(("next", *FLAT_STATE[0])), td.get(("next", *FLAT_STATE[1])))
         rollout = torch.stack(steps, 1)
         q = critic(rollout.select("observation", "prev_action", "action"))["state_action_value"].squeeze(-1)
     played = torch.randn(N, L, 8)  # the (noisy) commands the collector sent

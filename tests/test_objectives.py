@@ -311,11 +311,10 @@ def test_leave_one_out_baseline_and_sign() -> None:
 def test_both_losses_feed_the_option_phase_to_pi():
     q, pi, eta = tiny(low_level_phase=True, low_level_scale=0.1)
     td = toy_batch()
-    phase_column = pi.core.lstm.weight_ih_l0[:, -1]  # the phase is π's last input
     for loss in (SkillVAELoss(q, pi), TVILoss(q, pi, eta, kl_weight=1.0)):
         pi.zero_grad()
         loss(td.clone())["loss_low_level"].backward()
-        assert pi.core.lstm.weight_ih_l0.grad[:, -1].abs().sum() > 0, type(loss).__name__
+        assert pi.core.lstm.weight_ih_l0.grad[:, -1].abs().sum() > 0, type(loss).__name__  # the phase: last input
     loss = SkillVAELoss(q, pi)
     loss.set_keys(option_steps=("other", "steps"))
     with pytest.raises(KeyError, match="option_steps"):

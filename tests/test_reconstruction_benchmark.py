@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -11,14 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_benchmark():
-    spec = importlib.util.spec_from_file_location("recon_benchmark", ROOT / "benchmarks" / "reconstruction.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 TINY = [
@@ -30,10 +23,10 @@ TINY = [
 
 
 @pytest.fixture(scope="module")
-def results(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path, object]:
+def results(tmp_path_factory: pytest.TempPathFactory, benchmark_script) -> tuple[dict, Path, object]:
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("recon")
-    bench = load_benchmark()
+    bench = benchmark_script("reconstruction")
     cfg = bench.compose_config([*TINY, f"data.root={out / 'datasets'}", "device=cpu"])
     return bench.run_benchmark(cfg, [0, 1], budget=0.02, out_dir=out / "bench", score_train=3), out / "bench", bench
 
@@ -106,8 +99,8 @@ def test_reference_rows_scored_like_the_methods(results) -> None:
     assert expected != pytest.approx(hold)
 
 
-def test_reference_rows_values() -> None:
-    bench = load_benchmark()
+def test_reference_rows_values(benchmark_script) -> None:
+    bench = benchmark_script("reconstruction")
     rng = np.random.default_rng(0)
     train = [np.cumsum(rng.normal(size=(n, 3)), 0) for n in (5, 7)]
     test = [rng.normal(size=(9, 3)), rng.normal(size=(4, 3))]
@@ -129,9 +122,9 @@ def test_reference_rows_values() -> None:
         motion.reconstruct(np.zeros((5, 2)))
 
 
-def test_overrides_after_list_flags() -> None:
+def test_overrides_after_list_flags(benchmark_script) -> None:
     """`key=value` words are Hydra overrides even right after --methods / --seeds."""
-    bench = load_benchmark()
+    bench = benchmark_script("reconstruction")
     args, overrides = bench.parse_args(
         ["--out", "o", "--seeds", "0", "1", "--methods", "hold_start", "mean_motion", "data=mocap",
          "data.params.clip_frames=25", "--threads", "1", "model.option_length=[4,8]"]

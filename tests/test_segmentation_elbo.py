@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import sys
 from pathlib import Path
@@ -10,18 +9,12 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_benchmark():
-    spec = importlib.util.spec_from_file_location("segmentation_elbo", ROOT / "benchmarks" / "segmentation_elbo.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
-def test_regular_starts_and_rescoring_keeps_the_parameters():
-    bench = load_benchmark()
+def test_regular_starts_and_rescoring_keeps_the_parameters(benchmark_script):
+    bench = benchmark_script("segmentation_elbo")
     batch = TensorDict({}, batch_size=[2, 7])
     starts = bench.regular_starts(batch, 3)
     assert starts.tolist() == [[True, False, False, True, False, False, True]] * 2
@@ -34,13 +27,13 @@ def test_regular_starts_and_rescoring_keeps_the_parameters():
         assert rescored.use_segmentation == (other == "true")
 
 
-def test_the_benchmark_prints_both_tables(tmp_path: Path, monkeypatch, capsys):
+def test_the_benchmark_prints_both_tables(tmp_path: Path, monkeypatch, capsys, benchmark_script):
     torch.set_num_threads(1)
     argv = ["segmentation_elbo.py", "--updates", "2", "--variants", "paper", "phase_fixed",
             f"data.root={tmp_path}", "data.name=seg_elbo_test", "data.params.num_trajectories=16",
             "data.split.test_fraction=0.25", "model.hidden_size=8", "model.num_layers=1", "model.z_dim=2"]
     monkeypatch.setattr(sys, "argv", argv)
-    load_benchmark().main()
+    benchmark_script("segmentation_elbo").main()
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("| paper", "| phase_fixed"))]
     first, cross = rows[:6], rows[6:]
     assert len(first) == 6 and len(cross) == 6  # 2 variants x 3 segmentations, twice
