@@ -8,7 +8,8 @@ Each cell runs ``recipes/hier_ddpg.py`` (a run with a finished ``metrics.json`` 
 reused; an interrupted one is resumed). Writes ``<out>/table.md`` (evaluation reward and success
 rate, mean ± std over seeds, at the end and before training) and ``<out>/curves_<task>.png``;
 prints the tables.
-Extra ``key=value`` arguments after ``--`` go to every run.
+Extra ``key=value`` arguments after ``--`` go to every run; ``--table-only`` tabulates the finished
+cells of ``--out`` and runs nothing.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ def run_cell(task: str, method: str, seed: int, args, extra: list[str]) -> dict 
     metrics = run_dir / "metrics.json"
     if metrics.exists() and json.loads(metrics.read_text())["final"]["frames"] >= args.frames:
         return json.loads(metrics.read_text())
+    if args.table_only:
+        return None
     cmd = [sys.executable, str(ROOT / "recipes" / "hier_ddpg.py"), f"method={method}", f"env.task={task}",
            f"seed={seed}", f"collector.total_frames={args.frames}", f"run_dir={run_dir}", *extra]
     if task in args.checkpoints:
@@ -85,6 +88,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", action="append", default=[], metavar="TASK=PATH",
                         help="TVI run per task (needed by tvi, flat_il, hrl_init; gives all methods their sizes)")
     parser.add_argument("--out", default="outputs/downstream")
+    parser.add_argument("--table-only", action="store_true", help="tabulate the finished cells, run nothing")
     args = parser.parse_args(argv)
     args.checkpoints = dict(item.split("=", 1) for item in args.checkpoint)
     results: dict = {}
