@@ -215,3 +215,15 @@ def test_hierarchical_actor_on_a_recorded_slice_repeats_its_step_by_step_choices
     assert recorded["option", "b"].any() and not recorded["option", "b"].all()
     for key in (("option", "b"), ("option", "z"), PI_DELTA, "action"):
         assert torch.allclose(replay[key].float(), recorded[key].float(), atol=1e-5), key
+
+
+def test_demo_batch_for_pi_alone_has_z_zero_and_regular_options():
+    from tvirl.rl import prepare_demo_batch
+
+    batch = TensorDict({"observation": torch.randn(2, 7, 3), "action": torch.randn(2, 7, 3)}, [2, 7])
+    out = prepare_demo_batch(batch.clone(), z_dim=4, option_length=3)
+    assert torch.equal(out["prev_action"][:, 1:], batch["action"][:, :-1]) and not out["prev_action"][:, 0].any()
+    assert out["option", "z"].shape == (2, 7, 4) and not out["option", "z"].any()
+    assert out["option", "b"][0].tolist() == [True, False, False, True, False, False, True]
+    assert out["option", "steps"][1].tolist() == [0, 1, 2, 3, 1, 2, 3]  # steps the option has lasted before t
+    assert ("option", "b") not in prepare_demo_batch(batch.clone()).keys(True)  # flat actors: no options

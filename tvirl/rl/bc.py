@@ -13,13 +13,20 @@ from torchrl.modules import set_recurrent_mode
 
 from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import shift_in_time
+from tvirl.modules.options import steps_in_option
 
 
-def prepare_demo_batch(batch: TensorDictBase, z_dim: int | None = None) -> TensorDictBase:
-    """Add a_{t-1} (``prev_action``) and, for π alone, a constant option z = 0."""
-    batch.set(K.PREV_ACTION, shift_in_time(batch.get(K.ACTION), batch.batch_dims - 1))
+def prepare_demo_batch(batch: TensorDictBase, z_dim: int | None = None, option_length: int = 1) -> TensorDictBase:
+    """Add a_{t-1} (``prev_action``) and, for π alone, a constant option z = 0 with an option
+    starting every ``option_length`` steps (b and the counter, which a phase π reads)."""
+    time_dim = batch.batch_dims - 1
+    batch.set(K.PREV_ACTION, shift_in_time(batch.get(K.ACTION), time_dim))
     if z_dim is not None:
         batch.set(K.OPTION_Z, batch.get(K.OBSERVATION).new_zeros(*batch.batch_size, z_dim))
+        t = torch.arange(batch.shape[time_dim], device=batch.device)
+        start = (t % option_length == 0).expand(batch.batch_size)
+        batch.set(K.OPTION_B, start)
+        batch.set(K.OPTION_STEPS, steps_in_option(start))
     return batch
 
 
@@ -40,16 +47,18 @@ def behaviour_clone(
     updates: int,
     lr: float,
     z_dim: int | None = None,
+    option_length: int = 1,
     grad_clip: float = 10.0,
 ) -> list[float]:
     """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
-    :class:`~tvirl.data.sampler.TrajectoryBatcher`); returns the losses."""
+    :class:`~tvirl.data.sampler.TrajectoryBatcher`); returns the losses. ``z_dim`` and
+    ``option_length``: π alone (see :func:`prepare_demo_batch`)."""
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
     losses: list[float] = []
     while len(losses) < updates:
         for batch in batches:
-            loss = bc_loss(actor, delta_key, prepare_demo_batch(batch, z_dim))
+            loss = bc_loss(actor, delta_key, prepare_demo_batch(batch, z_dim, option_length))
             optim.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, grad_clip)
