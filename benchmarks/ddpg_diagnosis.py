@@ -30,6 +30,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 
 from tvirl.checkpoint import load_checkpoint  # noqa: E402
 from tvirl.envs import ACTION_DIM, RobosuiteEnv  # noqa: E402
+from tvirl.rl import saturated_fraction  # noqa: E402
 
 ARM = ACTION_DIM - 1  # the last command is the gripper's
 
@@ -47,7 +48,7 @@ def actor_summary(runs: list) -> dict:
     commands = torch.cat([r["action"][:, :ARM] for r in runs])
     return {"return": sum(float(r["next", "reward"].sum()) for r in runs) / len(runs),
             "mean_abs_arm_command": float(commands.abs().mean()),
-            "saturated_fraction": float((commands.abs() > 0.9).float().mean())}
+            "saturated_fraction": saturated_fraction(commands)}
 
 
 def discounted_return_to_go(reward: torch.Tensor, gamma: float) -> torch.Tensor:

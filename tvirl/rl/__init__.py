@@ -10,7 +10,7 @@ from tvirl.rl.actors import (
 )
 from tvirl.rl.bc import bc_loss, behaviour_clone, prepare_demo_batch
 from tvirl.rl.critics import make_critic
-from tvirl.rl.evaluation import Evaluator
+from tvirl.rl.evaluation import Evaluator, saturated_fraction
 from tvirl.rl.loss import SequenceDDPGLoss
 from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
 from tvirl.rl.transforms import PreviousStateDifference
@@ -24,6 +24,8 @@ from tvirl.rl.tvi_init import (
 
 __all__ = [
     "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "FlatActor",
-    "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference", "SequenceDDPGLoss", "TVIInit",
+    "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
+    "SequenceDDPGLoss", "TVIInit",
     "bc_loss", "behaviour_clone", "check_dataset", "load_tvi_init", "make_critic", "prepare_demo_batch",
+    "saturated_fraction",
 ]

@@ -9,6 +9,11 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 
+def saturated_fraction(actions: torch.Tensor, bound: torch.Tensor | float = 1.0) -> float:
+    """Fraction of action entries within 10 % of their bounds ``±bound``."""
+    return float((actions.abs() > 0.9 * bound).float().mean())
+
+
 class Evaluator:
     """Runs ``num_episodes`` episodes of at most ``max_steps`` steps, episode i reset with
     ``seed + i`` (the same initial states at every evaluation and for every method).
@@ -52,7 +57,7 @@ class Evaluator:
             "eval/success_rate": float(np.mean(successes)),
             "eval/episodes": self.num_episodes,
             "eval/mean_abs_action": float(actions.abs().mean()),
-            "eval/saturated_fraction": float((actions.abs() > 0.9 * bound).float().mean()),
+            "eval/saturated_fraction": saturated_fraction(actions, bound),
         }
         if self.critic is not None:
             metrics["eval/q_first_step"] = float(np.mean(first_values))
