@@ -1,0 +1,276 @@
+"""The segmental TVI model: a span encoder q(z | segment), a decoder π that must use z, and
+the exact posterior over option boundaries.
+
+Every candidate option (start ``i``, length ``L`` in the allowed range) gets its own code
+``z ~ q(z | τ, i, L)`` from a span encoder over the bi-LSTM features of the whole trajectory, and
+its own score, the option's ELBO::
+
+    score(i, L) = Σ_{k<L} log π(a_{i+k} | s_i, k, z) − β KL(q(z | i, L) ‖ N(0, I)) + log p(L) − c
+
+π draws an option from its start state, its phase and z alone (:class:`SegmentDecoder`), so
+nothing but z carries the motion, and no state passes from one option into the next.
+:class:`SegmentalPosterior` turns the scores into the exact posterior over segmentations
+(:mod:`tvirl.modules.semi_markov`): its marginals are q's termination probabilities and its
+Viterbi path the MAP options used for evaluation, behaviour cloning of η and rollouts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from tvirl.modules import keys as K
+from tvirl.modules.options import hold
+from tvirl.modules.recurrent import BidirectionalEncoder
+from tvirl.modules.semi_markov import check_feasible, segment_lengths, segment_marginals, valid_segments, viterbi
+
+
+def mlp(inputs: int, hidden: int, outputs: int, layers: int = 2) -> nn.Sequential:
+    """``layers`` hidden ELU layers of ``hidden`` units, then a linear output."""
+    blocks, width = [], inputs
+    for _ in range(layers):
+        blocks += [nn.Linear(width, hidden), nn.ELU()]
+        width = hidden
+    return nn.Sequential(*blocks, nn.Linear(width, outputs))
+
+
+def legendre_increments(horizon: int, degree: int) -> torch.Tensor:
+    """``[horizon, degree]``: P_j(τ_{k+1}) − P_j(τ_k) for Legendre polynomials P_1..P_degree on
+    the phase τ_k = 2k / horizon − 1 (k steps since the option began). A position path
+    ``s_i + Σ_j w_j (P_j(τ) − P_j(−1))`` starts at s_i; these are its per-step differences."""
+    tau = torch.linspace(-1.0, 1.0, horizon + 1, dtype=torch.float64)
+    polys = [torch.ones_like(tau), tau]
+    for n in range(1, degree):
+        polys.append(((2 * n + 1) * tau * polys[n] - n * polys[n - 1]) / (n + 1))
+    values = torch.stack(polys[1 : degree + 1], -1)
+    return (values[1:] - values[:-1]).float()
+
+
+class SegmentDecoder(nn.Module):
+    """π for one option: actions a_{i+k}, k = 0 … horizon−1, from (z, s_i) by a basis-function head.
+
+    An MLP maps ``concat(z, s_i)`` to the weights of ``degree`` Legendre polynomials in the
+    option's phase per action dim, anchored at the start state (a DMP-like primitive with a
+    learned, state-dependent forcing term). The action scale is one learned scalar shared by all
+    dims and steps (homoscedastic): it cannot shrink on idle dims and ignore the moving ones,
+    the trap of a per-step learned scale; ``floor`` keeps it above a data-set fraction.
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        z_dim: int,
+        horizon: int,
+        *,
+        hidden_size: int = 128,
+        degree: int = 6,
+        init_scale: float = 0.1,
+        floor: float = 1e-3,
+    ) -> None:
+        super().__init__()
+        self.action_dim, self.degree, self.horizon = action_dim, degree, horizon
+        self.from_code = nn.Linear(z_dim, hidden_size)
+        self.from_start = nn.Linear(state_dim, hidden_size, bias=False)  # once per start, not per candidate
+        self.weights = nn.Sequential(nn.ELU(), nn.Linear(hidden_size, hidden_size), nn.ELU(),
+                                     nn.Linear(hidden_size, degree * action_dim))
+        self.register_buffer("basis", legendre_increments(horizon, degree))
+        # log σ = SCALE_SPEED · θ: Adam's steps in θ are about lr, so σ adapts SCALE_SPEED × faster
+        # than the weights (it is one number that every likelihood term pulls on)
+        self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale) / self.SCALE_SPEED))
+        self.floor = float(floor)
+
+    SCALE_SPEED = 10.0
+
+    @property
+    def scale(self) -> torch.Tensor:
+        return (self.SCALE_SPEED * self.log_scale).exp().clamp_min(self.floor)
+
+    def forward(self, z: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+        """Mean actions ``[..., horizon, action_dim]`` of options with codes z from states ``start``
+        (``start`` broadcasts against z's leading dims, e.g. ``[B, T, 1, D]`` for ``[B, T, L, Z]``)."""
+        w = self.weights(self.from_code(z) + self.from_start(start)).unflatten(-1, (self.degree, self.action_dim))
+        return torch.einsum("kj,...jd->...kd", self.basis, w)
+
+    def log_likelihood(self, mean: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Per-step Gaussian log-likelihood (summed over action dims) of ``action`` under ``mean``."""
+        scale = self.scale
+        sq = (action - mean).pow(2).sum(-1)
+        return -0.5 * sq / scale**2 - self.action_dim * (scale.log() + 0.5 * math.log(2 * math.pi))
+
+
+class SpanEncoder(nn.Module):
+    """q(z | τ, i, L): a bi-LSTM over (s_t, a_t) and an MLP over each candidate span's features.
+
+    A span's features are the differences of the forward states across it (``h→[e] − h→[i−1]``)
+    and of the backward states (``h←[i] − h←[e+1]``), its start state and its relative length:
+    O(1) per candidate, so all T × num_lengths candidates cost one LSTM pass. The differences
+    carry what the LSTMs read inside the span, but the LSTM states also saw the context before
+    (forward) and after (backward) it, so z is a posterior given the span *in* its trajectory,
+    not of the span alone (documented in docs/method.md).
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        action_dim: int,
+        z_dim: int,
+        *,
+        hidden_size: int = 128,
+        num_layers: int = 2,
+        min_scale: float = 1e-3,
+        observation_key: NestedKey = K.OBSERVATION,
+        action_key: NestedKey = K.ACTION,
+        mask_key: NestedKey = K.MASK,
+    ) -> None:
+        super().__init__()
+        self.lstm = BidirectionalEncoder(
+            [observation_key, action_key], state_dim + action_dim, ("q", "features"),
+            hidden_size=hidden_size, num_layers=num_layers, mask_key=mask_key,
+        )
+        # The head's first layer is linear in the span's features, so it is applied per step
+        # (O(T)) and differenced per candidate, instead of once per candidate (O(T × lengths)).
+        self.project = nn.Linear(2 * hidden_size, hidden_size)
+        self.project_start = nn.Linear(state_dim, hidden_size, bias=False)
+        self.project_length = nn.Linear(1, hidden_size, bias=False)
+        self.head = nn.Sequential(nn.ELU(), nn.Linear(hidden_size, hidden_size), nn.ELU(),
+                                  nn.Linear(hidden_size, 2 * z_dim))
+        self.hidden_size, self.min_scale = hidden_size, min_scale
+
+    def forward(self, tensordict: TensorDictBase, lengths: torch.Tensor, max_length: int):
+        """z loc and scale ``[B, T, num_lengths, Z]`` for every candidate (start, length)."""
+        mask = tensordict.get(self.lstm.mask_key)
+        features = self.lstm(tensordict.copy()).get(self.lstm.out_keys[0]) * mask.unsqueeze(-1)
+        B, T, H = features.shape[0], features.shape[1], self.hidden_size
+        weight = self.project.weight
+        fwd_proj = features[..., :H] @ weight[:, :H].T
+        bwd_proj = features[..., H:] @ weight[:, H:].T
+        pad = features.new_zeros(B, max_length + 1, H)
+        fwd = torch.cat([features.new_zeros(B, 1, H), fwd_proj, pad], 1)  # fwd[j + 1] ∝ h→[j]
+        bwd = torch.cat([bwd_proj, pad], 1)  # bwd[j] ∝ h←[j], 0 past the row
+        start = torch.arange(T, device=features.device)[:, None].expand(-1, lengths.numel())
+        end = start + lengths - 1  # [T, num_lengths], inclusive
+        span = fwd[:, end + 1] - fwd[:, start] + bwd[:, start] - bwd[:, end + 1]
+        per_start = self.project_start(tensordict.get(self.lstm.input_keys[0])) + self.project.bias
+        per_length = self.project_length((lengths.float() / max_length).unsqueeze(-1))
+        loc, raw = self.head(span + per_start.unsqueeze(2) + per_length).chunk(2, -1)
+        return loc, F.softplus(raw) + self.min_scale
+
+
+class SegmentalPosterior(TensorDictModuleBase):
+    """q and π of the segmental model, scored together: every candidate option's ELBO, and the
+    exact posterior over segmentations they define.
+
+    Writes (forward): ``option_b_key`` (the MAP option starts, Viterbi), ``option_z_key`` (each
+    MAP option's mean code, held within it), ``("option", "b_prob")`` (the posterior marginal of
+    an option starting at each step: q's Bernoulli b) and ``("option", "length")`` (the MAP
+    option's length at its start, 0 elsewhere).
+
+    Args:
+        encoder: the span encoder q(z | τ, i, L).
+        decoder: π's segment decoder.
+        min_length, max_length: the option-length bounds.
+        kl_weight: β on KL(q(z | segment) ‖ N(0, I)) (1: each option's code is paid in full,
+            a description length).
+        option_cost: extra nats per option (a prior on the number of options).
+    """
+
+    def __init__(
+        self,
+        encoder: SpanEncoder,
+        decoder: SegmentDecoder,
+        *,
+        min_length: int,
+        max_length: int,
+        kl_weight: float = 1.0,
+        option_cost: float = 0.0,
+        observation_key: NestedKey = K.OBSERVATION,
+        action_key: NestedKey = K.ACTION,
+        mask_key: NestedKey = K.MASK,
+        option_b_key: NestedKey = K.OPTION_B,
+        option_z_key: NestedKey = K.OPTION_Z,
+    ) -> None:
+        super().__init__()
+        if not 1 <= min_length <= max_length:
+            raise ValueError(f"option lengths must satisfy 1 <= min <= max, got {min_length}, {max_length}")
+        if decoder.horizon < max_length:
+            raise ValueError(f"the decoder's horizon {decoder.horizon} is shorter than max_length {max_length}")
+        self.encoder, self.decoder = encoder, decoder
+        self.min_length, self.max_length = int(min_length), int(max_length)
+        self.kl_weight, self.option_cost = float(kl_weight), float(option_cost)
+        self.observation_key, self.action_key, self.mask_key = observation_key, action_key, mask_key
+        self.option_b_key, self.option_z_key = option_b_key, option_z_key
+        self.in_keys = [observation_key, action_key, mask_key]
+        self.out_keys = [option_b_key, option_z_key, ("option", "b_prob"), ("option", "length")]
+
+    @property
+    def num_lengths(self) -> int:
+        return self.max_length - self.min_length + 1
+
+    def segment_scores(self, tensordict: TensorDictBase, sample: bool = True) -> dict[str, torch.Tensor]:
+        """Every candidate's ELBO ``score [B, T, num_lengths]`` and its parts (``log_likelihood``,
+        ``kl``), the codes ``z`` and the row lengths. ``sample``: z by rsample, else its mean."""
+        mask = tensordict.get(self.mask_key)
+        rows = mask.sum(-1)
+        check_feasible(rows, self.min_length, self.num_lengths)
+        lengths = segment_lengths(self.min_length, self.num_lengths, mask.device)
+        loc, scale = self.encoder(tensordict, lengths, self.max_length)
+        z = loc + scale * torch.randn_like(loc) if sample else loc
+        observation, action = tensordict.get(self.observation_key), tensordict.get(self.action_key)
+        mean = self.decoder(z, observation.unsqueeze(2))[..., : self.max_length, :]
+        B, T = mask.shape
+        padded = torch.cat([action * mask.unsqueeze(-1), action.new_zeros(B, self.max_length, action.shape[-1])], 1)
+        targets = padded.unfold(1, self.max_length, 1)[:, :T].transpose(-1, -2)  # [B, T, max_len, D]
+        per_step = self.decoder.log_likelihood(mean, targets.unsqueeze(2))  # [B, T, num_lengths, max_len]
+        cumulative = per_step.cumsum(-1)
+        log_likelihood = cumulative.gather(-1, (lengths - 1).view(1, 1, -1, 1).expand(B, T, -1, 1)).squeeze(-1)
+        kl = 0.5 * (loc.pow(2) + scale.pow(2) - 1.0).sum(-1) - scale.log().sum(-1)
+        prior = -math.log(self.num_lengths) - self.option_cost
+        score = log_likelihood - self.kl_weight * kl + prior
+        valid = valid_segments(rows, T, self.min_length, self.num_lengths)
+        return {"score": score, "log_likelihood": log_likelihood, "kl": kl, "z": z, "rows": rows, "valid": valid}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the MAP options and the posterior start marginals (no gradient)."""
+        with torch.no_grad():
+            sample = exploration_type() == ExplorationType.RANDOM
+            parts = self.segment_scores(tensordict, sample=sample)
+            score, rows, z = parts["score"], parts["rows"], parts["z"]
+            starts, length = viterbi(score, rows, self.min_length)
+            marginals = segment_marginals(score, rows, self.min_length)
+            chosen = (length - self.min_length).clamp_min(0)
+            z_start = z.gather(2, chosen.view(*chosen.shape, 1, 1).expand(-1, -1, 1, z.shape[-1])).squeeze(2)
+            tensordict.set(self.option_b_key, starts)
+            tensordict.set(self.option_z_key, hold(z_start, starts))
+            tensordict.set(("option", "b_prob"), marginals.sum(-1))
+            tensordict.set(("option", "length"), length)
+        return tensordict
+
+
+def segment_rollout(decoder: SegmentDecoder, start: torch.Tensor, option_b: torch.Tensor,
+                    option_z: torch.Tensor) -> torch.Tensor:
+    """Open-loop states ``[B, T+1, D]`` from ``start [B, D]``: each option is drawn from the
+    *predicted* state at its start, s_{t+1} = s_t + π's mean action (state-difference actions)."""
+    B, T = option_b.shape
+    states, state = [start], start
+    k = torch.zeros(B, dtype=torch.long, device=start.device)
+    plan = None
+    with torch.no_grad():
+        for t in range(T):
+            new = option_b[:, t].bool()
+            if t == 0 or bool(new.any()):
+                fresh = decoder(option_z[:, t], state)
+                plan = fresh if plan is None else torch.where(new.view(B, 1, 1), fresh, plan)
+                k = torch.where(new, torch.zeros_like(k), k)
+            step = plan[torch.arange(B), k.clamp_max(decoder.horizon - 1)]
+            state = state + step
+            states.append(state)
+            k = k + 1
+    return torch.stack(states, 1)

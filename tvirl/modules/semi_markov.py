@@ -1,0 +1,124 @@
+"""Exact inference over option boundaries: a semi-Markov dynamic program over segmentations.
+
+A segmentation of a trajectory of ``n`` steps is a sequence of options (segments) that tile
+``[0, n)``, each of a length in ``[min_length, min_length + num_lengths - 1]``. Given a score
+``scores[b, i, l]`` for every candidate segment (starting at step ``i``, of length
+``min_length + l``), the weight of a segmentation is the sum of its segments' scores, and
+
+- :func:`log_partition` is the log-sum-exp over all segmentations (the forward recursion
+  ``α_t = logsumexp_L(α_{t-L} + scores[t-L, L])``); its gradient with respect to ``scores``
+  is each candidate's posterior marginal, so autograd *is* the backward pass;
+- :func:`segment_marginals` returns those marginals;
+- :func:`viterbi` returns the best segmentation (the same recursion with max).
+
+Every recursion is vectorised over the batch and the candidate lengths; its only loop is over
+time. Unreachable values are a large finite negative number (:data:`NEG`), not ``-inf``, so
+that gradients stay finite where no segmentation can pass.
+"""
+
+from __future__ import annotations
+
+import torch
+
+NEG = -1.0e9  # log-weight of an impossible segment or prefix (finite: no NaN in gradients)
+
+
+def segment_lengths(min_length: int, num_lengths: int, device: torch.device | None = None) -> torch.Tensor:
+    """The candidate option lengths ``[num_lengths]``: min_length, min_length + 1, …"""
+    return torch.arange(min_length, min_length + num_lengths, device=device)
+
+
+def valid_segments(lengths: torch.Tensor, num_steps: int, min_length: int, num_lengths: int) -> torch.Tensor:
+    """``[B, T, num_lengths]`` bool: the candidate fits inside its trajectory (``i + L ≤ n_b``)."""
+    starts = torch.arange(num_steps, device=lengths.device)[:, None]
+    ends = starts + segment_lengths(min_length, num_lengths, lengths.device)
+    return ends.unsqueeze(0) <= lengths.view(-1, 1, 1)
+
+
+def _recursion(scores: torch.Tensor, lengths: torch.Tensor, min_length: int, use_max: bool):
+    B, T, num_lengths = scores.shape
+    seg = segment_lengths(min_length, num_lengths, scores.device)
+    scores = torch.where(valid_segments(lengths, T, min_length, num_lengths), scores, NEG)
+    alphas = [scores.new_zeros(B)]
+    pointers = [torch.zeros(B, dtype=torch.long, device=scores.device)]
+    for t in range(1, T + 1):
+        usable = [l for l in range(num_lengths) if t - min_length - l >= 0]
+        if not usable:
+            alphas.append(scores.new_full((B,), NEG))
+            pointers.append(pointers[0])
+            continue
+        index = torch.tensor(usable, device=scores.device)
+        starts = t - seg[index]
+        previous = torch.stack([alphas[t - min_length - l] for l in usable], -1)
+        candidates = previous + scores[:, starts, index]
+        if use_max:
+            best, arg = candidates.max(-1)
+            alphas.append(best)
+            pointers.append(index[arg])
+        else:
+            alphas.append(torch.logsumexp(candidates, -1))
+    return torch.stack(alphas, 1), torch.stack(pointers, 1)
+
+
+def check_feasible(lengths: torch.Tensor, min_length: int, num_lengths: int) -> None:
+    """Raise a clear error when a trajectory is shorter than ``min_length`` or cannot be tiled
+    by options of the allowed lengths (the error names the trajectory and the bounds)."""
+    max_length = min_length + num_lengths - 1
+    short = (lengths < min_length).nonzero().flatten().tolist()
+    if short:
+        raise ValueError(
+            f"trajectory row(s) {short} have {lengths[short].tolist()} steps, fewer than the minimum "
+            f"option length {min_length}: lower model.option_length[0] or drop short trajectories"
+        )
+    reachable = torch.zeros(int(lengths.max()) + 1, dtype=torch.bool)
+    reachable[0] = True
+    for t in range(1, reachable.numel()):
+        lo, hi = max(0, t - max_length), t - min_length
+        reachable[t] = hi >= 0 and bool(reachable[lo : hi + 1].any())
+    bad = (~reachable[lengths.cpu()]).nonzero().flatten().tolist()
+    if bad:
+        raise ValueError(
+            f"trajectory row(s) {bad} ({lengths[bad].tolist()} steps) cannot be split into options of "
+            f"{min_length}..{max_length} steps: widen model.option_length (max >= 2 * min - 1 tiles any length)"
+        )
+
+
+def log_partition(scores: torch.Tensor, lengths: torch.Tensor, min_length: int) -> torch.Tensor:
+    """log Σ_segmentations exp(Σ_segments score), per trajectory ``[B]`` (differentiable).
+
+    Args:
+        scores: ``[B, T, num_lengths]``; ``scores[b, i, l]`` scores the option covering steps
+            ``i .. i + min_length + l - 1`` (candidates past the end of a row are ignored).
+        lengths: ``[B]`` valid steps per row.
+        min_length: the shortest option.
+    """
+    alpha, _ = _recursion(scores, lengths, min_length, use_max=False)
+    return alpha.gather(1, lengths.view(-1, 1)).squeeze(1)
+
+
+def segment_marginals(scores: torch.Tensor, lengths: torch.Tensor, min_length: int) -> torch.Tensor:
+    """Posterior probability ``[B, T, num_lengths]`` of every candidate segment (∂ log Z / ∂ scores)."""
+    with torch.enable_grad():
+        leaf = scores.detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(log_partition(leaf, lengths, min_length).sum(), leaf)
+    return grad
+
+
+def viterbi(scores: torch.Tensor, lengths: torch.Tensor, min_length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The best segmentation of each row: ``(starts [B, T] bool, option_length [B, T] long)``,
+    with ``option_length`` the length of the option starting at each start (0 elsewhere)."""
+    with torch.no_grad():
+        _, pointers = _recursion(scores.detach(), lengths, min_length, use_max=True)
+    B, T = scores.shape[:2]
+    starts = torch.zeros(B, T, dtype=torch.bool, device=scores.device)
+    option_length = torch.zeros(B, T, dtype=torch.long, device=scores.device)
+    rows = torch.arange(B, device=scores.device)
+    t = lengths.clone()
+    while bool((t > 0).any()):
+        active = t > 0
+        length = min_length + pointers[rows, t]
+        start = (t - length).clamp_min(0)
+        starts[rows[active], start[active]] = True
+        option_length[rows[active], start[active]] = length[active]
+        t = torch.where(active, start, t)
+    return starts, option_length
