@@ -42,8 +42,8 @@ def main(cfg: DictConfig) -> None:
     device = make_device(cfg.device)
     run_dir = Path(cfg.run_dir)
     if cfg.checkpoint:  # evaluate on the dataset the checkpoint was trained on (same request)
-        (q, pi, _), state = load_tvi_modules(cfg.checkpoint, map_location=device)
-        q, pi = q.to(device), pi.to(device)
+        (q, pi, eta), state = load_tvi_modules(cfg.checkpoint, map_location=device)
+        q, pi, eta = q.to(device), pi.to(device), eta.to(device)
         trained_on = state["config"]["dataset"]
         dataset = load_dataset({**trained_on["request"], "name": trained_on["name"], "root": cfg.data.root})
     else:
@@ -54,7 +54,7 @@ def main(cfg: DictConfig) -> None:
         sys.exit(f"dataset {dataset.dataset_id} has no held-out trajectories to evaluate on; "
                  "raise data.split.test_fraction or add trajectories")
     if not cfg.checkpoint:
-        trainer, (q, pi, _) = make_trainer(cfg, dataset, run_dir, device)
+        trainer, (q, pi, eta) = make_trainer(cfg, dataset, run_dir, device)
         if cfg.resume:
             if not trainer.resume():
                 sys.exit(f"resume=true but {trainer.checkpoint_path} does not exist")
@@ -68,7 +68,7 @@ def main(cfg: DictConfig) -> None:
         print(f"trained {trainer.epoch} epochs, {trainer.update} updates; checkpoint {trainer.checkpoint_path}")
     metrics = evaluate(q, pi, dataset, run_dir, max_trajectories=cfg.eval.max_trajectories,
                        num_plot=cfg.eval.num_plot, max_embedding_points=cfg.eval.max_embedding_points,
-                       device=device, seed=cfg.seed)
+                       device=device, seed=cfg.seed, high_level=eta)
     print(json.dumps(metrics, indent=1))
     print(f"results in {run_dir}")
 

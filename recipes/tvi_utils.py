@@ -10,8 +10,8 @@ from torchrl.record.loggers import get_logger
 
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
-from tvirl.modules import EpsilonSchedule, WarmupSchedule, make_tvi_modules
-from tvirl.objectives import SkillVAELoss, TVILoss
+from tvirl.modules import EpsilonSchedule, WarmupSchedule, build_tvi_modules
+from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss
 from tvirl.trainers import TVITrainer
 
 
@@ -26,11 +26,42 @@ def make_dataset(cfg: DictConfig) -> DemonstrationDataset:
     return load_dataset(OmegaConf.to_container(cfg.data, resolve=True))
 
 
+def action_rms(dataset: DemonstrationDataset) -> float:
+    """Root-mean-square over dims of the training actions' std (the data's action units)."""
+    std = dataset.metadata["train_statistics"]["action"]["std"]
+    return float(sum(s * s for s in std) / len(std)) ** 0.5
+
+
 def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
-    """Keyword arguments of make_tvi_modules, from the data's dims and the model config."""
+    """The model's build arguments, from the data's dims and the model config: those of
+    make_segmental_modules (``estimator: exact``) or make_tvi_modules (``reinforce``), plus the
+    estimator's name."""
     meta = dataset.metadata
     min_length, max_length = cfg.data.get("option_length") or cfg.model.option_length
+    if cfg.model.estimator == "exact":
+        return {
+            "estimator": "exact",
+            "state_dim": meta["observation_dim"],
+            "action_dim": meta["action_dim"],
+            "action_rms": action_rms(dataset),
+            "hidden_size": cfg.model.hidden_size,
+            "num_layers": cfg.model.num_layers,
+            "z_dim": cfg.model.z_dim,
+            "min_length": int(min_length),
+            "max_length": int(max_length),
+            "basis_degree": cfg.model.basis_degree,
+            "kl_weight": float(cfg.loss.kl_weight),
+            "option_cost": float(cfg.loss.option_cost),
+            "high_level_hidden_size": cfg.model.high_level_hidden_size or cfg.model.hidden_size,
+            "high_level_num_layers": cfg.model.high_level_num_layers or cfg.model.num_layers,
+            "context_dim": meta["context_dim"],
+            "num_tasks": meta["num_tasks"] if meta["num_tasks"] > 1 else 0,
+            "min_scale": float(cfg.model.min_scale),
+        }
+    if cfg.model.estimator != "reinforce":
+        raise ValueError(f"model.estimator must be 'exact' or 'reinforce', got {cfg.model.estimator!r}")
     return {
+        "estimator": "reinforce",
         "state_dim": meta["observation_dim"],
         "action_dim": meta["action_dim"],
         "hidden": cfg.model.hidden_size,
@@ -71,20 +102,24 @@ def make_logger(cfg: DictConfig, run_dir: Path):
 def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device):
     """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta))."""
     model = model_config(cfg, dataset)
-    q, pi, eta = (m.to(device) for m in make_tvi_modules(**model))
-    pretrain, joint = make_losses(cfg, q, pi, eta)
+    q, pi, eta = (m.to(device) for m in build_tvi_modules(model))
+    exact = model["estimator"] == "exact"
+    if exact:
+        pretrain, joint = None, SegmentalTVILoss(q, eta)
+    else:
+        pretrain, joint = make_losses(cfg, q, pi, eta)
     batcher = TrajectoryBatcher(dataset, "train", cfg.train.batch_size, cfg.train.max_length,
                                 seed=cfg.seed, device=device)
     config = {"model": model, "recipe": OmegaConf.to_container(cfg, resolve=True),
               "dataset": {"name": dataset.dataset_id, "request": dataset.metadata["request"]}}
     trainer = TVITrainer(
-        pretrain, joint, batcher, run_dir, {"q": q, "pi": pi, "eta": eta}, config,
-        pretrain_epochs=cfg.train.pretrain_epochs,
+        pretrain, joint, batcher, run_dir, {"q": q, "eta": eta} if exact else {"q": q, "pi": pi, "eta": eta}, config,
+        pretrain_epochs=0 if exact else cfg.train.pretrain_epochs,
         joint_epochs=cfg.train.joint_epochs,
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
-        epsilon=EpsilonSchedule(cfg.exploration.start, cfg.exploration.end, cfg.exploration.epochs),
-        option_weight=WarmupSchedule(*cfg.loss.option_weight, cfg.loss.option_warmup_epochs),
+        epsilon=None if exact else EpsilonSchedule(cfg.exploration.start, cfg.exploration.end, cfg.exploration.epochs),
+        option_weight=None if exact else WarmupSchedule(*cfg.loss.option_weight, cfg.loss.option_warmup_epochs),
         batches_per_epoch=cfg.train.get("batches_per_epoch"),
         checkpoint_every=cfg.train.checkpoint_every,
         log_every=cfg.train.log_every,

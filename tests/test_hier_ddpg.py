@@ -48,7 +48,7 @@ def tvi_run(tmp_path_factory) -> Path:
     os.environ["TVIRL_DATA_ROOT"] = str(root / "datasets")
     demos = root / "lift.hdf5"
     collect_demos("Lift", 3, str(demos), seed=0, progress=False, env_kwargs={"max_steps": 200})
-    overrides = ["data=robosuite", f"data.path={demos}", "data.split.test_fraction=0.34", "train=smoke",
+    overrides = ["preset=paper", "data=robosuite", f"data.path={demos}", "data.split.test_fraction=0.34", "train=smoke",
                  "train.batches_per_epoch=2", "train.batch_size=2", "model.hidden_size=8", "model.z_dim=4",
                  "model.option_length=[3,6]", "logger.backend=", f"run_dir={root / 'run'}"]
     with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):

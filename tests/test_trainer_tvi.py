@@ -39,32 +39,34 @@ def params(modules) -> list[torch.Tensor]:
     return [p.detach().clone() for m in modules for p in m.parameters()]
 
 
-def test_checkpoint_round_trip_and_exact_resume(data_root: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("preset, epochs", [("preset=paper", 3), ("model.estimator=exact", 2)])
+def test_checkpoint_round_trip_and_exact_resume(data_root: Path, tmp_path: Path, preset: str, epochs: int) -> None:
+    """paper: 1 pretraining + 2 joint epochs; exact: 2 joint epochs (no pretraining)."""
     torch.manual_seed(0)
-    full, full_modules = tiny_trainer(tmp_path / "full")
+    full, full_modules = tiny_trainer(tmp_path / "full", preset)
     full.fit()
-    assert (full.epoch, full.update) == (3, 6)
+    assert (full.epoch, full.update) == (epochs, 2 * epochs)
 
     torch.manual_seed(0)
-    first, _ = tiny_trainer(tmp_path / "split", "train.joint_epochs=1")
+    first, _ = tiny_trainer(tmp_path / "split", preset, "train.joint_epochs=1")
     first.fit()
-    assert (first.epoch, first.update) == (2, 4)
-    second, resumed_modules = tiny_trainer(tmp_path / "split")
-    assert second.resume() and (second.epoch, second.update) == (2, 4)
+    assert (first.epoch, first.update) == (epochs - 1, 2 * epochs - 2)
+    second, resumed_modules = tiny_trainer(tmp_path / "split", preset)
+    assert second.resume() and (second.epoch, second.update) == (epochs - 1, 2 * epochs - 2)
     second.fit()
-    assert (second.epoch, second.update) == (3, 6)
+    assert (second.epoch, second.update) == (epochs, 2 * epochs)
     for a, b in zip(params(full_modules), params(resumed_modules)):
         torch.testing.assert_close(a, b)  # identical to the uninterrupted run
 
     state = load_checkpoint(tmp_path / "full")  # weights_only=True loading
-    assert state["progress"] == {"epoch": 3, "update": 6}
+    assert state["progress"] == {"epoch": epochs, "update": 2 * epochs}
     (q, pi, eta), _ = load_tvi_modules(tmp_path / "full" / "checkpoint.pt")
     for a, b in zip(params((q, pi, eta)), params(full_modules)):
         torch.testing.assert_close(a, b)
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:
-    trainer, _ = tiny_trainer(tmp_path / "nan", "train.joint_epochs=2")
+    trainer, _ = tiny_trainer(tmp_path / "nan", "preset=paper", "train.joint_epochs=2")
     trainer.pretrain_epochs, trainer.joint_epochs = 1, 0
     trainer.fit()
     saved = trainer.checkpoint_path.read_bytes()
@@ -83,10 +85,12 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path
 
 
 @pytest.mark.slow
-def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("preset, epochs", [(None, 2), ("paper", 3)])
+def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, preset: str | None, epochs: int) -> None:
+    """The default recipe and every preset run train=smoke end to end, resume and re-evaluate."""
     run_dir = tmp_path / "run"
     cmd = [sys.executable, str(RECIPES / "tvi_offline.py"), "train=smoke", f"run_dir={run_dir}",
-           "data.params.num_trajectories=200", "data.name=smoke"]
+           "data.params.num_trajectories=200", "data.name=smoke", *([f"preset={preset}"] if preset else [])]
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -102,7 +106,7 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path) 
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert again.returncode != 0 and "pass resume=true" in again.stderr
     resumed = subprocess.run(cmd + ["resume=true"], capture_output=True, text=True, env=env, timeout=600)
-    assert resumed.returncode == 0 and "resumed from" in resumed.stdout and "at epoch 3" in resumed.stdout
+    assert resumed.returncode == 0 and "resumed from" in resumed.stdout and f"at epoch {epochs}" in resumed.stdout
     # evaluating the saved checkpoint alone (no data overrides: it uses its own) gives the same metrics
     evaluated = subprocess.run(cmd[:2] + [f"run_dir={tmp_path / 'eval'}", f"checkpoint={run_dir}", "train=smoke"],
                                capture_output=True, text=True, env=env, timeout=600)

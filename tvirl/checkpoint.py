@@ -41,15 +41,17 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 def load_tvi_modules(path: str | Path, map_location: str | torch.device = "cpu"):
     """Rebuild (q, π, η) from a TVI checkpoint (file or run dir); returns them and the checkpoint.
 
-    The checkpoint's ``config["model"]`` holds the keyword arguments of
-    :func:`tvirl.modules.make_tvi_modules` (dims, sizes, option-length bounds).
+    The checkpoint's ``config["model"]`` holds the estimator and the build arguments of its
+    modules (see :func:`tvirl.modules.build_tvi_modules`). For the exact estimator, π is a
+    submodule of q (the segmental posterior) and is stored with it.
     """
-    from tvirl.modules import make_tvi_modules
+    from tvirl.modules import build_tvi_modules
 
     state = load_checkpoint(path, map_location)
     if "modules" not in state or "model" not in state.get("config", {}):
         raise ValueError(f"{path} is not a TVI checkpoint (expected 'modules' and config['model'])")
-    modules = make_tvi_modules(**state["config"]["model"])
+    modules = build_tvi_modules(state["config"]["model"])
     for name, module in zip(("q", "pi", "eta"), modules):
-        module.load_state_dict(state["modules"][name])
+        if name in state["modules"]:
+            module.load_state_dict(state["modules"][name])
     return modules, state

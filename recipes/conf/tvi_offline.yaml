@@ -1,21 +1,33 @@
-# python recipes/tvi_offline.py [data=<name>] [train=smoke] [key=value ...]
+# python recipes/tvi_offline.py [data=<name>] [preset=paper|csl] [train=smoke] [key=value ...]
+# The defaults are the exact segmental estimator (docs/method.md); preset=paper is the paper's
+# REINFORCE setting, preset=csl the authors' code's.
 defaults:
-  - _self_                   # first, so that data/train groups (train=smoke) can override it
+  - _self_                   # first, so that the groups below can override it
   - data: synthetic
-  - train: default
+  - preset: null             # conf/preset/<name>.yaml: paper | csl
+  - train: default           # last: train=smoke shrinks whatever the preset chose
 
-model:                       # paper: 8-layer LSTMs, 128 hidden units, z of 64 dims
-  hidden_size: 128
-  num_layers: 8
-  z_dim: 64
-  min_scale: 1.0e-3          # floor of the softplus scales of pi, q and eta
+model:
+  estimator: exact           # exact: option boundaries marginalised by a semi-Markov DP (default);
+                             # reinforce: b sampled from q, REINFORCE (the paper's)
+  hidden_size: 64            # LSTM units of q (and eta, unless high_level_* say otherwise)
+  num_layers: 1
+  z_dim: 16
+  min_scale: 1.0e-3          # floor of the softplus scales of q and eta
+  option_length: [10, 26]    # [min, max] option length in stored steps; a data config may set its own
+  # exact estimator only
+  basis_degree: 6            # pi: Legendre polynomials in the option's phase per action dim
+  high_level_hidden_size: null  # eta's LSTM (null: hidden_size / num_layers)
+  high_level_num_layers: null
+  # reinforce estimator only (pi is a causal LSTM over (s, a_{t-1}, z))
   low_level_prev_action: true  # feed a_{t-1} to pi (the paper's); false makes pi lean on z
   low_level_memoryless: false  # true: pi(a_t | s_t, z_t) without history (z must carry the motion)
   low_level_phase: false     # true: pi also reads the option phase (steps since the option began)
   low_level_scale: null      # a fixed action scale for pi (null: learned, softplus + min_scale)
-  option_length: [10, 26]    # [min, max] option length in stored steps; a data config may set its own
 loss:
-  kl_weight: 0.01            # weight of the -log q term (beta-VAE style)
+  kl_weight: 1.0             # beta on KL(q(z | option) || N(0, I)): 1 pays each option's code in full
+  option_cost: 0.0           # extra nats per option (exact: in every option's score; reinforce: in the return)
+  # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5
   pretrain_kl_weight: 0.01
@@ -24,14 +36,17 @@ loss:
   num_samples: 1             # segmentations sampled per trajectory (K > 1 costs K x per update)
   baseline: running          # REINFORCE baseline: running | learned | leave_one_out (needs num_samples > 1)
   credit: reward_to_go       # b_t scored by the return from t on (or: trajectory)
-  option_cost: 0.0           # nats per option start charged to the REINFORCE return (a duration prior)
+train:                       # the schedule (train/<name>.yaml adds batch sizes and logging)
+  pretrain_epochs: 5         # reinforce: pi as a segment VAE first (the exact estimator needs none)
+  joint_epochs: 30           # then q, pi and eta jointly
+  max_minutes: 12            # stop training (checkpoint, then evaluate) after this wall-clock budget
 autocast: null               # bf16: LSTMs under bfloat16 autocast (about 2x faster on AMX CPUs / GPUs)
-exploration:                 # epsilon-greedy on b, epsilon-scaled z noise, linear decay
+exploration:                 # reinforce only: epsilon-greedy on b, epsilon-scaled z noise, linear decay
   start: 0.3
   end: 0.05
   epochs: 30
 optim:
-  lr: 1.0e-4
+  lr: 1.0e-3
   grad_clip: 10.0
 logger:
   backend: csv               # csv | tensorboard | wandb

@@ -13,22 +13,30 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.data import contract as C
-from tvirl.modules import LowLevelPolicy, VariationalNetwork
+from tvirl.modules import LowLevelPolicy, SegmentalPosterior, SegmentDecoder, VariationalNetwork
 from tvirl.modules.low_level import open_loop_rollout
+from tvirl.modules.segmental import segment_rollout
 
 
 @torch.no_grad()
-def infer_options(variational: VariationalNetwork, batch: TensorDictBase) -> TensorDictBase:
-    """q's deterministic segmentation of a [B, T] batch: greedy b and mean z, held per option."""
+def infer_options(variational: VariationalNetwork | SegmentalPosterior, batch: TensorDictBase) -> TensorDictBase:
+    """q's deterministic segmentation of a [B, T] batch: greedy b (the exact estimator: the MAP
+    segmentation) and mean z, held per option."""
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         return variational(batch.copy())
 
 
 def reconstruct_states(
-    low_level: LowLevelPolicy, start: torch.Tensor, z: torch.Tensor, option_b: torch.Tensor | None = None
+    low_level: LowLevelPolicy | SegmentDecoder, start: torch.Tensor, z: torch.Tensor,
+    option_b: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Open-loop states s_0..s_T [B, T+1, D] from start states [B, D] and options z [B, T, Dz]
-    (with their starts ``option_b`` [B, T], which a π that reads the option phase needs)."""
+    (with their starts ``option_b`` [B, T], which a π that reads the option phase, or draws
+    each option from its start state, needs)."""
+    if isinstance(low_level, SegmentDecoder):
+        if option_b is None:
+            raise ValueError("reconstruct_states: a segment decoder needs option_b (the option starts)")
+        return segment_rollout(low_level, start, option_b, z)
     rollout = open_loop_rollout(low_level, start, z, option_b=option_b)
     states, actions = rollout.get(low_level.observation_key), rollout.get(low_level.action_key)
     return torch.cat([states, states[:, -1:] + actions[:, -1:]], 1)

@@ -20,7 +20,14 @@ from tvirl.eval.segmentation import (
     cluster_scores,
     cluster_segments,
 )
-from tvirl.modules import LowLevelPolicy, VariationalNetwork
+from tvirl.modules import (
+    HighLevelPolicy,
+    LowLevelPolicy,
+    SegmentalPosterior,
+    SegmentDecoder,
+    VariationalNetwork,
+    high_level_rollout,
+)
 
 
 def actions_are_state_differences(dataset: DemonstrationDataset) -> bool:
@@ -30,8 +37,8 @@ def actions_are_state_differences(dataset: DemonstrationDataset) -> bool:
 
 
 def evaluate(
-    variational: VariationalNetwork,
-    low_level: LowLevelPolicy,
+    variational: VariationalNetwork | SegmentalPosterior,
+    low_level: LowLevelPolicy | SegmentDecoder,
     dataset: DemonstrationDataset,
     out_dir: str | Path,
     *,
@@ -43,8 +50,13 @@ def evaluate(
     max_embedding_points: int = 2000,
     device: torch.device | str = "cpu",
     seed: int = 0,
+    high_level: HighLevelPolicy | None = None,
 ) -> dict:
-    """Score q and π on ``split`` and write ``metrics.json`` and PNG plots into ``out_dir``."""
+    """Score q and π on ``split`` and write ``metrics.json`` and PNG plots into ``out_dir``.
+
+    With ``high_level`` (η) and a segment decoder π, also score η's own rollouts
+    (``high_level_*``): η chooses every option from s_1 and its own history, open loop.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     variational.eval(), low_level.eval()
@@ -52,6 +64,8 @@ def evaluate(
     integrate = actions_are_state_differences(dataset)
     has_skills = dataset.metadata["has_skills"]
     errors, lengths, pred_bounds, true_bounds, codes, true_ids, plots = [], [], [], [], [], [], []
+    rollout_high_level = high_level is not None and integrate and isinstance(low_level, SegmentDecoder)
+    eta_errors, eta_bounds = [], []
     seen = 0
     for batch in batcher:
         if max_trajectories is not None and seen >= max_trajectories:
@@ -64,6 +78,12 @@ def evaluate(
             predicted = reconstruct_states(low_level, batch.get(C.OBSERVATION)[:, 0], z, b)
             errors.append(reconstruction_errors(predicted, batch).cpu())
         mask = batch.get(C.MASK)
+        if rollout_high_level:
+            high_level.eval()
+            eta_states, eta_starts = high_level_rollout(high_level, low_level, batch)
+            eta_errors.append(reconstruction_errors(eta_states, batch).cpu())
+            eta_bounds += [boundaries_from_flags(eta_starts[r, : int(mask[r].sum())].cpu().numpy())
+                           for r in range(batch.shape[0])]
         for row in range(batch.shape[0]):
             n = int(mask[row].sum())
             flags = b[row, :n].cpu().numpy()
@@ -87,6 +107,12 @@ def evaluate(
         per_trajectory = torch.cat(errors).numpy()
         metrics["reconstruction_mse"] = float(per_trajectory.mean())
         metrics["reconstruction_mse_median"] = float(np.median(per_trajectory))
+    if rollout_high_level:
+        metrics["high_level_reconstruction_mse"] = float(torch.cat(eta_errors).mean())
+        metrics["high_level_options_per_trajectory"] = float(np.mean([len(b) + 1 for b in eta_bounds]))
+        if has_skills:
+            for tol in (2, 5):
+                metrics[f"high_level_boundary_f1_{tol}"] = boundary_scores_many(eta_bounds, true_bounds, tol, lengths).f1
     skill_names = dataset.metadata["source_info"].get("skills")
     option_labels = None
     if has_skills:

@@ -19,6 +19,14 @@ from tvirl.modules.options import (
     termination_force,
 )
 from tvirl.modules.recurrent import BidirectionalEncoder, RecurrentCore, SplitHead
+from tvirl.modules.segmental import (
+    SegmentalPosterior,
+    SegmentDecoder,
+    SpanEncoder,
+    high_level_rollout,
+    make_segmental_modules,
+    segment_rollout,
+)
 from tvirl.modules.variational import VariationalNetwork
 
 
@@ -120,6 +128,21 @@ def make_tvi_modules(
     return q, pi, eta
 
 
+def build_tvi_modules(model: dict) -> tuple:
+    """(q, π, η) from a stored model config: ``estimator`` (``"exact"``, or ``"reinforce"`` when
+    absent, as in checkpoints written before the exact estimator) and the build arguments of
+    :func:`make_segmental_modules` or :func:`make_tvi_modules`. For ``exact``, q is the
+    :class:`SegmentalPosterior` and π its :class:`SegmentDecoder`."""
+    kwargs = {k: v for k, v in model.items() if k != "estimator"}
+    estimator = model.get("estimator", "reinforce")
+    if estimator == "exact":
+        posterior, eta = make_segmental_modules(**kwargs)
+        return posterior, posterior.decoder, eta
+    if estimator != "reinforce":
+        raise ValueError(f"unknown estimator {estimator!r} in the model config (expected 'exact' or 'reinforce')")
+    return make_tvi_modules(**kwargs)
+
+
 __all__ = [
     "BidirectionalEncoder",
     "CarryOptionState",
@@ -134,15 +157,22 @@ __all__ = [
     "OptionTermination",
     "PreviousStepInputs",
     "RecurrentCore",
+    "SegmentDecoder",
+    "SegmentalPosterior",
+    "SpanEncoder",
     "SplitHead",
     "VariationalNetwork",
     "WarmupSchedule",
+    "build_tvi_modules",
     "constrained_starts",
     "hold",
     "keys",
+    "high_level_rollout",
+    "make_segmental_modules",
     "make_tvi_modules",
     "open_loop_rollout",
     "option_index",
+    "segment_rollout",
     "shift_in_time",
     "start_positions",
     "steps_in_option",

@@ -2,12 +2,28 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from tensordict import TensorDictBase
 from tensordict.nn import (
     ProbabilisticTensorDictModule,
     ProbabilisticTensorDictSequential,
+    TensorDictModuleBase,
     TensorDictSequential,
 )
+from tensordict.utils import NestedKey, unravel_key
+
+
+def external_in_keys(modules: Iterable[TensorDictModuleBase], produced: Iterable[NestedKey] = ()) -> list:
+    """Keys the modules read that none of them (nor ``produced``) writes: a loss's ``in_keys``."""
+    reads, writes = set(), {unravel_key(k) for k in produced}
+    for module in modules:
+        for sub in module.modules():
+            if isinstance(sub, TensorDictModuleBase):
+                reads.update(unravel_key(k) for k in sub.in_keys)
+                writes.update(unravel_key(k) for k in sub.out_keys)
+    writes.add("is_init")
+    return sorted(reads - writes, key=str)
 
 
 class OptionNetwork(ProbabilisticTensorDictSequential):

@@ -20,14 +20,17 @@ import math
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.envs.utils import ExplorationType, exploration_type, set_exploration_type
+from torchrl.modules import set_recurrent_mode
 
 from tvirl.modules import keys as K
+from tvirl.modules._common import external_in_keys
 from tvirl.modules.options import hold
+from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.recurrent import BidirectionalEncoder
 from tvirl.modules.semi_markov import check_feasible, segment_lengths, segment_marginals, valid_segments, viterbi
 
@@ -274,3 +277,96 @@ def segment_rollout(decoder: SegmentDecoder, start: torch.Tensor, option_b: torc
             states.append(state)
             k = k + 1
     return torch.stack(states, 1)
+
+
+def make_segmental_modules(
+    state_dim: int,
+    action_dim: int,
+    *,
+    action_rms: float,
+    hidden_size: int = 64,
+    num_layers: int = 1,
+    z_dim: int = 16,
+    min_length: int = 10,
+    max_length: int = 26,
+    basis_degree: int = 6,
+    kl_weight: float = 1.0,
+    option_cost: float = 0.0,
+    high_level_hidden_size: int = 64,
+    high_level_num_layers: int = 1,
+    context_dim: int = 0,
+    num_tasks: int = 0,
+    task_embedding_dim: int = 16,
+    min_scale: float = 1e-3,
+) -> tuple[SegmentalPosterior, HighLevelPolicy]:
+    """Build the segmental model (q's span encoder and π's decoder, in one posterior) and η.
+
+    ``action_rms`` (the training actions' root-mean-square std over dims) sets π's initial
+    action scale and its floor (10⁻³ of it), so the likelihood has the data's units.
+    """
+    if action_rms <= 0:
+        raise ValueError(f"action_rms must be > 0 (the data's action spread), got {action_rms}")
+    encoder = SpanEncoder(state_dim, action_dim, z_dim, hidden_size=hidden_size, num_layers=num_layers,
+                          min_scale=min_scale)
+    decoder = SegmentDecoder(state_dim, action_dim, z_dim, max_length, hidden_size=hidden_size,
+                             degree=basis_degree, init_scale=action_rms, floor=1e-3 * action_rms)
+    posterior = SegmentalPosterior(encoder, decoder, min_length=min_length, max_length=max_length,
+                                   kl_weight=kl_weight, option_cost=option_cost)
+    eta = HighLevelPolicy(state_dim, action_dim, hidden_size=high_level_hidden_size,
+                          num_layers=high_level_num_layers, z_dim=z_dim, context_dim=context_dim,
+                          num_tasks=num_tasks, task_embedding_dim=task_embedding_dim,
+                          min_length=min_length, max_length=max_length, min_scale=min_scale)
+    return posterior, eta
+
+
+def high_level_rollout(high_level: HighLevelPolicy, decoder: SegmentDecoder,
+                       batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """η chooses every option from s_0 and its own history; π draws each from its predicted start.
+
+    ``batch`` is a ``[B, T]`` batch of demonstrations: only its first state is used, and the task
+    id and context where η reads them (the demonstration's own, step by step). Returns the
+    open-loop states ``[B, T + 1, D]`` and η's option starts ``[B, T]`` (greedy b, mean z). η runs
+    in step mode, carrying its LSTM state, a_{t-1}, z_{t-1}, b_{t-1} and the option counter as
+    :class:`~tvirl.modules.CarryOptionState` does.
+    """
+    eta, (B, T) = high_level, batch.shape
+    obs_key, prev_action_key = eta.core.input_keys[:2]
+    carried = {eta.option_b_key, eta.option_z_key, obs_key, prev_action_key, eta.prev_z_key, eta.prev_b_key,
+               eta.option_steps_key}
+    given = [key for key in external_in_keys([eta]) if key not in carried and key in batch.keys(True)]
+    start = batch.get(obs_key)[:, 0]
+    td = TensorDict({
+        obs_key: start,
+        prev_action_key: start.new_zeros(B, decoder.action_dim),
+        eta.prev_z_key: start.new_zeros(B, eta.z_dim),
+        eta.prev_b_key: torch.zeros(B, dtype=torch.bool, device=start.device),
+        eta.option_steps_key: torch.zeros(B, dtype=torch.long, device=start.device),
+    }, batch_size=[B])
+    states, starts, plan = [start], [], None
+    k = torch.zeros(B, dtype=torch.long, device=start.device)
+    rows = torch.arange(B, device=start.device)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False), torch.no_grad():
+        for t in range(T):
+            for key in given:
+                td.set(key, batch.get(key)[:, t])
+            td = eta(td)
+            b, z, state = td.get(eta.option_b_key).bool(), td.get(eta.option_z_key), td.get(obs_key)
+            fresh = decoder(z, state)
+            plan = fresh if plan is None else torch.where(b.view(B, 1, 1), fresh, plan)
+            k = torch.where(b, torch.zeros_like(k), k)
+            action = plan[rows, k.clamp_max(decoder.horizon - 1)]
+            state = state + action
+            states.append(state)
+            starts.append(b)
+            steps = td.get(eta.option_steps_key)
+            td = TensorDict({
+                obs_key: state, prev_action_key: action, eta.prev_z_key: z, eta.prev_b_key: b,
+                eta.option_steps_key: torch.where(b, torch.ones_like(steps), steps + 1),
+                **{key: td.get(("next", *_as_tuple(key))) for key in eta.core.hidden_keys},
+            }, batch_size=[B])
+            k = k + 1
+    return torch.stack(states, 1), torch.stack(starts, 1)
+
+
+def _as_tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)

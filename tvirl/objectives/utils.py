@@ -5,21 +5,10 @@ from __future__ import annotations
 from typing import Iterable
 
 import torch
-from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey, unravel_key
+from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
-
-def external_in_keys(modules: Iterable[TensorDictModuleBase], produced: Iterable[NestedKey] = ()) -> list:
-    """Keys the modules read that none of them (nor ``produced``) writes: a loss's ``in_keys``."""
-    reads, writes = set(), {unravel_key(k) for k in produced}
-    for module in modules:
-        for sub in module.modules():
-            if isinstance(sub, TensorDictModuleBase):
-                reads.update(unravel_key(k) for k in sub.in_keys)
-                writes.update(unravel_key(k) for k in sub.out_keys)
-    writes.add("is_init")
-    return sorted(reads - writes, key=str)
+from tvirl.modules._common import external_in_keys  # noqa: F401  (re-exported for the losses)
 
 
 def _autocast(device: torch.device | None, dtype: torch.dtype | None) -> torch.autocast:

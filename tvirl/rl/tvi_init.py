@@ -90,6 +90,10 @@ def load_tvi_init(path: str | Path, env: EnvSignature, map_location: str | torch
     if "modules" not in state or "model" not in state.get("config", {}):
         raise IncompatibleCheckpointError(f"{path} is not a TVI checkpoint (expected 'modules' and config['model'])")
     model = dict(state["config"]["model"])
+    if model.pop("estimator", "reinforce") != "reinforce":
+        raise IncompatibleCheckpointError(
+            f"{path} was trained with model.estimator=exact: its π is a per-option decoder that hier_ddpg's "
+            "recurrent actors cannot run yet; train the skills with preset=paper (or model.estimator=reinforce)")
     for name, want in (("state_dim", env.state_dim), ("action_dim", env.action_dim),
                        ("context_dim", env.context_dim)):
         if model.get(name, 0) != want:

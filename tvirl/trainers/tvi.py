@@ -32,8 +32,10 @@ class TVITrainer:
     """Runs ``pretrain_epochs`` of ``pretrain_loss`` then ``joint_epochs`` of ``joint_loss``.
 
     Args:
-        pretrain_loss: a :class:`~tvirl.objectives.SkillVAELoss` (π and q's z path).
-        joint_loss: a :class:`~tvirl.objectives.TVILoss` over q, π and η.
+        pretrain_loss: a :class:`~tvirl.objectives.SkillVAELoss` (π and q's z path), or ``None``
+            when ``pretrain_epochs`` is 0 (the exact estimator needs no pretraining).
+        joint_loss: a :class:`~tvirl.objectives.TVILoss` or
+            :class:`~tvirl.objectives.SegmentalTVILoss` over q, π and η.
         batcher: training batches ([B, T] with a mask), already on the training device.
         run_dir: where ``checkpoint.pt`` is written.
         modules: the networks to checkpoint, by name (``{"q": q, "pi": pi, "eta": eta}``).
@@ -43,7 +45,7 @@ class TVITrainer:
 
     def __init__(
         self,
-        pretrain_loss: LossModule,
+        pretrain_loss: LossModule | None,
         joint_loss: LossModule,
         batcher: TrajectoryBatcher,
         run_dir: str | Path,
@@ -63,15 +65,17 @@ class TVITrainer:
         logger=None,
         progress: bool = True,
     ) -> None:
+        if pretrain_loss is None and pretrain_epochs > 0:
+            raise ValueError(f"pretrain_epochs={pretrain_epochs} needs a pretrain_loss")
         self.pretrain_loss, self.joint_loss, self.batcher = pretrain_loss, joint_loss, batcher
         self.run_dir, self.modules, self.config = Path(run_dir), modules, config
         self.pretrain_epochs, self.joint_epochs = pretrain_epochs, joint_epochs
         self.grad_clip, self.batches_per_epoch = grad_clip, batches_per_epoch
-        self.epsilon = epsilon or EpsilonSchedule()
-        self.option_weight = option_weight or WarmupSchedule()
+        self.epsilon, self.option_weight = epsilon, option_weight
         self.checkpoint_every, self.log_every = checkpoint_every, log_every
         self.max_minutes, self.logger, self.progress = max_minutes, logger, progress
-        params = {id(p): p for loss in (pretrain_loss, joint_loss) for p in loss.parameters()}
+        losses = [loss for loss in (pretrain_loss, joint_loss) if loss is not None]
+        params = {id(p): p for loss in losses for p in loss.parameters()}
         self.optimizer = torch.optim.Adam(params.values(), lr=lr)
         self.epoch, self.update = 0, 0
 
@@ -83,11 +87,16 @@ class TVITrainer:
     def total_epochs(self) -> int:
         return self.pretrain_epochs + self.joint_epochs
 
+    @property
+    def _baseline(self) -> torch.nn.Module | None:
+        """The REINFORCE baseline's running state (the exact estimator has none)."""
+        return getattr(self.joint_loss, "baseline", None)
+
     def state_dict(self) -> dict:
         return {
             "config": self.config,
             "modules": {name: m.state_dict() for name, m in self.modules.items()},
-            "baseline": self.joint_loss.baseline.state_dict(),
+            "baseline": self._baseline.state_dict() if self._baseline is not None else {},
             "optimizer": self.optimizer.state_dict(),
             "progress": {"epoch": self.epoch, "update": self.update},
             "rng": torch.get_rng_state(),
@@ -103,7 +112,8 @@ class TVITrainer:
         state = load_checkpoint(self.checkpoint_path)
         for name, module in self.modules.items():
             module.load_state_dict(state["modules"][name])
-        self.joint_loss.baseline.load_state_dict(state["baseline"])
+        if self._baseline is not None:
+            self._baseline.load_state_dict(state["baseline"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch, self.update = state["progress"]["epoch"], state["progress"]["update"]
         torch.set_rng_state(state["rng"])
@@ -131,9 +141,11 @@ class TVITrainer:
         return {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
 
     def _set_schedules(self) -> None:
-        joint_epoch = self.epoch - self.pretrain_epochs
-        self.modules["q"].epsilon = self.epsilon(max(joint_epoch, 0))
-        self.joint_loss.option_weight = self.option_weight(max(joint_epoch, 0))
+        joint_epoch = max(self.epoch - self.pretrain_epochs, 0)
+        if self.epsilon is not None:
+            self.modules["q"].epsilon = self.epsilon(joint_epoch)
+        if self.option_weight is not None:
+            self.joint_loss.option_weight = self.option_weight(joint_epoch)
 
     def fit(self) -> dict[str, float]:
         """Train until the last epoch (or the time budget); returns the last logged values."""
