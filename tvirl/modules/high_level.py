@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import torch
 from tensordict.nn import InteractionType, ProbabilisticTensorDictModule, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
@@ -14,13 +15,25 @@ from tvirl.modules.options import _check_lengths
 from tvirl.modules.recurrent import RecurrentCore, SplitHead
 
 
+class OptionAge(nn.Module):
+    """Steps the current option has lasted, over ``horizon`` (a float feature)."""
+
+    def __init__(self, horizon: float) -> None:
+        super().__init__()
+        self.horizon = float(horizon)
+
+    def forward(self, steps: torch.Tensor) -> torch.Tensor:
+        return (steps.float() / self.horizon).unsqueeze(-1)
+
+
 class HighLevelPolicy(OptionNetwork):
     """η: a causal LSTM over ``concat(s_t, a_{t-1}, z_{t-1}, b_{t-1}[, task embedding][, context])``
     with a termination head (b_t, option-length bounds from the counter ``option_steps_key``)
     and a Normal head for a new z_t (z_t = z_{t-1} unless b_t = 1).
 
     Reads ``observation_key``, ``prev_action_key``, ``prev_z_key``, ``prev_b_key``,
-    ``option_steps_key`` (and ``task_key`` when ``num_tasks > 0``, ``context_key`` when
+    ``option_steps_key`` (also as an input, over the longest option, with
+    ``read_option_steps=True``; else only for the length bounds) (and ``task_key`` when ``num_tasks > 0``, ``context_key`` when
     ``context_dim > 0``). Writes ``(<ns>, "features")``, ``(<ns>, "b_logits")``,
     ``(<ns>, "z_loc")``, ``(<ns>, "z_scale")``, then samples ``option_b_key`` and
     ``option_z_key`` with ``<key>_log_prob`` (b: free steps; z: only where b_t = 1).
@@ -53,12 +66,17 @@ class HighLevelPolicy(OptionNetwork):
         context_key: NestedKey = K.CONTEXT,
         state_keys: tuple[NestedKey, NestedKey] = K.ETA_STATE,
         namespace: str = "eta",
+        read_option_steps: bool = False,
     ) -> None:
         _check_lengths(min_length, max_length)
         ns = namespace
         modules = []
         in_keys = [observation_key, prev_action_key, prev_z_key, prev_b_key]
         input_size = state_dim + action_dim + z_dim + 1
+        if read_option_steps:  # the current option's age, so that η need not count steps itself
+            modules.append(TensorDictModule(OptionAge(max_length or 2 * min_length), [option_steps_key], [(ns, "age")]))
+            in_keys.append((ns, "age"))
+            input_size += 1
         if num_tasks > 0:
             modules.append(
                 TensorDictModule(

@@ -315,7 +315,8 @@ def make_segmental_modules(
     eta = HighLevelPolicy(state_dim, action_dim, hidden_size=high_level_hidden_size,
                           num_layers=high_level_num_layers, z_dim=z_dim, context_dim=context_dim,
                           num_tasks=num_tasks, task_embedding_dim=task_embedding_dim,
-                          min_length=min_length, max_length=max_length, min_scale=min_scale)
+                          min_length=min_length, max_length=max_length, min_scale=min_scale,
+                          read_option_steps=True)
     return posterior, eta
 
 

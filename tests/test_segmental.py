@@ -1,0 +1,174 @@
+"""The segmental model: span encoder indexing, the decoder's basis, per-candidate scores, the
+loss's gradients, training on a toy problem and η's behaviour cloning of fixed segmentations."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from tvirl.data import contract as C
+from tvirl.modules import high_level_rollout, make_segmental_modules, segment_rollout
+from tvirl.modules.segmental import legendre_increments
+from tvirl.modules.semi_markov import log_partition
+from tvirl.objectives import SegmentalTVILoss
+
+
+def batch_of(states: torch.Tensor, lengths: list[int]) -> TensorDict:
+    """A [B, T] batch of state-difference transitions from states [B, T + 1, D]."""
+    B, T = states.shape[0], states.shape[1] - 1
+    mask = torch.arange(T) < torch.tensor(lengths)[:, None]
+    action = (states[:, 1:] - states[:, :-1]) * mask.unsqueeze(-1)
+    return TensorDict({C.OBSERVATION: states[:, :-1] * mask.unsqueeze(-1), C.ACTION: action, C.MASK: mask,
+                       C.NEXT: {C.OBSERVATION: states[:, 1:] * mask.unsqueeze(-1)}}, batch_size=[B, T])
+
+
+def tiny_model(**kw):
+    args = dict(action_rms=0.1, hidden_size=16, num_layers=1, z_dim=4, min_length=3, max_length=6,
+                basis_degree=3, high_level_hidden_size=16, high_level_num_layers=1)
+    return make_segmental_modules(2, 2, **{**args, **kw})
+
+
+def test_legendre_increments_integrate_to_the_polynomials():
+    inc = legendre_increments(8, 3)
+    tau = torch.linspace(-1, 1, 9)
+    path = torch.cat([torch.zeros(1, 3), inc.cumsum(0)])  # P_j(τ_k) - P_j(-1)
+    expected = torch.stack([tau + 1, 0.5 * (3 * tau**2 - 1) - 1, 0.5 * (5 * tau**3 - 3 * tau) + 1], -1)
+    torch.testing.assert_close(path, expected, atol=1e-5, rtol=0)
+
+
+def test_span_encoder_candidate_equals_its_features_by_hand():
+    torch.manual_seed(0)
+    posterior, _ = tiny_model()
+    batch = batch_of(torch.randn(2, 10, 2).cumsum(1), [9, 7])
+    enc = posterior.encoder
+    lengths = torch.arange(3, 7)
+    loc, scale = enc(batch, lengths, 6)
+    features = enc.lstm(batch.copy()).get(enc.lstm.out_keys[0]) * batch.get(C.MASK).unsqueeze(-1)
+    H = enc.hidden_size
+    for row, i, l in [(0, 0, 0), (0, 3, 3), (1, 2, 2), (1, 4, 0)]:
+        e = i + int(lengths[l]) - 1
+        fwd = features[row, e, :H] - (features[row, i - 1, :H] if i > 0 else 0)
+        bwd = features[row, i, H:] - (features[row, e + 1, H:] if e + 1 < 9 else 0)
+        x = enc.project(torch.cat([fwd, bwd])) - enc.project.bias * 0  # the head's first layer, once
+        x = x + enc.project_start(batch.get(C.OBSERVATION)[row, i]) + enc.project_length(lengths[l : l + 1] / 6.0)
+        expected_loc, raw = enc.head(x).chunk(2, -1)
+        torch.testing.assert_close(loc[row, i, l], expected_loc, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(scale[row, i, l], torch.nn.functional.softplus(raw) + enc.min_scale,
+                                   atol=1e-5, rtol=1e-4)
+
+
+def test_candidate_score_is_the_options_elbo():
+    torch.manual_seed(1)
+    posterior, _ = tiny_model(kl_weight=0.5, option_cost=2.0)
+    batch = batch_of(torch.randn(1, 13, 2).cumsum(1) * 0.1, [12])
+    parts = posterior.segment_scores(batch, sample=False)
+    i, l = 4, 2
+    L = 3 + l
+    z = parts["z"][0, i, l]
+    mean = posterior.decoder(z, batch.get(C.OBSERVATION)[0, i])[:L]
+    sigma = posterior.decoder.scale
+    ll = torch.distributions.Normal(mean, sigma).log_prob(batch.get(C.ACTION)[0, i : i + L]).sum()
+    loc, scale = posterior.encoder(batch, torch.arange(3, 7), 6)
+    kl = torch.distributions.kl_divergence(torch.distributions.Normal(loc[0, i, l], scale[0, i, l]),
+                                           torch.distributions.Normal(0.0, 1.0)).sum()
+    expected = ll - 0.5 * kl - math.log(4) - 2.0
+    torch.testing.assert_close(parts["score"][0, i, l], expected, atol=1e-4, rtol=1e-5)
+
+
+def test_loss_is_minus_log_partition_per_step_and_reaches_every_module():
+    torch.manual_seed(2)
+    posterior, eta = tiny_model()
+    loss = SegmentalTVILoss(posterior, eta)
+    batch = batch_of(torch.randn(3, 15, 2).cumsum(1) * 0.1, [14, 12, 9])
+    torch.manual_seed(3)
+    out = loss(batch)
+    torch.manual_seed(3)
+    parts = posterior.segment_scores(batch, sample=True)
+    log_z = log_partition(parts["score"], parts["rows"], 3)
+    torch.testing.assert_close(out["loss_segmental"], -log_z.sum() / 35)
+    (out["loss_segmental"] + out["loss_high_level"]).backward()
+    for name, module in (("encoder", posterior.encoder), ("decoder", posterior.decoder), ("eta", eta)):
+        grads = [p.grad for p in module.parameters() if p.requires_grad]
+        assert all(g is not None for g in grads) and sum(g.abs().sum() for g in grads) > 0, name
+    assert set(loss.in_keys) >= {C.OBSERVATION, C.ACTION, C.MASK}
+
+
+def toy_trajectories(n: int, seed: int) -> tuple[torch.Tensor, list[list[int]]]:
+    """Piecewise-constant-velocity 2-D paths of 24 steps, option lengths 4..8 (the true starts)."""
+    g = torch.Generator().manual_seed(seed)
+    states, starts = [], []
+    for _ in range(n):
+        s, t, begins, path = torch.zeros(2), 0, [], [torch.zeros(2)]
+        while t < 24:
+            L = min(int(torch.randint(4, 9, (1,), generator=g)), 24 - t)
+            if 24 - t - L < 4:
+                L = 24 - t
+            v = torch.randn(2, generator=g) * 0.3
+            begins.append(t)
+            for _ in range(L):
+                s = s + v
+                path.append(s)
+            t += L
+        states.append(torch.stack(path))
+        starts.append(begins)
+    return torch.stack(states), starts
+
+
+def test_training_on_a_toy_problem_finds_the_boundaries():
+    torch.manual_seed(0)
+    posterior, _ = make_segmental_modules(2, 2, action_rms=0.3, hidden_size=32, num_layers=1, z_dim=4,
+                                          min_length=4, max_length=12, basis_degree=2)
+    states, _ = toy_trajectories(64, 0)
+    train = batch_of(states, [24] * 64)
+    loss = SegmentalTVILoss(posterior)
+    opt = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    for _ in range(150):
+        out = loss(train)
+        opt.zero_grad()
+        out["loss_segmental"].backward()
+        opt.step()
+    test_states, true_starts = toy_trajectories(16, 1)
+    test = batch_of(test_states, [24] * 16)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        found = posterior(test.copy()).get(("option", "b"))
+    hits = sum(len(set(found[r].nonzero().flatten().tolist()) & set(s)) for r, s in enumerate(true_starts))
+    total = sum(len(s) for s in true_starts)
+    assert hits / total > 0.9 and found.sum() <= 1.2 * total  # nearly every true start, few extra
+    states_hat = segment_rollout(posterior.decoder, test.get(C.OBSERVATION)[:, 0], found,
+                                 posterior(test.copy()).get(("option", "z")))
+    assert (states_hat[:, 1:] - test_states[:, 1:]).pow(2).mean() < 0.1 * test_states[:, 1:].pow(2).mean()
+
+
+def test_high_level_cloning_recovers_a_fixed_segmentation():
+    """η, behaviour-cloned on a fixed segmentation (options every 5 steps, z by position),
+    reproduces its starts and codes in its own rollout."""
+    torch.manual_seed(0)
+    posterior, eta = make_segmental_modules(2, 2, action_rms=0.1, hidden_size=32, num_layers=1, z_dim=2,
+                                            min_length=4, max_length=8, basis_degree=2)
+    B, T = 4, 20
+    starts = (torch.arange(T) % 5 == 0).expand(B, T)
+    z = torch.stack([torch.tensor([1.0, -1.0]), torch.tensor([-1.0, 1.0])])[(torch.arange(T) // 5) % 2]
+    batch = batch_of(torch.zeros(B, T + 1, 2), [T] * B)
+    loss = SegmentalTVILoss(posterior, eta)
+    opt = torch.optim.Adam(eta.parameters(), lr=1e-2)
+    for _ in range(600):
+        value = loss._high_level_loss(batch, starts, z.expand(B, T, 2), batch.get(C.MASK))
+        opt.zero_grad()
+        value.backward()
+        opt.step()
+    with torch.no_grad():
+        posterior.decoder.weights[-1].weight.zero_()  # π stands still: η's inputs match the data's
+        posterior.decoder.weights[-1].bias.zero_()
+    _, eta_starts = high_level_rollout(eta, posterior.decoder, batch)
+    assert torch.equal(eta_starts, starts)
+
+
+def test_too_short_a_trajectory_is_named():
+    posterior, _ = tiny_model()
+    batch = batch_of(torch.zeros(2, 9, 2), [8, 2])
+    with pytest.raises(ValueError, match=r"row\(s\) \[1\] have \[2\] steps, fewer than the minimum option length 3"):
+        SegmentalTVILoss(posterior)(batch)
