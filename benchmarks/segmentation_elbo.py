@@ -93,6 +93,7 @@ def run(cfg: DictConfig, args: argparse.Namespace) -> None:
     if not dataset.metadata["has_skills"]:
         raise SystemExit(f"dataset {dataset.dataset_id} has no ground-truth skills to compare against")
     base = model_config(cfg, dataset)
+    base.pop("estimator")
     every = base["min_length"]
     train = TrajectoryBatcher(dataset, "train", args.batch_size, cfg.data.max_length, seed=args.seed)
     test = TrajectoryBatcher(dataset, "test", 64, cfg.data.max_length, seed=args.seed)
@@ -162,7 +163,7 @@ def main() -> None:
     overrides += unknown
     if args.threads:
         torch.set_num_threads(args.threads)
-    defaults = ["model.hidden_size=64", "model.num_layers=2", "model.z_dim=16"]
+    defaults = ["preset=paper", "model.hidden_size=64", "model.num_layers=2", "model.z_dim=16"]  # REINFORCE modules
     run(compose_config(defaults + overrides), args)
 
 

@@ -1,8 +1,10 @@
-"""Throughput of one joint TVI update and one SkillVAE pretraining update (timesteps/s).
+"""Throughput of one update of each estimator (timesteps/s): the exact segmental estimator at the
+recipe's default sizes, and REINFORCE's joint update and SkillVAE pretraining update.
 
-Paper sizes by default (8-layer, 128-unit LSTMs, z of 64), state dim 16, batch 32 of
-trajectories with random lengths in [60, 100] (masked). Prints the median over repeats after
-warm-up; uses CUDA when present. Run: ``python benchmarks/throughput.py [--threads 2]``.
+REINFORCE at the paper's sizes by default (8-layer, 128-unit LSTMs, z of 64), and also at the
+exact estimator's sizes (the same modules' widths) for a like-for-like ratio; state dim 16,
+batch 32 of trajectories with random lengths in [60, 100] (masked). Prints the median over
+repeats after warm-up; uses CUDA when present. Run: ``python benchmarks/throughput.py [--threads 2]``.
 
 ``OMP_WAIT_POLICY`` defaults to ``PASSIVE`` (set before torch loads OpenMP): on a CPU shared with
 other processes, spinning OpenMP workers made 2-thread LSTM updates 3-30x slower than 1 thread.
@@ -21,8 +23,8 @@ import time  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from tvirl.modules import make_tvi_modules  # noqa: E402
-from tvirl.objectives import SkillVAELoss, TVILoss  # noqa: E402
+from tvirl.modules import make_segmental_modules, make_tvi_modules  # noqa: E402
+from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss  # noqa: E402
 
 
 def make_batch(batch: int, min_len: int, max_len: int, state_dim: int, device: torch.device) -> TensorDict:
@@ -67,6 +69,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--precision", choices=["fp32", "bf16", "both"], default="both")
+    parser.add_argument("--exact-sizes", type=int, nargs=3, default=(64, 1, 16), metavar=("HIDDEN", "LAYERS", "Z"),
+                        help="the exact estimator's sizes (the recipe's defaults)")
+    parser.add_argument("--option-length", type=int, nargs=2, default=(10, 26))
     parser.add_argument("--num-samples", type=int, default=1,
                         help="segmentations per trajectory (>1: leave-one-out baseline, as the recipe's default 2)")
     args = parser.parse_args()
@@ -85,6 +90,26 @@ def main() -> None:
         f"valid timesteps/batch={steps} repeats={args.repeats} (median) "
         f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')} cpu_load_1min={os.getloadavg()[0]:.1f}"
     )
+    hidden, layers, z_dim = args.exact_sizes
+    posterior, eta_exact = make_segmental_modules(
+        args.state_dim, args.state_dim, action_rms=0.05, hidden_size=hidden, num_layers=layers, z_dim=z_dim,
+        min_length=args.option_length[0], max_length=args.option_length[1])
+    q_small, pi_small, eta_small = make_tvi_modules(args.state_dim, args.state_dim, hidden=hidden, layers=layers,
+                                                    z_dim=z_dim, min_length=args.option_length[0],
+                                                    max_length=args.option_length[1])
+    rates = {}
+    for name, loss in (
+        (f"exact_update [{layers}x{hidden}, z {z_dim}, lengths {tuple(args.option_length)}]",
+         SegmentalTVILoss(posterior.to(device), eta_exact.to(device))),
+        (f"reinforce_joint_update [{layers}x{hidden}, z {z_dim}]",
+         TVILoss(q_small.to(device), pi_small.to(device), eta_small.to(device))),
+    ):
+        times = time_updates(loss, batch, args.repeats, args.warmup)
+        median = statistics.median(times)
+        rates[name.split(" ")[0]] = steps / median
+        print(f"{name} [fp32]: {steps / median:,.0f} timesteps/s (median {median * 1e3:.0f} ms/update, "
+              f"min {min(times) * 1e3:.0f} ms, max {max(times) * 1e3:.0f} ms)")
+    print(f"exact / reinforce at the same sizes: {rates['exact_update'] / rates['reinforce_joint_update']:.2f}x")
     q.epsilon = 0.3
     precisions = ["fp32", "bf16"] if args.precision == "both" else [args.precision]
     for precision in precisions:

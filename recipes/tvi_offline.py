@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 # Spinning OpenMP workers slow LSTM updates several-fold on a shared CPU; set before torch loads.
@@ -61,14 +62,19 @@ def main(cfg: DictConfig) -> None:
             print(f"resumed from {trainer.checkpoint_path} at epoch {trainer.epoch}, update {trainer.update}")
         elif trainer.checkpoint_path.exists():
             sys.exit(f"{trainer.checkpoint_path} exists: pass resume=true to continue, or another run_dir")
+        started = time.monotonic()
         try:
             trainer.fit()
         except NonFiniteLossError as err:
             sys.exit(f"error: {err}")
+        trained = {"train_minutes": (time.monotonic() - started) / 60, "updates": trainer.update}
         print(f"trained {trainer.epoch} epochs, {trainer.update} updates; checkpoint {trainer.checkpoint_path}")
     metrics = evaluate(q, pi, dataset, run_dir, max_trajectories=cfg.eval.max_trajectories,
                        num_plot=cfg.eval.num_plot, max_embedding_points=cfg.eval.max_embedding_points,
                        device=device, seed=cfg.seed, high_level=eta)
+    if not cfg.checkpoint:
+        metrics.update(trained)
+        (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
     print(json.dumps(metrics, indent=1))
     print(f"results in {run_dir}")
 

@@ -83,3 +83,29 @@ def _save(fig: plt.Figure, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_boundary_posterior(
+    marginals: Sequence[np.ndarray],
+    predicted: Sequence[np.ndarray],
+    true: Sequence[np.ndarray] | None,
+    path: str | Path,
+) -> Path:
+    """Per trajectory: the posterior probability that an option starts at each step (the exact
+    estimator's marginals), the MAP starts (dashed) and the true boundaries (grey bands)."""
+    fig, axes = plt.subplots(len(marginals), 1, figsize=(9, 1.6 * len(marginals)), sharex=True, squeeze=False)
+    for row, ax in enumerate(axes[:, 0]):
+        ax.plot(np.arange(len(marginals[row])), marginals[row], color="C0", lw=1.2, label="p(option starts at t | τ)")
+        for t in predicted[row]:
+            ax.axvline(t, color="C3", ls="--", lw=1.0, label="MAP start" if t == predicted[row][0] else None)
+        if true is not None:
+            for t in true[row]:
+                ax.axvspan(t - 0.5, t + 0.5, color="0.75", alpha=0.6, label="true boundary" if t == true[row][0] else None)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel(f"traj {row}")
+    axes[0, 0].legend(loc="upper right", fontsize=7, ncol=3)
+    axes[-1, 0].set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

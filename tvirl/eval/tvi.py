@@ -11,7 +11,7 @@ import torch
 from tvirl.data import contract as C
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset
-from tvirl.eval.plots import plot_option_embedding, plot_reconstructions
+from tvirl.eval.plots import plot_boundary_posterior, plot_option_embedding, plot_reconstructions
 from tvirl.eval.reconstruction import infer_options, reconstruct_states, reconstruction_errors
 from tvirl.eval.segmentation import (
     boundaries_from_flags,
@@ -65,7 +65,7 @@ def evaluate(
     has_skills = dataset.metadata["has_skills"]
     errors, lengths, pred_bounds, true_bounds, codes, true_ids, plots = [], [], [], [], [], [], []
     rollout_high_level = high_level is not None and integrate and isinstance(low_level, SegmentDecoder)
-    eta_errors, eta_bounds = [], []
+    eta_errors, eta_bounds, posterior_plots = [], [], []
     seen = 0
     for batch in batcher:
         if max_trajectories is not None and seen >= max_trajectories:
@@ -93,6 +93,9 @@ def evaluate(
             if has_skills:
                 true_bounds.append(boundaries_from_flags(batch.get(C.SKILL_BOUNDARY)[row, :n].cpu().numpy()))
                 true_ids.append(batch.get(C.SKILL_ID)[row, :n].cpu().numpy())
+            if ("option", "b_prob") in options.keys(True) and len(posterior_plots) < num_plot:
+                posterior_plots.append((options.get(("option", "b_prob"))[row, :n].cpu().numpy(), pred_bounds[-1],
+                                        true_bounds[-1] if has_skills else None))
             if integrate and len(plots) < num_plot:
                 states = torch.cat([batch.get(C.OBSERVATION)[row, :n], batch.get((C.NEXT, C.OBSERVATION))[row, n - 1 : n]])
                 plots.append((states.cpu().numpy(), predicted[row, : n + 1].cpu().numpy(), pred_bounds[-1],
@@ -136,6 +139,9 @@ def evaluate(
         states, predicted, pred_b, true_b = zip(*plots)
         plot_reconstructions(states, predicted, pred_b, true_b if has_skills else None,
                              out_dir / "reconstructions.png")
+    if posterior_plots:
+        probs, pred_b, true_b = zip(*posterior_plots)
+        plot_boundary_posterior(probs, pred_b, true_b if has_skills else None, out_dir / "boundary_posterior.png")
     with open(out_dir / "metrics.json", "w") as f:
         json.dump(metrics, f, indent=1, sort_keys=True)
     return metrics

@@ -96,17 +96,36 @@ class SegmentDecoder(nn.Module):
     def scale(self) -> torch.Tensor:
         return (self.SCALE_SPEED * self.log_scale).exp().clamp_min(self.floor)
 
-    def forward(self, z: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
-        """Mean actions ``[..., horizon, action_dim]`` of options with codes z from states ``start``
+    def basis_weights(self, z: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+        """Basis weights ``[..., degree, action_dim]`` of options with codes z from states ``start``
         (``start`` broadcasts against z's leading dims, e.g. ``[B, T, 1, D]`` for ``[B, T, L, Z]``)."""
-        w = self.weights(self.from_code(z) + self.from_start(start)).unflatten(-1, (self.degree, self.action_dim))
-        return torch.einsum("kj,...jd->...kd", self.basis, w)
+        return self.weights(self.from_code(z) + self.from_start(start)).unflatten(-1, (self.degree, self.action_dim))
 
-    def log_likelihood(self, mean: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Per-step Gaussian log-likelihood (summed over action dims) of ``action`` under ``mean``."""
+    def forward(self, z: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+        """Mean actions ``[..., horizon, action_dim]`` of options with codes z from states ``start``."""
+        return torch.einsum("kj,...jd->...kd", self.basis, self.basis_weights(z, start))
+
+    def segment_log_likelihood(self, z: torch.Tensor, start: torch.Tensor, windows: torch.Tensor,
+                               lengths: torch.Tensor) -> torch.Tensor:
+        """Σ_{k<L} log N(a_{i+k} | mean_k, σ²) of every candidate ``[B, T, num_lengths]``.
+
+        ``windows [B, T, horizon, D]`` holds a_{i+k} (zero past a row's end), ``z [B, T, num_lengths,
+        Z]``, ``start [B, T, D]`` and ``lengths [num_lengths]``. With mean_k = Σ_j Ψ_kj w_j the squared
+        error expands into Σ_k |a_k|² − 2 Σ_j w_j·(Σ_k Ψ_kj a_k) + Σ_jm w_j·w_m (Σ_k Ψ_kj Ψ_km): the
+        sums over k depend on the data and L alone (no gradient), so each candidate costs
+        O(degree² · D) instead of O(L · D) — the same value, exactly, without the per-step means.
+        """
+        w = self.basis_weights(z, start.unsqueeze(2))  # [B, T, num_lengths, degree, D]
+        upto = (torch.arange(self.horizon, device=z.device) < lengths[:, None]).to(windows.dtype)  # [nL, H]
+        with torch.no_grad():
+            energy = torch.einsum("lk,btkd->btl", upto, windows.pow(2))
+            projected = torch.einsum("lk,kj,btkd->btljd", upto, self.basis, windows)
+        gram = torch.einsum("lk,kj,km->ljm", upto, self.basis, self.basis)
+        cross = (w * projected).sum((-1, -2))
+        quadratic = (w * torch.einsum("ljm,btlmd->btljd", gram, w)).sum((-1, -2))
+        sq = (energy - 2 * cross + quadratic).clamp_min(0.0)
         scale = self.scale
-        sq = (action - mean).pow(2).sum(-1)
-        return -0.5 * sq / scale**2 - self.action_dim * (scale.log() + 0.5 * math.log(2 * math.pi))
+        return -0.5 * sq / scale**2 - lengths * self.action_dim * (scale.log() + 0.5 * math.log(2 * math.pi))
 
 
 class SpanEncoder(nn.Module):
@@ -158,9 +177,9 @@ class SpanEncoder(nn.Module):
         pad = features.new_zeros(B, max_length + 1, H)
         fwd = torch.cat([features.new_zeros(B, 1, H), fwd_proj, pad], 1)  # fwd[j + 1] ∝ h→[j]
         bwd = torch.cat([bwd_proj, pad], 1)  # bwd[j] ∝ h←[j], 0 past the row
-        start = torch.arange(T, device=features.device)[:, None].expand(-1, lengths.numel())
-        end = start + lengths - 1  # [T, num_lengths], inclusive
-        span = fwd[:, end + 1] - fwd[:, start] + bwd[:, start] - bwd[:, end + 1]
+        # span[b, i, l] from shifted slices (one per length): cheaper to differentiate than a gather
+        ahead = [int(n) for n in lengths]
+        span = torch.stack([fwd[:, n : n + T] - bwd[:, n : n + T] for n in ahead], 2) + (bwd[:, :T] - fwd[:, :T]).unsqueeze(2)
         per_start = self.project_start(tensordict.get(self.lstm.input_keys[0])) + self.project.bias
         per_length = self.project_length((lengths.float() / max_length).unsqueeze(-1))
         loc, raw = self.head(span + per_start.unsqueeze(2) + per_length).chunk(2, -1)
@@ -183,6 +202,7 @@ class SegmentalPosterior(TensorDictModuleBase):
         kl_weight: β on KL(q(z | segment) ‖ N(0, I)) (1: each option's code is paid in full,
             a description length).
         option_cost: extra nats per option (a prior on the number of options).
+        learn_durations: learn the duration prior log p(L) (else uniform over the allowed lengths).
     """
 
     def __init__(
@@ -194,6 +214,7 @@ class SegmentalPosterior(TensorDictModuleBase):
         max_length: int,
         kl_weight: float = 1.0,
         option_cost: float = 0.0,
+        learn_durations: bool = False,
         observation_key: NestedKey = K.OBSERVATION,
         action_key: NestedKey = K.ACTION,
         mask_key: NestedKey = K.MASK,
@@ -208,6 +229,12 @@ class SegmentalPosterior(TensorDictModuleBase):
         self.encoder, self.decoder = encoder, decoder
         self.min_length, self.max_length = int(min_length), int(max_length)
         self.kl_weight, self.option_cost = float(kl_weight), float(option_cost)
+        # log p(L): uniform over the allowed lengths, or learned (maximum likelihood through log Z,
+        # which pulls it towards the posterior's expected duration counts, as EM would)
+        logits = torch.zeros(self.num_lengths)
+        self.duration_logits = nn.Parameter(logits) if learn_durations else None
+        if not learn_durations:
+            self.register_buffer("_uniform_logits", logits)
         self.observation_key, self.action_key, self.mask_key = observation_key, action_key, mask_key
         self.option_b_key, self.option_z_key = option_b_key, option_z_key
         self.in_keys = [observation_key, action_key, mask_key]
@@ -216,6 +243,12 @@ class SegmentalPosterior(TensorDictModuleBase):
     @property
     def num_lengths(self) -> int:
         return self.max_length - self.min_length + 1
+
+    @property
+    def log_duration_prior(self) -> torch.Tensor:
+        """log p(L) ``[num_lengths]``."""
+        logits = self.duration_logits if self.duration_logits is not None else self._uniform_logits
+        return torch.log_softmax(logits, 0)
 
     def segment_scores(self, tensordict: TensorDictBase, sample: bool = True) -> dict[str, torch.Tensor]:
         """Every candidate's ELBO ``score [B, T, num_lengths]`` and its parts (``log_likelihood``,
@@ -227,15 +260,12 @@ class SegmentalPosterior(TensorDictModuleBase):
         loc, scale = self.encoder(tensordict, lengths, self.max_length)
         z = loc + scale * torch.randn_like(loc) if sample else loc
         observation, action = tensordict.get(self.observation_key), tensordict.get(self.action_key)
-        mean = self.decoder(z, observation.unsqueeze(2))[..., : self.max_length, :]
         B, T = mask.shape
-        padded = torch.cat([action * mask.unsqueeze(-1), action.new_zeros(B, self.max_length, action.shape[-1])], 1)
-        targets = padded.unfold(1, self.max_length, 1)[:, :T].transpose(-1, -2)  # [B, T, max_len, D]
-        per_step = self.decoder.log_likelihood(mean, targets.unsqueeze(2))  # [B, T, num_lengths, max_len]
-        cumulative = per_step.cumsum(-1)
-        log_likelihood = cumulative.gather(-1, (lengths - 1).view(1, 1, -1, 1).expand(B, T, -1, 1)).squeeze(-1)
+        padded = torch.cat([action * mask.unsqueeze(-1), action.new_zeros(B, self.decoder.horizon, action.shape[-1])], 1)
+        windows = padded.unfold(1, self.decoder.horizon, 1)[:, :T].transpose(-1, -2)  # [B, T, horizon, D]
+        log_likelihood = self.decoder.segment_log_likelihood(z, observation, windows, lengths)
         kl = 0.5 * (loc.pow(2) + scale.pow(2) - 1.0).sum(-1) - scale.log().sum(-1)
-        prior = -math.log(self.num_lengths) - self.option_cost
+        prior = self.log_duration_prior - self.option_cost
         score = log_likelihood - self.kl_weight * kl + prior
         valid = valid_segments(rows, T, self.min_length, self.num_lengths)
         return {"score": score, "log_likelihood": log_likelihood, "kl": kl, "z": z, "rows": rows, "valid": valid}
@@ -292,6 +322,7 @@ def make_segmental_modules(
     basis_degree: int = 6,
     kl_weight: float = 1.0,
     option_cost: float = 0.0,
+    learn_durations: bool = False,
     high_level_hidden_size: int = 64,
     high_level_num_layers: int = 1,
     context_dim: int = 0,
@@ -311,7 +342,7 @@ def make_segmental_modules(
     decoder = SegmentDecoder(state_dim, action_dim, z_dim, max_length, hidden_size=hidden_size,
                              degree=basis_degree, init_scale=action_rms, floor=1e-3 * action_rms)
     posterior = SegmentalPosterior(encoder, decoder, min_length=min_length, max_length=max_length,
-                                   kl_weight=kl_weight, option_cost=option_cost)
+                                   kl_weight=kl_weight, option_cost=option_cost, learn_durations=learn_durations)
     eta = HighLevelPolicy(state_dim, action_dim, hidden_size=high_level_hidden_size,
                           num_layers=high_level_num_layers, z_dim=z_dim, context_dim=context_dim,
                           num_tasks=num_tasks, task_embedding_dim=task_embedding_dim,

@@ -39,22 +39,26 @@ def _recursion(scores: torch.Tensor, lengths: torch.Tensor, min_length: int, use
     B, T, num_lengths = scores.shape
     seg = segment_lengths(min_length, num_lengths, scores.device)
     scores = torch.where(valid_segments(lengths, T, min_length, num_lengths), scores, NEG)
+    # End-aligned layout, built once by shifting each length's column: by_end[t][:, l] scores the
+    # option of length seg[l] that ends just before t (slices and unbind: cheap backward passes).
+    pad = scores.new_full((B, int(seg[-1]) + 1), NEG)
+    by_end = torch.stack(
+        [torch.cat([pad[:, : min_length + l], scores[:, :, l]], 1)[:, : T + 1] for l in range(num_lengths)], -1
+    ).unbind(1)
     alphas = [scores.new_zeros(B)]
     pointers = [torch.zeros(B, dtype=torch.long, device=scores.device)]
     for t in range(1, T + 1):
-        usable = [l for l in range(num_lengths) if t - min_length - l >= 0]
-        if not usable:
+        usable = min(num_lengths, t - min_length + 1)  # lengths 0 .. usable-1 start at or after 0
+        if usable <= 0:
             alphas.append(scores.new_full((B,), NEG))
             pointers.append(pointers[0])
             continue
-        index = torch.tensor(usable, device=scores.device)
-        starts = t - seg[index]
-        previous = torch.stack([alphas[t - min_length - l] for l in usable], -1)
-        candidates = previous + scores[:, starts, index]
+        previous = torch.stack(alphas[t - min_length - usable + 1 : t - min_length + 1][::-1], -1)
+        candidates = previous + by_end[t][:, :usable]
         if use_max:
             best, arg = candidates.max(-1)
             alphas.append(best)
-            pointers.append(index[arg])
+            pointers.append(arg)
         else:
             alphas.append(torch.logsumexp(candidates, -1))
     return torch.stack(alphas, 1), torch.stack(pointers, 1)

@@ -1,0 +1,101 @@
+"""Skill discovery on held-out data: the tvi_offline recipe over seeds, mean ± std of its metrics.
+
+    python benchmarks/skills.py --out outputs/skills --seeds 0 1 2 [--parallel 2] [-- key=value ...]
+    python benchmarks/skills.py --out outputs/skills --name paper --seeds 0 1 2 -- preset=paper
+    python benchmarks/skills.py --out outputs/skills --table-only
+
+Each seed is one ``recipes/tvi_offline.py`` run in ``<out>/<name>/seed<k>`` (a run with a
+``metrics.json`` is reused, so an interrupted benchmark resumes seed by seed). Prints, per
+configuration, boundary F1 at ±2 and ±5 steps, the median offset of predicted starts from true
+boundaries, options per trajectory, NMI/ARI of the option codes' clusters, open-loop
+reconstruction MSE with q's options, and η's own rollouts (MSE, F1) where the model has them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+COLUMNS = (
+    ("F1 ±2", lambda m: m.get("boundary_f1_by_tolerance", {}).get("2")),
+    ("F1 ±5", lambda m: m.get("boundary_f1_by_tolerance", {}).get("5")),
+    ("offset median", lambda m: (m.get("boundary_offset_quartiles") or [None, None])[1]),
+    ("options/traj", lambda m: m.get("options_per_trajectory")),
+    ("NMI", lambda m: m.get("nmi")),
+    ("ARI", lambda m: m.get("ari")),
+    ("MSE (q's options)", lambda m: m.get("reconstruction_mse")),
+    ("MSE (η's rollout)", lambda m: m.get("high_level_reconstruction_mse")),
+    ("F1 ±2 (η's rollout)", lambda m: m.get("high_level_boundary_f1_2")),
+    ("train min", lambda m: m.get("train_minutes")),
+)
+
+
+def run_seed(run_dir: Path, seed: int, overrides: list[str], threads: int) -> dict | None:
+    metrics = run_dir / "metrics.json"
+    if metrics.exists():
+        return json.loads(metrics.read_text())
+    resume = ["resume=true"] if (run_dir / "checkpoint.pt").exists() else []
+    cmd = [sys.executable, str(ROOT / "recipes" / "tvi_offline.py"), f"seed={seed}", f"run_dir={run_dir}",
+           f"threads={threads}", "logger.backend=csv", *overrides, *resume]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "OMP_WAIT_POLICY": "PASSIVE"}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "benchmark.log", "w") as log:
+        done = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    if done.returncode != 0:
+        print(f"{run_dir}: the recipe failed (exit {done.returncode}); see {run_dir / 'benchmark.log'}")
+        return None
+    return json.loads(metrics.read_text())
+
+
+def summarise(results: list[dict]) -> dict[str, str]:
+    row = {}
+    for name, pick in COLUMNS:
+        values = [pick(m) for m in results]
+        values = [float(v) for v in values if v is not None]
+        row[name] = "—" if not values else (
+            f"{np.mean(values):.3f} ± {np.std(values):.3f}" if len(values) > 1 else f"{values[0]:.3f}")
+    return row
+
+
+def table(out: Path) -> str:
+    lines = ["| configuration | seeds | " + " | ".join(name for name, _ in COLUMNS) + " |",
+             "|---" * (len(COLUMNS) + 2) + "|"]
+    for config in sorted(p for p in out.iterdir() if p.is_dir()):
+        results = [json.loads(m.read_text()) for m in sorted(config.glob("seed*/metrics.json"))]
+        if results:
+            row = summarise(results)
+            lines.append(f"| {config.name} | {len(results)} | " + " | ".join(row.values()) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    overrides = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--name", default="default", help="configuration name (a folder of --out)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--parallel", type=int, default=1, help="seeds run at once (each with --threads)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--table-only", action="store_true", help="tabulate finished runs, run nothing")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    if not args.table_only:
+        config = out / args.name
+        with ThreadPoolExecutor(args.parallel) as pool:
+            list(pool.map(lambda s: run_seed(config / f"seed{s}", s, overrides, args.threads), args.seeds))
+    print(table(out))
+
+
+if __name__ == "__main__":
+    main()
