@@ -76,7 +76,7 @@ def main() -> None:
     probe = RobosuiteEnv(args.task)
     context_dim = probe.observation_spec["robot_state"].shape[-1] + probe.observation_spec["object_state"].shape[-1]
     probe.close()
-    actor = DeterministicActor(FlatActor(8, 8, joint_map, hidden=args.hidden, layers=args.layers,
+    actor = DeterministicActor(FlatActor(8, 8, joint_map, hidden_size=args.hidden, num_layers=args.layers,
                                          context_dim=context_dim))
     env_fn = env_factory(cfg, joint_map, actor.make_tensordict_primer())
     spec = env_fn().action_spec

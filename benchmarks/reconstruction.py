@@ -52,6 +52,7 @@ from tvirl.data import contract as C
 from tvirl.data.storage import DemonstrationDataset
 from tvirl.eval.plots import plot_reconstructions
 from tvirl.eval.segmentation import boundaries_from_flags, boundary_scores_many, cluster_scores, cluster_segments
+from tvirl.modules import model_config_from_hydra
 
 METHODS = ("tvi", "flat_vae", "flat_dmp[ls]", "flat_dmp[rollout]", "hdmp[acceleration]", "hdmp[combined]",
            "hold_start", "mean_motion")
@@ -149,10 +150,11 @@ def make_methods(cfg: DictConfig, dataset: DemonstrationDataset, train: list[np.
             method = train_tvi(run_cfg, dataset, run_dir / f"tvi_seed{seed}", budget, device, pretrain_fraction)
             method.fit(train)
         elif name == "flat_vae":
-            method = FlatVAE(hidden=cfg.model.hidden_size, layers=cfg.model.num_layers, z_dim=cfg.model.z_dim,
+            model = model_config_from_hydra(cfg, dataset.metadata)
+            method = FlatVAE(hidden=model.hidden_size, layers=model.num_layers, z_dim=model.z_dim,
                              kl_weight=cfg.loss.pretrain_kl_weight, lr=cfg.optim.lr, grad_clip=cfg.optim.grad_clip,
                              batch_size=cfg.train.batch_size, epochs=cfg.train.pretrain_epochs + cfg.train.joint_epochs,
-                             max_minutes=budget, seed=seed, min_scale=cfg.model.min_scale,
+                             max_minutes=budget, seed=seed, min_scale=model.min_scale,
                              device=device).fit_dataset(dataset)
             print(f"  flat_vae: {method.epochs_done_} epochs, {len(method.history_)} updates", flush=True)
         elif name.startswith("flat_dmp["):
@@ -231,6 +233,7 @@ def run_benchmark(cfg: DictConfig, seeds: list[int], budget: float, out_dir: str
         skills = None if skills is None else skills[:max_test]
     print(f"data: {dataset.dataset_id}: {len(train)} train / {len(test)} held-out trajectories, "
           f"{test[0].shape[1]} dims, held-out lengths {min(map(len, test))}-{max(map(len, test))} states", flush=True)
+    model = model_config_from_hydra(cfg, dataset.metadata)
     per_seed: dict[str, list[dict]] = {n: [] for n in names}
     for seed in seeds:
         print(f"seed {seed}", flush=True)
@@ -253,7 +256,7 @@ def run_benchmark(cfg: DictConfig, seeds: list[int], budget: float, out_dir: str
     results = {
         "dataset": dataset.dataset_id, "request": dataset.metadata["request"], "train_ids": train_ids,
         "test_ids": test_ids, "seeds": list(seeds), "budget_minutes": budget, "tolerance": tolerance,
-        "sizes": {"hidden": cfg.model.hidden_size, "layers": cfg.model.num_layers, "z_dim": cfg.model.z_dim},
+        "sizes": {"hidden": model.hidden_size, "layers": model.num_layers, "z_dim": model.z_dim},
         "config": OmegaConf.to_container(cfg, resolve=False), "summary": summary, "per_seed": per_seed,
     }
     with open(out_dir / "results.json", "w") as f:

@@ -21,6 +21,7 @@ Trailing arguments are Hydra overrides of the tvi_offline recipe (data=…, mode
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -34,11 +35,11 @@ sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from reconstruction import compose_config  # noqa: E402
-from tvi_utils import make_dataset, model_config  # noqa: E402
+from tvi_utils import make_dataset  # noqa: E402
 
 from tvirl.data import contract as C  # noqa: E402
 from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
-from tvirl.modules import make_tvi_modules  # noqa: E402
+from tvirl.modules import TVIModelConfig, make_tvi_modules, model_config_from_hydra  # noqa: E402
 from tvirl.objectives import SkillVAELoss  # noqa: E402
 
 VARIANTS = {  # π as in the paper, and the DMP-like π: memoryless, option phase, learned or fixed scale
@@ -56,8 +57,8 @@ def regular_starts(batch, every: int) -> torch.Tensor:
     return (torch.arange(T, device=batch.device) % every == 0).expand(*batch.shape).clone()
 
 
-def make_loss(model: dict, segmentation: str, lr: float) -> tuple[SkillVAELoss, torch.optim.Optimizer]:
-    q, pi, _ = make_tvi_modules(**model)
+def make_loss(model: TVIModelConfig, segmentation: str, lr: float) -> tuple[SkillVAELoss, torch.optim.Optimizer]:
+    q, pi, _ = make_tvi_modules(model)
     if segmentation == "random":
         loss = SkillVAELoss(q, pi, kl_weight=1.0)
     else:
@@ -92,12 +93,12 @@ def run(cfg: DictConfig, args: argparse.Namespace) -> None:
     dataset = make_dataset(cfg)
     if not dataset.metadata["has_skills"]:
         raise SystemExit(f"dataset {dataset.dataset_id} has no ground-truth skills to compare against")
-    base = model_config(cfg, dataset)
-    every = base["min_length"]
+    base = model_config_from_hydra(cfg, dataset.metadata)
+    every = base.option_lengths.min
     train = TrajectoryBatcher(dataset, "train", args.batch_size, cfg.data.max_length, seed=args.seed)
     test = TrajectoryBatcher(dataset, "test", 64, cfg.data.max_length, seed=args.seed)
     actions = torch.cat([b.get(C.ACTION)[b.get(C.MASK)] for b in test])
-    print(f"dataset {dataset.dataset_id}: sizes hidden {base['hidden']} x {base['layers']}, z {base['z_dim']}; "
+    print(f"dataset {dataset.dataset_id}: sizes hidden {base.hidden_size} x {base.num_layers}, z {base.z_dim}; "
           f"{args.updates} updates, lr {args.lr}, batch {args.batch_size}; regular = every {every} steps; "
           f"σ (phase_fixed) = {args.sigma}; held-out action variance (mean over dims) "
           f"{float(actions.var(0).mean()):.5f}")
@@ -108,7 +109,7 @@ def run(cfg: DictConfig, args: argparse.Namespace) -> None:
         options = {k: (args.sigma if v == "sigma" else v) for k, v in VARIANTS[variant].items()}
         for segmentation in args.segmentations:
             torch.manual_seed(args.seed)
-            loss, optim = make_loss({**base, **options}, segmentation, args.lr)
+            loss, optim = make_loss(dataclasses.replace(base, **options), segmentation, args.lr)
             start, done = time.perf_counter(), 0
             bar = tqdm(total=args.updates, desc=f"{variant} on {segmentation}", leave=False, file=sys.stderr)
             while done < args.updates:

@@ -21,7 +21,7 @@ import time  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from tvirl.modules import make_tvi_modules  # noqa: E402
+from tvirl.modules import TVIModelConfig, make_tvi_modules  # noqa: E402
 from tvirl.objectives import SkillVAELoss, TVILoss  # noqa: E402
 
 
@@ -73,9 +73,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
-    q, pi, eta = make_tvi_modules(
-        args.state_dim, args.state_dim, hidden=args.hidden, layers=args.layers, z_dim=args.z_dim
-    )
+    q, pi, eta = make_tvi_modules(TVIModelConfig(
+        args.state_dim, args.state_dim, hidden_size=args.hidden, num_layers=args.layers, z_dim=args.z_dim
+    ))
     q, pi, eta = q.to(device), pi.to(device), eta.to(device)
     batch = make_batch(args.batch, *args.lengths, args.state_dim, device)
     steps = int(batch.get(("collector", "mask")).sum())

@@ -25,7 +25,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.envs import ACTION_DIM, TASKS, RobosuiteEnv, get_task
-from tvirl.modules import make_tvi_modules
+from tvirl.modules import make_tvi_modules, model_config_from_hydra
 from tvirl.rl import (
     PI_DELTA,
     DeterministicActor,
@@ -132,33 +132,32 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
     tvi = load_tvi_init(cfg.checkpoint, sig) if cfg.checkpoint else None
     dataset = demo_dataset(cfg, tvi.dataset if tvi else None)
     if tvi is not None:
-        joint_map, model = tvi.joint_map, dict(tvi.model)
+        joint_map, model = tvi.joint_map, tvi.model
         if dataset is not tvi.dataset:
             check_dataset(dataset, sig, "data")
     else:
         kw = {"state_dim": sig.state_dim, "control_freq": sig.control_freq,
                   "max_joint_velocity": sig.max_joint_velocity, "gripper_step": sig.gripper_step}
         joint_map = check_dataset(dataset, sig, "data") if dataset is not None else JointSpaceMap.identity(**kw)
-        min_len, max_len = cfg.model.option_length
-        model = {"state_dim": sig.state_dim, "action_dim": sig.action_dim, "hidden": cfg.model.hidden_size,
-                     "layers": cfg.model.num_layers, "z_dim": cfg.model.z_dim, "context_dim": sig.context_dim,
-                     "num_tasks": 0, "min_length": int(min_len), "max_length": None if max_len is None else int(max_len)}
-    info = {"model": model, "normalisation": "dataset" if (tvi or dataset) else "identity"}
+        dims = {"observation_dim": sig.state_dim, "action_dim": sig.action_dim, "context_dim": sig.context_dim,
+                "num_tasks": 0}
+        model = model_config_from_hydra({"model": cfg.model}, dims)
+    info = {"model": model.to_dict(), "normalisation": "dataset" if (tvi or dataset) else "identity"}
     if cfg.method in HIERARCHICAL:
         if cfg.method == "tvi":
             eta, pi = tvi.eta, tvi.pi
         else:
-            _, pi, eta = make_tvi_modules(**model, action_key=PI_DELTA)
+            _, pi, eta = make_tvi_modules(model, action_key=PI_DELTA)
         actor = HierarchicalActor(eta, pi, joint_map)
     else:
-        actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden=model["hidden"], layers=model["layers"],
-                          context_dim=model["context_dim"])
+        actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden_size=model.hidden_size,
+                          num_layers=model.num_layers, context_dim=model.context_dim)
     actor = actor.to(device)
     if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:
         batcher = TrajectoryBatcher(dataset, "train", cfg.bc.batch_size, None, seed=cfg.seed, device=device)
-        target, z_dim = (actor, None) if cfg.method == "flat_il" else (actor.low_level, model["z_dim"])
+        target, z_dim = (actor, None) if cfg.method == "flat_il" else (actor.low_level, model.z_dim)
         losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr, z_dim=z_dim,
-                                 option_length=model["min_length"])
+                                 option_length=model.option_lengths.min)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,

@@ -28,8 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from tvi_utils import make_dataset, make_device, make_trainer  # noqa: E402
 
-from tvirl.checkpoint import load_tvi_modules  # noqa: E402
-from tvirl.data.storage import load_dataset  # noqa: E402
+from tvirl.checkpoint import load_tvi  # noqa: E402
 from tvirl.eval.tvi import evaluate  # noqa: E402
 from tvirl.trainers import NonFiniteLossError  # noqa: E402
 
@@ -42,10 +41,9 @@ def main(cfg: DictConfig) -> None:
     device = make_device(cfg.device)
     run_dir = Path(cfg.run_dir)
     if cfg.checkpoint:  # evaluate on the dataset the checkpoint was trained on (same request)
-        (q, pi, _), state = load_tvi_modules(cfg.checkpoint, map_location=device)
-        q, pi = q.to(device), pi.to(device)
-        trained_on = state["config"]["dataset"]
-        dataset = load_dataset({**trained_on["request"], "name": trained_on["name"], "root": cfg.data.root})
+        tvi = load_tvi(cfg.checkpoint, map_location=device)
+        q, pi = tvi.q.to(device), tvi.pi.to(device)
+        dataset = tvi.dataset.open(root=cfg.data.root)
     else:
         dataset = make_dataset(cfg)
     print(f"data: {dataset.dataset_id} ({dataset.metadata['num_trajectories']} trajectories, "

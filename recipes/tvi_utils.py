@@ -8,9 +8,10 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 
+from tvirl.checkpoint import DatasetRef
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
-from tvirl.modules import EpsilonSchedule, WarmupSchedule, make_tvi_modules
+from tvirl.modules import EpsilonSchedule, WarmupSchedule, make_tvi_modules, model_config_from_hydra
 from tvirl.objectives import SkillVAELoss, TVILoss
 from tvirl.trainers import TVITrainer
 
@@ -24,28 +25,6 @@ def make_device(name: str) -> torch.device:
 
 def make_dataset(cfg: DictConfig) -> DemonstrationDataset:
     return load_dataset(OmegaConf.to_container(cfg.data, resolve=True))
-
-
-def model_config(cfg: DictConfig, dataset: DemonstrationDataset) -> dict:
-    """Keyword arguments of make_tvi_modules, from the data's dims and the model config."""
-    meta = dataset.metadata
-    min_length, max_length = cfg.data.get("option_length") or cfg.model.option_length
-    return {
-        "state_dim": meta["observation_dim"],
-        "action_dim": meta["action_dim"],
-        "hidden": cfg.model.hidden_size,
-        "layers": cfg.model.num_layers,
-        "z_dim": cfg.model.z_dim,
-        "low_level_prev_action": cfg.model.low_level_prev_action,
-        "low_level_memoryless": cfg.model.low_level_memoryless,
-        "low_level_phase": cfg.model.low_level_phase,
-        "low_level_scale": None if cfg.model.low_level_scale is None else float(cfg.model.low_level_scale),
-        "context_dim": meta["context_dim"],
-        "num_tasks": meta["num_tasks"] if meta["num_tasks"] > 1 else 0,
-        "min_length": int(min_length),
-        "max_length": None if max_length is None else int(max_length),
-        "min_scale": float(cfg.model.min_scale),
-    }
 
 
 def make_losses(cfg: DictConfig, q, pi, eta) -> tuple[SkillVAELoss, TVILoss]:
@@ -70,13 +49,13 @@ def make_logger(cfg: DictConfig, run_dir: Path):
 
 def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device):
     """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta))."""
-    model = model_config(cfg, dataset)
-    q, pi, eta = (m.to(device) for m in make_tvi_modules(**model))
+    model = model_config_from_hydra(cfg, dataset.metadata)
+    q, pi, eta = (m.to(device) for m in make_tvi_modules(model))
     pretrain, joint = make_losses(cfg, q, pi, eta)
     batcher = TrajectoryBatcher(dataset, "train", cfg.train.batch_size, cfg.train.max_length,
                                 seed=cfg.seed, device=device)
-    config = {"model": model, "recipe": OmegaConf.to_container(cfg, resolve=True),
-              "dataset": {"name": dataset.dataset_id, "request": dataset.metadata["request"]}}
+    trained_on = {**DatasetRef.of(dataset, cfg.data.root).to_dict(), "preprocessing": dataset.metadata["preprocessing"]}
+    config = {"model": model.to_dict(), "recipe": OmegaConf.to_container(cfg, resolve=True), "dataset": trained_on}
     trainer = TVITrainer(
         pretrain, joint, batcher, run_dir, {"q": q, "pi": pi, "eta": eta}, config,
         pretrain_epochs=cfg.train.pretrain_epochs,

@@ -11,7 +11,7 @@ from tvirl.baselines.flat_vae import FlatVAE
 from tvirl.baselines.tvi_adapter import TVIReconstruction, states_to_batch
 from tvirl.data import contract as C
 from tvirl.eval.reconstruction import infer_options, reconstruct_states
-from tvirl.modules import make_tvi_modules
+from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules
 from tvirl.objectives import SkillVAELoss
 from tvirl.objectives.flat_vae import FlatVAELoss
 
@@ -75,7 +75,7 @@ def test_flat_vae_interface(fitted) -> None:
 
 def test_flat_vae_loss_is_skill_vae_with_one_segment() -> None:
     """FlatVAELoss equals SkillVAELoss given a segmentation with a start only at step 0."""
-    q, pi, _ = make_tvi_modules(3, 3, hidden=8, layers=1, z_dim=2, min_length=1, max_length=None)
+    q, pi, _ = make_tvi_modules(TVIModelConfig(3, 3, hidden_size=8, num_layers=1, z_dim=2, option_lengths=OptionLengths(1, None)))
     batch = states_to_batch([np.cumsum(np.random.default_rng(1).normal(size=(n, 3)), 0) for n in (9, 6)])
     batch.set(C.SKILL_BOUNDARY, torch.zeros(batch.shape, dtype=torch.bool))
     torch.manual_seed(0)
@@ -90,7 +90,7 @@ def test_flat_vae_loss_is_skill_vae_with_one_segment() -> None:
 def test_tvi_adapter_matches_eval_rollout() -> None:
     """The adapter's states, boundaries and codes are q's greedy options and π's rollout."""
     torch.manual_seed(0)
-    q, pi, _ = make_tvi_modules(3, 3, hidden=8, layers=1, z_dim=2, min_length=2, max_length=5)
+    q, pi, _ = make_tvi_modules(TVIModelConfig(3, 3, hidden_size=8, num_layers=1, z_dim=2, option_lengths=OptionLengths(2, 5)))
     rng = np.random.default_rng(2)
     trajs = [np.cumsum(rng.normal(size=(n, 3)) * 0.1, 0) for n in (12, 7)]
     tvi = TVIReconstruction(q, pi).fit(trajs)
@@ -105,6 +105,6 @@ def test_tvi_adapter_matches_eval_rollout() -> None:
     np.testing.assert_allclose(recs[0].segment_codes, z[0][b].double().numpy(), atol=1e-6)
     np.testing.assert_allclose(tvi.reconstruct(trajs[1]).states, recs[1].states, atol=1e-5)
     assert recs[1].states.shape == (7, 3)
-    q2, pi2, _ = make_tvi_modules(3, 2, hidden=8, layers=1, z_dim=2)
+    q2, pi2, _ = make_tvi_modules(TVIModelConfig(3, 2, hidden_size=8, num_layers=1, z_dim=2))
     with pytest.raises(ValueError, match="3 state dims but π acts in 2"):
         TVIReconstruction(q2, pi2).fit(trajs)

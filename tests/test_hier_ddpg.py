@@ -16,7 +16,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from tvirl.checkpoint import load_tvi_modules
+from tvirl.checkpoint import load_tvi
 from tvirl.envs import RobosuiteEnv, collect_demos
 from tvirl.modules import HierarchicalPolicy
 from tvirl.rl import (
@@ -79,9 +79,9 @@ def test_tvi_checkpoint_gives_the_offline_models_actions(tvi_run: Path):
     for key in (("recurrent_state", "pi_h"), ("recurrent_state", "eta_c")):
         assert torch.equal(rollout[key][1:], rollout["next", key][:-1])
         assert rollout[key][1:].abs().sum() > 0
-    # the offline model (load_tvi_modules + HierarchicalPolicy) on the same inputs, step by step
-    (_, pi0, eta0), _ = load_tvi_modules(tvi_run)
-    offline = HierarchicalPolicy(eta0, pi0)
+    # the offline model (load_tvi + HierarchicalPolicy) on the same inputs, step by step
+    tvi = load_tvi(tvi_run)
+    offline = HierarchicalPolicy(tvi.eta, tvi.pi)
     carried = rollout[0].select(("option", "prev_z"), ("option", "prev_b"), ("option", "steps"), "recurrent_state")
     assert all(v.float().abs().sum() == 0 for v in carried.values(True, True))  # the primer's zeros
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -109,7 +109,7 @@ def test_smoke_run_writes_metrics_and_curve(tvi_run: Path, tmp_path: Path, metho
         assert 0.99 ** 19 * h["eval/reward"] - 1e-6 <= h["eval/discounted_return"] <= h["eval/reward"] + 1e-6
     assert first["eval/q_first_step"] != last["eval/q_first_step"]  # the evaluated critic is the trained one
     assert 0.0 < first["eval/mean_abs_action"] <= 1.0 and 0.0 <= first["eval/saturated_fraction"] <= 1.0
-    assert metrics["info"]["model"]["hidden"] == 8  # every method takes the checkpoint's sizes
+    assert metrics["info"]["model"]["hidden_size"] == 8  # every method takes the checkpoint's sizes
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     if method in ("flat_il", "hrl_init"):
         first, last = metrics["info"]["bc_loss"]

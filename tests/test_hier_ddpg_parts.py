@@ -140,7 +140,7 @@ def test_sequence_loss_runs_the_recurrent_actor_over_slices_from_their_stored_st
     torch.manual_seed(0)
     N, L, burn_in, gamma = 3, 4, 1, 0.9
     joint_map = JointSpaceMap.identity(state_dim=8, control_freq=20, max_joint_velocity=1.0)
-    actor = FlatActor(8, 8, joint_map, hidden=8, layers=2)
+    actor = FlatActor(8, 8, joint_map, hidden_size=8, num_layers=2)
     critic = make_critic([8, 8], 8, hidden=16, layers=1, in_keys=("observation", "prev_action"))
     loss = SequenceDDPGLoss(actor, critic, sequence_length=L, burn_in=burn_in, delay_actor=True, delay_value=True)
     loss.make_value_estimator(gamma=gamma)
@@ -186,14 +186,15 @@ def test_hierarchical_actor_on_a_recorded_slice_repeats_its_step_by_step_choices
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.modules import set_recurrent_mode
 
-    from tvirl.modules import make_tvi_modules
+    from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules
     from tvirl.rl import PI_DELTA, HierarchicalActor
 
     torch.manual_seed(0)
     N, T = 2, 9
     joint_map = JointSpaceMap.identity(state_dim=8, control_freq=20, max_joint_velocity=1.0)
-    _, pi, eta = make_tvi_modules(8, 8, hidden=8, layers=2, z_dim=3, context_dim=4, min_length=2, max_length=4,
-                                  action_key=PI_DELTA)
+    config = TVIModelConfig(8, 8, hidden_size=8, num_layers=2, z_dim=3, context_dim=4,
+                            option_lengths=OptionLengths(2, 4))
+    _, pi, eta = make_tvi_modules(config, action_key=PI_DELTA)
     actor = HierarchicalActor(eta, pi, joint_map)
     obs, prev, context = torch.randn(N, T, 8), torch.randn(N, T, 8), torch.randn(N, T, 4)
     td = actor.make_tensordict_primer().primers.zero((N,))  # what an env reset gives

@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
-from tvirl.modules import HierarchicalPolicy, PreviousStepInputs, make_tvi_modules
+from tvirl.modules import HierarchicalPolicy, OptionLengths, PreviousStepInputs, TVIModelConfig, make_tvi_modules
 
 S, A, Z = 5, 3, 4
 
@@ -46,9 +46,9 @@ class PointEnv(EnvBase):
 
 def make_policy(min_length=2, max_length=5, **kwargs):
     torch.manual_seed(0)
-    q, pi, eta = make_tvi_modules(
-        S, A, hidden=8, layers=2, z_dim=Z, min_length=min_length, max_length=max_length, **kwargs
-    )
+    config = TVIModelConfig(S, A, hidden_size=8, num_layers=2, z_dim=Z,
+                            option_lengths=OptionLengths(min_length, max_length), **kwargs)
+    q, pi, eta = make_tvi_modules(config)
     return HierarchicalPolicy(eta, pi)
 
 

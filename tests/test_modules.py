@@ -14,9 +14,11 @@ from torchrl.modules import set_recurrent_mode
 from tvirl.modules import (
     ConstrainedBernoulli,
     EpsilonSchedule,
+    OptionLengths,
     OptionNormal,
     OptionTermination,
     PreviousStepInputs,
+    TVIModelConfig,
     WarmupSchedule,
     constrained_starts,
     hold,
@@ -29,10 +31,13 @@ from tvirl.modules import (
 S, A, Z = 5, 3, 4
 
 
-def tiny(**kwargs):
+def tiny(min_length=2, max_length=5, epsilon=0.0, **kwargs):
+    """Small (q, π, η); ``*_key`` arguments rename keys, the rest are TVIModelConfig fields."""
     torch.manual_seed(0)
-    kwargs = {"hidden": 8, "layers": 2, "z_dim": Z, "min_length": 2, "max_length": 5, **kwargs}
-    return make_tvi_modules(S, A, **kwargs)
+    keys = {k: kwargs.pop(k) for k in list(kwargs) if k.endswith("_key")}
+    config = TVIModelConfig(S, A, **{"hidden_size": 8, "num_layers": 2, "z_dim": Z, **kwargs},
+                            option_lengths=OptionLengths(min_length, max_length))
+    return make_tvi_modules(config, epsilon=epsilon, **keys)
 
 
 def batch(lengths=(12, 7, 9), seed=1) -> TensorDict:
@@ -239,10 +244,10 @@ def test_eta_task_and_context_inputs():
 
 
 def test_factory_sizes_and_key_overrides():
-    q, pi, eta = make_tvi_modules(16, 16)
+    q, pi, eta = make_tvi_modules(TVIModelConfig(16, 16))
     assert len(q.encoder.forward_layers) == 8 and q.encoder.hidden_size == 128 and q.z_dim == 64
     assert pi.core.lstm.num_layers == 8 and pi.core.lstm.hidden_size == 128
-    assert (q.min_length, q.max_length) == (12, 16)
+    assert q.option_lengths == eta.option_lengths == OptionLengths(10, 26)
     q, pi, _ = tiny(observation_key="obs", option_z_key=("skills", "z"))
     assert "obs" in q.in_keys and ("skills", "z") in pi.in_keys
     with pytest.raises(TypeError, match="unknown key"):

@@ -6,16 +6,19 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from tvirl.modules import make_tvi_modules
+from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules
 from tvirl.objectives import RunningBaseline, SkillVAELoss, TVILoss, reinforce_loss
 
 S, A, Z = 5, 3, 3
 
 
-def tiny(seed=0, **kwargs):
+def tiny(seed=0, min_length=2, max_length=6, **kwargs):
+    """Small (q, π, η); ``*_key`` arguments rename keys, the rest are TVIModelConfig fields."""
     torch.manual_seed(seed)
-    kwargs = {"hidden": 8, "layers": 2, "z_dim": Z, "min_length": 2, "max_length": 6, **kwargs}
-    return make_tvi_modules(S, A, **kwargs)
+    keys = {k: kwargs.pop(k) for k in list(kwargs) if k.endswith("_key")}
+    config = TVIModelConfig(S, A, **{"hidden_size": 8, "num_layers": 2, "z_dim": Z, **kwargs},
+                            option_lengths=OptionLengths(min_length, max_length))
+    return make_tvi_modules(config, **keys)
 
 
 def toy_batch(lengths=(20, 14, 17, 11), seed=1, keys=None) -> TensorDict:
@@ -153,9 +156,6 @@ def test_running_baseline_and_reward_to_go():
     assert torch.isfinite(out["loss_reinforce"]) and out["advantage_std"] == pytest.approx(1.0, abs=1e-4)
     with pytest.raises(ValueError, match="credit"):
         TVILoss(q, pi, eta, credit="per_step")
-    _, _, other_eta = tiny(min_length=3)
-    with pytest.raises(ValueError, match="option-length bounds"):
-        TVILoss(q, pi, other_eta)
 
 
 def test_set_keys_for_a_project_with_its_own_keys():
@@ -304,8 +304,7 @@ def test_leave_one_out_baseline_and_sign() -> None:
     advantage = (returns - baseline).view(3, 2)
     torch.testing.assert_close(advantage.sum(0), torch.zeros(2))  # centred per trajectory
     with pytest.raises(ValueError, match="leave_one_out"):
-        TVILoss(*make_tvi_modules(3, 3, hidden=4, layers=1, z_dim=2, min_length=2, max_length=4),
-                baseline="leave_one_out")
+        TVILoss(*tiny(), baseline="leave_one_out")
 
 
 def test_both_losses_feed_the_option_phase_to_pi():

@@ -9,6 +9,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
+from tvirl.modules import OptionLengths, TVIModelConfig
+
 
 
 
@@ -18,8 +20,8 @@ def test_regular_starts_and_rescoring_keeps_the_parameters(benchmark_script):
     batch = TensorDict({}, batch_size=[2, 7])
     starts = bench.regular_starts(batch, 3)
     assert starts.tolist() == [[True, False, False, True, False, False, True]] * 2
-    loss, _ = bench.make_loss({"state_dim": 3, "action_dim": 3, "hidden": 4, "layers": 1, "z_dim": 2,
-                               "min_length": 2, "max_length": 4}, "regular", 1e-3)
+    config = TVIModelConfig(3, 3, hidden_size=4, num_layers=1, z_dim=2, option_lengths=OptionLengths(2, 4))
+    loss, _ = bench.make_loss(config, "regular", 1e-3)
     assert loss.use_segmentation and loss.tensor_keys.segmentation == bench.REGULAR_KEY
     for other in ("true", "random"):
         rescored = bench.rescore(loss, other)

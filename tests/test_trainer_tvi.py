@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import subprocess
@@ -12,7 +13,8 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from tvirl.checkpoint import load_checkpoint, load_tvi_modules
+from tvirl.checkpoint import load_checkpoint, load_tvi, save_checkpoint
+from tvirl.modules import TVIModelConfig, model_config_from_hydra
 from tvirl.trainers import NonFiniteLossError
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -58,9 +60,31 @@ def test_checkpoint_round_trip_and_exact_resume(data_root: Path, tmp_path: Path)
 
     state = load_checkpoint(tmp_path / "full")  # weights_only=True loading
     assert state["progress"] == {"epoch": 3, "update": 6}
-    (q, pi, eta), _ = load_tvi_modules(tmp_path / "full" / "checkpoint.pt")
-    for a, b in zip(params((q, pi, eta)), params(full_modules)):
+    tvi = load_tvi(tmp_path / "full" / "checkpoint.pt")
+    for a, b in zip(params((tvi.q, tvi.pi, tvi.eta)), params(full_modules)):
         torch.testing.assert_close(a, b)
+    dataset = tvi.dataset.open()
+    assert tvi.dataset.name == dataset.dataset_id == "tiny"
+    assert tvi.config == model_config_from_hydra(tvi.state["config"]["recipe"], dataset.metadata)
+    assert (tvi.config.hidden_size, tvi.config.z_dim) == (8, 4)
+    assert tvi.normalisation == dataset.metadata["preprocessing"]
+    assert [step["name"] for step in tvi.normalisation] == ["normalize", "state_difference_actions"]
+
+
+def test_a_checkpoint_written_before_the_config_loads(data_root: Path, tmp_path: Path) -> None:
+    trainer, modules = tiny_trainer(tmp_path / "new")
+    state = copy.deepcopy(trainer.state_dict())
+    model = state["config"]["model"]
+    lengths = model.pop("option_lengths")
+    model.update(hidden=model.pop("hidden_size"), layers=model.pop("num_layers"),
+                 min_length=lengths["min"], max_length=lengths["max"])  # the old make_tvi_modules kwargs
+    state["config"]["dataset"] = {k: state["config"]["dataset"][k] for k in ("name", "request")}
+    save_checkpoint(state, tmp_path / "old" / "checkpoint.pt")
+    tvi = load_tvi(tmp_path / "old")
+    assert tvi.config == TVIModelConfig.from_dict(trainer.config["model"]) and tvi.normalisation is None
+    for a, b in zip(params((tvi.q, tvi.pi, tvi.eta)), params(modules)):
+        torch.testing.assert_close(a, b)
+    assert tvi.dataset.open().dataset_id == "tiny"
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:

@@ -4,16 +4,17 @@ defaults:
   - data: synthetic
   - train: default
 
-model:                       # paper: 8-layer LSTMs, 128 hidden units, z of 64 dims
-  hidden_size: 128
-  num_layers: 8
-  z_dim: 64
-  min_scale: 1.0e-3          # floor of the softplus scales of pi, q and eta
-  low_level_prev_action: true  # feed a_{t-1} to pi (the paper's); false makes pi lean on z
-  low_level_memoryless: false  # true: pi(a_t | s_t, z_t) without history (z must carry the motion)
-  low_level_phase: false     # true: pi also reads the option phase (steps since the option began)
+model:                       # tvirl.modules.TVIModelConfig; null = its default (the one place defaults live)
+  hidden_size: null          # default 128 (paper: 8-layer LSTMs, 128 hidden units, z of 64 dims)
+  num_layers: null           # default 8
+  z_dim: null                # default 64
+  min_scale: null            # floor of the softplus scales of pi, q and eta (default 1e-3)
+  low_level_prev_action: null  # feed a_{t-1} to pi (default true, the paper's); false makes pi lean on z
+  low_level_memoryless: null   # true: pi(a_t | s_t, z_t) without history (z must carry the motion)
+  low_level_phase: null      # true: pi also reads the option phase (steps since the option began)
   low_level_scale: null      # a fixed action scale for pi (null: learned, softplus + min_scale)
-  option_length: [10, 26]    # [min, max] option length in stored steps; a data config may set its own
+  option_length: null        # [min, max] option length in stored steps (default [10, 26]); a data config may set its own
+  estimator: null            # gradient estimator of q's terminations (default reinforce)
 loss:
   kl_weight: 0.01            # weight of the -log q term (beta-VAE style)
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up

@@ -24,7 +24,7 @@ from tvirl.baselines.tvi_adapter import PolicyRollout
 from tvirl.data.contract import SourceData, Trajectory
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset
-from tvirl.modules import LowLevelPolicy, VariationalNetwork
+from tvirl.modules import LowLevelPolicy, OptionLengths, VariationalNetwork
 from tvirl.objectives.flat_vae import FlatVAELoss
 
 
@@ -73,7 +73,7 @@ class FlatVAE(PolicyRollout):
         """Fresh encoder, decoder and loss for ``state_dim``-dim states (actions: differences)."""
         torch.manual_seed(self.seed)
         sizes = dict(hidden_size=self.hidden, num_layers=self.layers, z_dim=self.z_dim, min_scale=self.min_scale)
-        self.variational = VariationalNetwork(state_dim, state_dim, **sizes, min_length=1, max_length=None).to(self.device)
+        self.variational = VariationalNetwork(state_dim, state_dim, **sizes, option_lengths=OptionLengths(1, None)).to(self.device)
         self.low_level = LowLevelPolicy(state_dim, state_dim, **sizes).to(self.device)
         self.loss = FlatVAELoss(self.variational, self.low_level, kl_weight=self.kl_weight)
         self.state_dim_ = state_dim

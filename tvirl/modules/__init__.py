@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from tensordict.utils import NestedKey
+
 from tvirl.modules import keys
+from tvirl.modules.config import ESTIMATORS, TVIModelConfig, model_config_from_hydra
 from tvirl.modules.distributions import ConstrainedBernoulli, DiagonalNormal, OptionNormal, OptionTermination
 from tvirl.modules.hierarchical import CarryOptionState, HierarchicalPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules.high_level import HighLevelPolicy
@@ -10,6 +13,7 @@ from tvirl.modules.low_level import LowLevelPolicy, open_loop_rollout
 from tvirl.modules.options import (
     EpsilonSchedule,
     LinearSchedule,
+    OptionLengths,
     WarmupSchedule,
     constrained_starts,
     hold,
@@ -23,37 +27,19 @@ from tvirl.modules.variational import VariationalNetwork
 
 
 def make_tvi_modules(
-    state_dim: int,
-    action_dim: int,
-    *,
-    hidden: int = 128,
-    layers: int = 8,
-    z_dim: int = 64,
-    context_dim: int = 0,
-    num_tasks: int = 0,
-    task_embedding_dim: int = 16,
-    min_length: int = 12,
-    max_length: int | None = 16,
-    epsilon: float = 0.0,
-    min_scale: float = 1e-3,
-    low_level_prev_action: bool = True,
-    low_level_memoryless: bool = False,
-    low_level_phase: bool = False,
-    low_level_scale: float | None = None,
-    **key_overrides,
+    config: TVIModelConfig, *, epsilon: float = 0.0, **key_overrides: NestedKey
 ) -> tuple[VariationalNetwork, LowLevelPolicy, HighLevelPolicy]:
-    """Build (q, π, η) with the paper's sizes by default (8-layer LSTMs, 128 units, z of 64).
+    """Build (q, π, η) from ``config``: q and η share ``config.option_lengths`` and π's option
+    phase (``config.low_level_phase``) is divided by its upper bound.
 
-    ``low_level_prev_action=False`` drops a_{t-1} from π's inputs, ``low_level_memoryless=True``
-    its history, ``low_level_phase=True`` adds the option phase (steps since the option began,
-    over ``max_length`` or ``2 * min_length``) and ``low_level_scale=σ`` fixes π's action scale
-    (see :class:`LowLevelPolicy`).
-
+    ``epsilon`` is q's initial exploration (a training schedule sets it later).
     ``key_overrides`` renames tensordict keys: ``observation_key``, ``action_key``,
     ``mask_key``, ``task_key``, ``context_key``, ``prev_action_key``, ``option_b_key``,
     ``option_z_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``; each is passed to
     the modules that read or write it.
     """
+    if not isinstance(config, TVIModelConfig):
+        raise TypeError(f"make_tvi_modules takes a TVIModelConfig, got {type(config).__name__}")
     known = {
         "observation_key",
         "action_key",
@@ -76,35 +62,35 @@ def make_tvi_modules(
     def pick(*names: str) -> dict:
         return {n: key_overrides[n] for n in names if n in key_overrides}
 
-    sizes = dict(hidden_size=hidden, num_layers=layers, z_dim=z_dim, min_scale=min_scale)
-    lengths = dict(min_length=min_length, max_length=max_length)
+    c = config
+    sizes = dict(hidden_size=c.hidden_size, num_layers=c.num_layers, z_dim=c.z_dim, min_scale=c.min_scale)
     q = VariationalNetwork(
-        state_dim,
-        action_dim,
+        c.state_dim,
+        c.action_dim,
         **sizes,
-        **lengths,
+        option_lengths=c.option_lengths,
         epsilon=epsilon,
         **pick("observation_key", "action_key", "mask_key", "option_b_key", "option_z_key"),
     )
     pi = LowLevelPolicy(
-        state_dim,
-        action_dim,
+        c.state_dim,
+        c.action_dim,
         **sizes,
-        use_prev_action=low_level_prev_action,
-        memoryless=low_level_memoryless,
-        use_phase=low_level_phase,
-        phase_horizon=max_length or 2 * min_length,
-        action_scale=low_level_scale,
+        use_prev_action=c.low_level_prev_action,
+        memoryless=c.low_level_memoryless,
+        use_phase=c.low_level_phase,
+        phase_horizon=c.option_lengths.upper,
+        action_scale=c.low_level_scale,
         **pick("observation_key", "action_key", "prev_action_key", "option_z_key", "option_b_key", "option_steps_key"),
     )
     eta = HighLevelPolicy(
-        state_dim,
-        action_dim,
+        c.state_dim,
+        c.action_dim,
         **sizes,
-        **lengths,
-        context_dim=context_dim,
-        num_tasks=num_tasks,
-        task_embedding_dim=task_embedding_dim,
+        option_lengths=c.option_lengths,
+        context_dim=c.context_dim,
+        num_tasks=c.num_tasks,
+        task_embedding_dim=c.task_embedding_dim,
         **pick(
             "observation_key",
             "prev_action_key",
@@ -125,22 +111,26 @@ __all__ = [
     "CarryOptionState",
     "ConstrainedBernoulli",
     "DiagonalNormal",
+    "ESTIMATORS",
     "EpsilonSchedule",
     "HierarchicalPolicy",
     "HighLevelPolicy",
     "LinearSchedule",
     "LowLevelPolicy",
+    "OptionLengths",
     "OptionNormal",
     "OptionTermination",
     "PreviousStepInputs",
     "RecurrentCore",
     "SplitHead",
+    "TVIModelConfig",
     "VariationalNetwork",
     "WarmupSchedule",
     "constrained_starts",
     "hold",
     "keys",
     "make_tvi_modules",
+    "model_config_from_hydra",
     "open_loop_rollout",
     "option_index",
     "shift_in_time",

@@ -10,7 +10,7 @@ from torchrl.envs import TensorDictPrimer
 from tvirl.modules import keys as K
 from tvirl.modules._common import OptionNetwork
 from tvirl.modules.distributions import ConstrainedBernoulli, OptionNormal
-from tvirl.modules.options import _check_lengths
+from tvirl.modules.options import OptionLengths
 from tvirl.modules.recurrent import RecurrentCore, SplitHead
 
 
@@ -32,16 +32,15 @@ class HighLevelPolicy(OptionNetwork):
         state_dim: int,
         action_dim: int,
         *,
-        hidden_size: int = 128,
-        num_layers: int = 8,
-        z_dim: int = 64,
+        hidden_size: int,
+        num_layers: int,
+        z_dim: int,
+        option_lengths: OptionLengths,
+        min_scale: float,
         context_dim: int = 0,
         num_tasks: int = 0,
-        task_embedding_dim: int = 16,
-        min_length: int = 12,
-        max_length: int | None = 16,
+        task_embedding_dim: int | None = None,
         epsilon: float = 0.0,
-        min_scale: float = 1e-3,
         observation_key: NestedKey = K.OBSERVATION,
         prev_action_key: NestedKey = K.PREV_ACTION,
         prev_z_key: NestedKey = K.PREV_Z,
@@ -54,7 +53,8 @@ class HighLevelPolicy(OptionNetwork):
         state_keys: tuple[NestedKey, NestedKey] = K.ETA_STATE,
         namespace: str = "eta",
     ) -> None:
-        _check_lengths(min_length, max_length)
+        if num_tasks > 0 and task_embedding_dim is None:
+            raise ValueError("HighLevelPolicy: num_tasks > 0 needs task_embedding_dim")
         ns = namespace
         modules = []
         in_keys = [observation_key, prev_action_key, prev_z_key, prev_b_key]
@@ -89,7 +89,9 @@ class HighLevelPolicy(OptionNetwork):
             in_keys={"logits": (ns, "b_logits"), "steps": option_steps_key},
             out_keys=[option_b_key],
             distribution_class=ConstrainedBernoulli,
-            distribution_kwargs={"min_length": min_length, "max_length": max_length, "epsilon": epsilon},
+            distribution_kwargs={
+                "min_length": option_lengths.min, "max_length": option_lengths.max, "epsilon": epsilon
+            },
             return_log_prob=True,
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
@@ -107,7 +109,7 @@ class HighLevelPolicy(OptionNetwork):
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
         super().__init__(*modules, core, head, b, z)
-        self.z_dim, self.min_length, self.max_length = z_dim, min_length, max_length
+        self.z_dim, self.option_lengths = z_dim, option_lengths
         self.option_b_key, self.option_z_key = option_b_key, option_z_key
         self.prev_b_key, self.prev_z_key, self.option_steps_key = prev_b_key, prev_z_key, option_steps_key
         self.b_logits_key, self.z_loc_key = (ns, "b_logits"), (ns, "z_loc")

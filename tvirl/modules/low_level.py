@@ -67,10 +67,10 @@ class LowLevelPolicy(ProbabilisticActor):
         state_dim: int,
         action_dim: int,
         *,
-        hidden_size: int = 128,
-        num_layers: int = 8,
-        z_dim: int = 64,
-        min_scale: float = 1e-3,
+        hidden_size: int,
+        num_layers: int,
+        z_dim: int,
+        min_scale: float,
         observation_key: NestedKey = K.OBSERVATION,
         action_key: NestedKey = K.ACTION,
         prev_action_key: NestedKey = K.PREV_ACTION,
@@ -80,11 +80,14 @@ class LowLevelPolicy(ProbabilisticActor):
         use_prev_action: bool = True,
         memoryless: bool = False,
         use_phase: bool = False,
-        phase_horizon: float = 20.0,
+        phase_horizon: int | None = None,
         action_scale: float | None = None,
         option_b_key: NestedKey = K.OPTION_B,
         option_steps_key: NestedKey = K.OPTION_STEPS,
     ) -> None:
+        if use_phase and phase_horizon is None:
+            raise ValueError("LowLevelPolicy(use_phase=True) needs phase_horizon (the option-length bound "
+                             "the phase is divided by: OptionLengths.upper)")
         ns = namespace
         inputs = [observation_key, prev_action_key, option_z_key] if use_prev_action else [observation_key, option_z_key]
         modules = []
@@ -112,7 +115,9 @@ class LowLevelPolicy(ProbabilisticActor):
             ]
         else:
             heads = [
-                TensorDictModule(SplitHead(hidden_size, [("loc", action_dim)]), [(ns, "features")], [(ns, "loc")]),
+                TensorDictModule(
+                    SplitHead(hidden_size, [("loc", action_dim)], min_scale), [(ns, "features")], [(ns, "loc")]
+                ),
                 TensorDictModule(ConstantScale(action_scale), [(ns, "loc")], [(ns, "scale")]),
             ]
         super().__init__(
@@ -128,7 +133,7 @@ class LowLevelPolicy(ProbabilisticActor):
         self.option_b_key, self.option_steps_key = option_b_key, option_steps_key
         self.loc_key = (ns, "loc")
         self.action_dim, self.z_dim = action_dim, z_dim
-        self.use_phase = use_phase
+        self.use_phase, self.phase_horizon = use_phase, phase_horizon
 
     @property
     def core(self) -> RecurrentCore:

@@ -17,6 +17,7 @@ start. With ``m_min``/``m_max`` the option-length bounds, step t is
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -93,6 +94,28 @@ def _check_lengths(min_length: int, max_length: int | None) -> None:
         raise ValueError(f"min_length must be >= 1, got {min_length}")
     if max_length is not None and max_length < min_length:
         raise ValueError(f"max_length ({max_length}) must be >= min_length ({min_length})")
+
+
+@dataclass(frozen=True)
+class OptionLengths:
+    """Bounds on an option's length in steps: no switch before ``min`` steps, one forced at
+    ``max`` (``None``: unbounded). q and η share one instance, so they run the same process."""
+
+    min: int
+    max: int | None
+
+    def __post_init__(self) -> None:
+        for name, value in (("min", self.min), ("max", self.max)):
+            if not (isinstance(value, int) and not isinstance(value, bool)) and not (name == "max" and value is None):
+                raise TypeError(f"OptionLengths.{name} must be an int{' or None' if name == 'max' else ''}, "
+                                f"got {value!r}")
+        _check_lengths(self.min, self.max)
+
+    @property
+    def upper(self) -> int:
+        """``max``, or ``2 * min`` when unbounded: π's phase horizon and the longest random
+        pretraining segment."""
+        return self.max if self.max is not None else 2 * self.min
 
 
 class LinearSchedule:

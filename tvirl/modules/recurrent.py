@@ -79,8 +79,8 @@ class RecurrentCore(TensorDictModuleBase):
         out_key: NestedKey,
         hidden_keys: tuple[NestedKey, NestedKey],
         *,
-        hidden_size: int = 128,
-        num_layers: int = 8,
+        hidden_size: int,
+        num_layers: int,
         memoryless: bool = False,
     ) -> None:
         super().__init__()
@@ -162,8 +162,8 @@ class BidirectionalEncoder(TensorDictModuleBase):
         input_size: int,
         out_key: NestedKey,
         *,
-        hidden_size: int = 128,
-        num_layers: int = 8,
+        hidden_size: int,
+        num_layers: int,
         mask_key: NestedKey | None = ("collector", "mask"),
     ) -> None:
         super().__init__()
@@ -196,7 +196,7 @@ class SplitHead(nn.Module):
     ``"loc"`` parts are returned as is, ``"scale"`` parts go through softplus + ``min_scale``.
     Always computed in float32."""
 
-    def __init__(self, in_features: int, parts: Sequence[tuple[str, int]], min_scale: float = 1e-3) -> None:
+    def __init__(self, in_features: int, parts: Sequence[tuple[str, int]], min_scale: float) -> None:
         super().__init__()
         self.kinds = [kind for kind, _ in parts]
         self.sizes = [size for _, size in parts]

@@ -8,7 +8,7 @@ from tensordict.utils import NestedKey
 from tvirl.modules import keys as K
 from tvirl.modules._common import OptionNetwork
 from tvirl.modules.distributions import OptionNormal, OptionTermination
-from tvirl.modules.options import _check_lengths
+from tvirl.modules.options import OptionLengths
 from tvirl.modules.recurrent import BidirectionalEncoder, SplitHead
 
 
@@ -33,13 +33,12 @@ class VariationalNetwork(OptionNetwork):
         state_dim: int,
         action_dim: int,
         *,
-        hidden_size: int = 128,
-        num_layers: int = 8,
-        z_dim: int = 64,
-        min_length: int = 12,
-        max_length: int | None = 16,
+        hidden_size: int,
+        num_layers: int,
+        z_dim: int,
+        option_lengths: OptionLengths,
+        min_scale: float,
         epsilon: float = 0.0,
-        min_scale: float = 1e-3,
         observation_key: NestedKey = K.OBSERVATION,
         action_key: NestedKey = K.ACTION,
         mask_key: NestedKey | None = K.MASK,
@@ -47,7 +46,6 @@ class VariationalNetwork(OptionNetwork):
         option_z_key: NestedKey = K.OPTION_Z,
         namespace: str = "q",
     ) -> None:
-        _check_lengths(min_length, max_length)
         ns = namespace
         encoder = BidirectionalEncoder(
             [observation_key, action_key],
@@ -66,7 +64,9 @@ class VariationalNetwork(OptionNetwork):
             in_keys={"logits": (ns, "b_logits")},
             out_keys=[option_b_key],
             distribution_class=OptionTermination,
-            distribution_kwargs={"min_length": min_length, "max_length": max_length, "epsilon": epsilon},
+            distribution_kwargs={
+                "min_length": option_lengths.min, "max_length": option_lengths.max, "epsilon": epsilon
+            },
             return_log_prob=True,
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
@@ -79,7 +79,7 @@ class VariationalNetwork(OptionNetwork):
             default_interaction_type=InteractionType.DETERMINISTIC,
         )
         super().__init__(encoder, head, b, z)
-        self.z_dim, self.min_length, self.max_length = z_dim, min_length, max_length
+        self.z_dim, self.option_lengths = z_dim, option_lengths
         self.option_b_key, self.option_z_key = option_b_key, option_z_key
         self.z_loc_key, self.z_scale_key = (ns, "z_loc"), (ns, "z_scale")
         self.b_logits_key = (ns, "b_logits")

@@ -81,9 +81,8 @@ class SkillVAELoss(LossModule):
         self.autocast_dtype = autocast_dtype
         self.variational, self.low_level = variational, low_level
         self.kl_weight = float(kl_weight)
-        if segment_length is None:
-            lo = variational.min_length
-            segment_length = (lo, variational.max_length or 2 * lo)
+        if segment_length is None:  # q's option-length bounds (the model config's)
+            segment_length = (variational.option_lengths.min, variational.option_lengths.upper)
         if not 1 <= segment_length[0] <= segment_length[1]:
             raise ValueError(f"segment_length must satisfy 1 <= min <= max, got {segment_length}")
         self.segment_length = tuple(segment_length)

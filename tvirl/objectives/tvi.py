@@ -135,12 +135,6 @@ class TVILoss(LossModule):
         if option_cost < 0:
             raise ValueError(f"option_cost must be >= 0, got {option_cost}")
         self.option_cost = float(option_cost)
-        if (variational.min_length, variational.max_length) != (high_level.min_length, high_level.max_length):
-            raise ValueError(
-                "q and η must share the option-length bounds (the same constrained process): q has "
-                f"min/max {variational.min_length}/{variational.max_length}, η has "
-                f"{high_level.min_length}/{high_level.max_length}"
-            )
         if credit not in ("trajectory", "reward_to_go"):
             raise ValueError(f"credit must be 'trajectory' or 'reward_to_go', got {credit!r}")
         self.credit = credit

@@ -35,7 +35,7 @@ class FlatActor(TensorDictSequential):
     """A causal LSTM over ``concat(s_t, a_{t-1}[, context])`` and a linear state-difference head.
 
     The same core as π and η (:class:`~tvirl.modules.recurrent.RecurrentCore`), so flat and
-    hierarchical methods share sizes.
+    hierarchical methods share sizes (a :class:`~tvirl.modules.TVIModelConfig`'s).
     """
 
     def __init__(
@@ -44,8 +44,8 @@ class FlatActor(TensorDictSequential):
         action_dim: int,
         joint_map: JointSpaceMap,
         *,
-        hidden: int = 128,
-        layers: int = 8,
+        hidden_size: int,
+        num_layers: int,
         context_dim: int = 0,
         observation_key: NestedKey = K.OBSERVATION,
         prev_action_key: NestedKey = K.PREV_ACTION,
@@ -54,8 +54,8 @@ class FlatActor(TensorDictSequential):
     ) -> None:
         in_keys = [observation_key, prev_action_key] + ([context_key] if context_dim else [])
         core = RecurrentCore(in_keys, state_dim + action_dim + context_dim, ("flat", "features"), FLAT_STATE,
-                             hidden_size=hidden, num_layers=layers)
-        head = TensorDictModule(nn.Linear(hidden, action_dim), in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
+                             hidden_size=hidden_size, num_layers=num_layers)
+        head = TensorDictModule(nn.Linear(hidden_size, action_dim), in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
         super().__init__(core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
         self.delta_key, self.action_dim = FLAT_DELTA, action_dim
 

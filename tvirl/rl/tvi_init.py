@@ -12,9 +12,9 @@ from pathlib import Path
 
 import torch
 
-from tvirl.checkpoint import load_checkpoint
+from tvirl.checkpoint import load_tvi
 from tvirl.data.storage import DemonstrationDataset, load_dataset
-from tvirl.modules import HighLevelPolicy, LowLevelPolicy, make_tvi_modules
+from tvirl.modules import HighLevelPolicy, LowLevelPolicy, TVIModelConfig
 from tvirl.rl.actors import PI_DELTA
 from tvirl.rl.normalization import JointSpaceMap
 
@@ -59,26 +59,14 @@ def check_dataset(dataset: DemonstrationDataset, env: EnvSignature, label: str) 
 
 @dataclass
 class TVIInit:
-    """η and π rebuilt from a checkpoint, its dataset, the units map and the model kwargs."""
+    """η and π rebuilt from a checkpoint, its dataset, the units map and the model config."""
 
     eta: HighLevelPolicy
     pi: LowLevelPolicy
     joint_map: JointSpaceMap
     dataset: DemonstrationDataset
-    model: dict
+    model: TVIModelConfig
     path: Path
-
-
-def checkpoint_data_config(state: dict, path: Path) -> dict:
-    """The data config a TVI checkpoint was trained on (recipe config, else the stored request)."""
-    config = state.get("config", {})
-    data = config.get("recipe", {}).get("data")
-    if data:
-        return dict(data)
-    dataset = config.get("dataset")
-    if not dataset:
-        raise IncompatibleCheckpointError(f"{path}: the checkpoint names no dataset (config['dataset'])")
-    return {"name": dataset["name"], **dataset["request"]}
 
 
 def load_tvi_init(path: str | Path, env: EnvSignature, map_location: str | torch.device = "cpu") -> TVIInit:
@@ -86,26 +74,24 @@ def load_tvi_init(path: str | Path, env: EnvSignature, map_location: str | torch
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"TVI checkpoint {path} does not exist (give a run dir or its checkpoint.pt)")
-    state = load_checkpoint(path, map_location)
-    if "modules" not in state or "model" not in state.get("config", {}):
-        raise IncompatibleCheckpointError(f"{path} is not a TVI checkpoint (expected 'modules' and config['model'])")
-    model = dict(state["config"]["model"])
+    try:
+        tvi = load_tvi(path, map_location, action_key=PI_DELTA)
+    except ValueError as err:
+        raise IncompatibleCheckpointError(str(err)) from err
+    model = tvi.config
     for name, want in (("state_dim", env.state_dim), ("action_dim", env.action_dim),
                        ("context_dim", env.context_dim)):
-        if model.get(name, 0) != want:
+        if getattr(model, name) != want:
             raise IncompatibleCheckpointError(
-                f"{path}: the model's {name} is {model.get(name, 0)}, the {env.task} env gives {want}"
+                f"{path}: the model's {name} is {getattr(model, name)}, the {env.task} env gives {want}"
                 + (" (robot_state + object_state: the task context differs)" if name == "context_dim" else ""))
-    if model.get("num_tasks", 0) and env.task_id >= model["num_tasks"]:
+    if model.num_tasks and env.task_id >= model.num_tasks:
         raise IncompatibleCheckpointError(
-            f"{path}: η knows {model['num_tasks']} task ids, the {env.task} env has task id {env.task_id}")
+            f"{path}: η knows {model.num_tasks} task ids, the {env.task} env has task id {env.task_id}")
     try:
-        dataset = load_dataset(checkpoint_data_config(state, path))
+        dataset = tvi.dataset.open()
     except (FileNotFoundError, ValueError) as err:
         raise IncompatibleCheckpointError(
             f"{path}: its dataset (needed for the normalisation statistics) cannot be opened: {err}") from err
     joint_map = check_dataset(dataset, env, f"checkpoint {path}")
-    _, pi, eta = make_tvi_modules(**model, action_key=PI_DELTA)
-    pi.load_state_dict(state["modules"]["pi"])
-    eta.load_state_dict(state["modules"]["eta"])
-    return TVIInit(eta, pi, joint_map, dataset, model, path)
+    return TVIInit(tvi.eta, tvi.pi, joint_map, dataset, model, path)

@@ -17,11 +17,9 @@ from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 from tqdm import tqdm
 
-from tvirl.checkpoint import load_checkpoint, save_checkpoint
+from tvirl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.modules import EpsilonSchedule, WarmupSchedule
-
-CHECKPOINT_NAME = "checkpoint.pt"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -37,7 +35,9 @@ class TVITrainer:
         batcher: training batches ([B, T] with a mask), already on the training device.
         run_dir: where ``checkpoint.pt`` is written.
         modules: the networks to checkpoint, by name (``{"q": q, "pi": pi, "eta": eta}``).
-        config: a plain dict stored in every checkpoint (how to rebuild the modules).
+        config: a plain dict stored in every checkpoint: ``model`` (``TVIModelConfig.to_dict()``,
+            how to rebuild the modules) and ``dataset`` (a ``DatasetRef.to_dict()`` plus the
+            dataset's fitted ``preprocessing``), read back by :func:`tvirl.checkpoint.load_tvi`.
         logger: a torchrl logger, or ``None``.
     """
 

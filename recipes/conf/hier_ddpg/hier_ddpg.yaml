@@ -28,11 +28,11 @@ env:
   max_joint_velocity: 1.0    # rad/s at command 1
   control_freq: 20           # Hz; must match the demonstrations' frame rate
   gripper_step: 0.1          # gripper-value change per step that maps to command 1 (only its sign acts)
-model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods)
-  hidden_size: 128           # paper: 8-layer LSTMs, 128 units, z of 64
-  num_layers: 8
-  z_dim: 64
-  option_length: [10, 26]
+model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods):
+  hidden_size: null          # tvirl.modules.TVIModelConfig; null = its default (paper: 8-layer LSTMs, 128 units,
+  num_layers: null           # z of 64; options of 10 to 26 steps)
+  z_dim: null
+  option_length: null
 critic:
   hidden_size: 256
   num_layers: 2

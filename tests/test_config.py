@@ -1,0 +1,88 @@
+"""TVIModelConfig: one typed model description, its round trip, its checks and the Hydra factory."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from tvirl.checkpoint import convert_legacy_model, model_config
+from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules, model_config_from_hydra
+
+META = {"observation_dim": 5, "action_dim": 3, "context_dim": 2, "num_tasks": 1}
+
+
+def test_round_trip_through_a_weights_only_checkpoint(tmp_path):
+    config = TVIModelConfig(5, 3, hidden_size=8, num_layers=1, z_dim=2, option_lengths=OptionLengths(4, None),
+                            low_level_phase=True, low_level_scale=0.1)
+    torch.save({"model": config.to_dict()}, tmp_path / "c.pt")
+    stored = torch.load(tmp_path / "c.pt", weights_only=True)["model"]
+    assert stored["option_lengths"] == {"min": 4, "max": None}
+    assert TVIModelConfig.from_dict(stored) == config
+    assert TVIModelConfig.from_dict({**stored, "option_lengths": [4, None]}) == config
+
+
+def test_defaults_are_the_recipes_and_the_papers_sizes():
+    config = TVIModelConfig(5, 3)
+    assert (config.hidden_size, config.num_layers, config.z_dim) == (128, 8, 64)
+    assert config.option_lengths == OptionLengths(10, 26) and config.option_lengths.upper == 26
+    assert OptionLengths(6, None).upper == 12
+    assert config.estimator == "reinforce"
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"hidden": 8}, r"unknown keys \['hidden'\]"),
+    ({"option_lengths": [5, 3]}, "max_length"),
+    ({"option_lengths": {"min": 2, "long": 3}}, "'min' and 'max'"),
+    ({"z_dim": 0}, "z_dim must be an int >= 1"),
+    ({"num_layers": 2.0}, "num_layers must be an int"),
+    ({"estimator": "magic"}, "estimator must be one of"),
+    ({"low_level_scale": -1.0}, "low_level_scale"),
+])
+def test_from_dict_rejects_bad_values_by_name(change, message):
+    with pytest.raises((ValueError, TypeError), match=message):
+        TVIModelConfig.from_dict({"state_dim": 5, "action_dim": 3, **change})
+
+
+def test_from_dict_names_missing_dims():
+    with pytest.raises(ValueError, match=r"missing required keys \['action_dim'\]"):
+        TVIModelConfig.from_dict({"state_dim": 5})
+
+
+def test_hydra_factory_nulls_mean_defaults_and_data_sets_the_option_length():
+    cfg = OmegaConf.create({"model": {"hidden_size": 16, "num_layers": None, "option_length": [3, 9],
+                                      "low_level_scale": None}, "data": {}})
+    config = model_config_from_hydra(cfg, META)
+    assert (config.state_dim, config.action_dim, config.context_dim, config.num_tasks) == (5, 3, 2, 0)
+    assert config.hidden_size == 16 and config.num_layers == 8 and config.option_lengths == OptionLengths(3, 9)
+    cfg.data.option_length = [4, 7]
+    assert model_config_from_hydra(cfg, {**META, "num_tasks": 3}).option_lengths == OptionLengths(4, 7)
+    assert model_config_from_hydra(cfg, {**META, "num_tasks": 3}).num_tasks == 3
+    cfg.model.layers = 2
+    with pytest.raises(ValueError, match=r"unknown keys \['layers'\]"):
+        model_config_from_hydra(cfg, META)
+
+
+def test_old_checkpoints_convert_and_unknown_ones_say_how():
+    old = {"state_dim": 5, "action_dim": 3, "hidden": 8, "layers": 1, "z_dim": 2, "context_dim": 0,
+           "num_tasks": 0, "min_length": 3, "max_length": None}
+    config = model_config({"modules": {}, "config": {"model": old}})
+    assert (config.hidden_size, config.num_layers, config.option_lengths) == (8, 1, OptionLengths(3, None))
+    assert convert_legacy_model({"state_dim": 5, "action_dim": 3})["option_lengths"] == {"min": 12, "max": 16}
+    with pytest.raises(ValueError, match="convert_legacy_model"):
+        model_config({"modules": {}, "config": {"model": {**old, "width": 3}}})
+    with pytest.raises(ValueError, match="not a TVI checkpoint"):
+        model_config({"config": {}})
+
+
+def test_the_config_builds_the_modules_it_describes():
+    config = TVIModelConfig(5, 3, hidden_size=8, num_layers=2, z_dim=4, context_dim=2, num_tasks=3,
+                            task_embedding_dim=5, low_level_phase=True)
+    q, pi, eta = make_tvi_modules(config)
+    assert q.encoder.hidden_size == 8 and len(q.encoder.forward_layers) == 2 and pi.z_dim == eta.z_dim == 4
+    assert eta.module[0].module.embedding_dim == 5
+    assert pi.phase_horizon == 26
+    with pytest.raises(TypeError, match="TVIModelConfig"):
+        make_tvi_modules(dataclasses.asdict(config))
