@@ -155,9 +155,12 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
     actor = actor.to(device)
     if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:
         batcher = TrajectoryBatcher(dataset, "train", cfg.bc.batch_size, None, seed=cfg.seed, device=device)
-        target, z_dim = (actor, None) if cfg.method == "flat_il" else (actor.low_level, model.z_dim)
+        if cfg.method == "flat_il":
+            target, z_dim, every = actor, None, 1
+        else:  # π alone, with an option starting every min length steps of η's bounds
+            target, z_dim, every = actor.low_level, model.z_dim, actor.option_lengths.min
         losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr, z_dim=z_dim,
-                                 option_length=model.option_lengths.min)
+                                 option_length=every)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,

@@ -86,3 +86,49 @@ def test_the_config_builds_the_modules_it_describes():
     assert pi.phase_horizon == 26
     with pytest.raises(TypeError, match="TVIModelConfig"):
         make_tvi_modules(dataclasses.asdict(config))
+
+
+def option_gaps(b: torch.Tensor) -> torch.Tensor:
+    """Lengths of the complete options of one row of start flags."""
+    return torch.diff(torch.nonzero(b).flatten())
+
+
+@pytest.mark.parametrize("lengths", [(3, 5), (6, 10)])
+def test_the_option_length_travels_from_the_config_alone(lengths):
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from tvirl.objectives import SkillVAELoss, TVILoss
+    from tvirl.rl import PI_DELTA, HierarchicalActor, JointSpaceMap
+
+    torch.manual_seed(0)
+    config = TVIModelConfig(4, 4, hidden_size=8, num_layers=1, z_dim=2, low_level_phase=True,
+                            option_lengths=OptionLengths(*lengths))
+    q, pi, eta = make_tvi_modules(config)
+    lo, hi = lengths
+    assert q.option_lengths == eta.option_lengths == config.option_lengths and pi.phase_horizon == hi
+    B, T = 6, 30  # full rows of 30 steps: lo <= valid steps / option starts <= hi
+    batch = TensorDict({"observation": torch.randn(B, T, 4), "action": torch.randn(B, T, 4),
+                        ("collector", "mask"): torch.ones(B, T, dtype=torch.bool)}, [B, T])
+    with set_exploration_type(ExplorationType.RANDOM):
+        b = q(batch.clone())["option", "b"]
+    assert all(((option_gaps(row) >= lo) & (option_gaps(row) <= hi)).all() for row in b)
+    joint = TVILoss(q, pi, eta)(batch.clone())
+    assert lo <= float(joint["mean_option_length"]) <= hi
+    pretrain = SkillVAELoss(q, pi)
+    assert pretrain.segment_length == (lo, hi) and lo <= float(pretrain(batch.clone())["mean_segment_length"]) <= hi
+
+    _, pi, eta = make_tvi_modules(config, action_key=PI_DELTA)
+    actor = HierarchicalActor(eta, pi, JointSpaceMap.identity(state_dim=4, control_freq=20, max_joint_velocity=1.0))
+    assert actor.option_lengths == config.option_lengths
+    td = actor.make_tensordict_primer().primers.zero((B,))
+    starts = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        for _ in range(T):
+            td.update({"observation": torch.randn(B, 4), "prev_action": torch.randn(B, 4)})
+            td = actor(td)
+            starts.append(td["option", "b"].clone())
+            td = td["next"].clone()
+    starts = torch.stack(starts, 1)
+    assert all(((option_gaps(row) >= lo) & (option_gaps(row) <= hi)).all() for row in starts)
+    assert any((option_gaps(row) < hi).any() for row in starts)  # not only forced starts: free ones too

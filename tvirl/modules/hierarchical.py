@@ -21,7 +21,7 @@ from torchrl.envs import TensorDictPrimer
 from tvirl.modules import keys as K
 from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.low_level import LowLevelPolicy
-from tvirl.modules.options import steps_in_option
+from tvirl.modules.options import OptionLengths, steps_in_option
 
 
 def shift_in_time(value: torch.Tensor, time_dim: int) -> torch.Tensor:
@@ -150,6 +150,11 @@ class HierarchicalPolicy(TensorDictSequential):
     @property
     def low_level(self) -> LowLevelPolicy:
         return self.module[1]
+
+    @property
+    def option_lengths(self) -> OptionLengths:
+        """η's option-length bounds (the model config's): what a rollout's options obey."""
+        return self.high_level.option_lengths
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """One primer for η's and π's LSTM states and the option state (all reset to 0)."""
