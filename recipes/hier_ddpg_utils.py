@@ -156,10 +156,10 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
     if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:
         batcher = TrajectoryBatcher(dataset, "train", cfg.bc.batch_size, None, seed=cfg.seed, device=device)
         if cfg.method == "flat_il":
-            target, z_dim, every = actor, None, 1
-        else:  # π alone, with an option starting every min length steps of η's bounds
-            target, z_dim, every = actor.low_level, model.z_dim, actor.option_lengths.min
-        losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr, z_dim=z_dim,
+            target, every = actor, 1
+        else:  # π alone (z = 0), with an option starting every min length steps of η's bounds
+            target, every = actor.low_level, actor.option_lengths.min
+        losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr,
                                  option_length=every)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")

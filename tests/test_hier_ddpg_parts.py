@@ -219,12 +219,21 @@ def test_hierarchical_actor_on_a_recorded_slice_repeats_its_step_by_step_choices
 
 
 def test_demo_batch_for_pi_alone_has_z_zero_and_regular_options():
-    from tvirl.rl import prepare_demo_batch
+    from tvirl.modules import TVIModelConfig, make_tvi_modules
+    from tvirl.rl import FlatActor, prepare_demo_batch
 
     batch = TensorDict({"observation": torch.randn(2, 7, 3), "action": torch.randn(2, 7, 3)}, [2, 7])
-    out = prepare_demo_batch(batch.clone(), z_dim=4, option_length=3)
+    _, pi, _ = make_tvi_modules(TVIModelConfig(3, 3, hidden_size=4, num_layers=1, z_dim=4))
+    out = prepare_demo_batch(batch.clone(), pi, option_length=3)
     assert torch.equal(out["prev_action"][:, 1:], batch["action"][:, :-1]) and not out["prev_action"][:, 0].any()
     assert out["option", "z"].shape == (2, 7, 4) and not out["option", "z"].any()
     assert out["option", "b"][0].tolist() == [True, False, False, True, False, False, True]
     assert out["option", "steps"][1].tolist() == [0, 1, 2, 3, 1, 2, 3]  # steps the option has lasted before t
-    assert ("option", "b") not in prepare_demo_batch(batch.clone()).keys(True)  # flat actors: no options
+    joint_map = JointSpaceMap.identity(state_dim=3, control_freq=20, max_joint_velocity=1.0)
+    flat = FlatActor(3, 3, joint_map, hidden_size=4, num_layers=1, prev_action_key="a_prev")
+    out = prepare_demo_batch(batch.clone(), flat)
+    assert ("option", "b") not in out.keys(True) and torch.equal(out["a_prev"][:, 1:], batch["action"][:, :-1])
+    _, renamed, _ = make_tvi_modules(TVIModelConfig(3, 3, hidden_size=4, num_layers=1, z_dim=4),
+                                     option_z_key="code", option_steps_key="age")
+    out = prepare_demo_batch(batch.clone(), renamed, option_length=3)  # π's own keys
+    assert out["code"].shape == (2, 7, 4) and out["age"][1].tolist() == [0, 1, 2, 3, 1, 2, 3]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 from tensordict.utils import NestedKey
 
 from tvirl.modules import keys
@@ -33,35 +35,22 @@ def make_tvi_modules(
     phase (``config.low_level_phase``) is divided by its upper bound.
 
     ``epsilon`` is q's initial exploration (a training schedule sets it later).
-    ``key_overrides`` renames tensordict keys: ``observation_key``, ``action_key``,
+    ``key_overrides`` renames tensordict keys (``observation_key``, ``action_key``,
     ``mask_key``, ``task_key``, ``context_key``, ``prev_action_key``, ``option_b_key``,
-    ``option_z_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``; each is passed to
-    the modules that read or write it.
+    ``option_z_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``): each goes to every
+    module whose constructor takes it, so the modules agree and the losses read them from there.
     """
     if not isinstance(config, TVIModelConfig):
         raise TypeError(f"make_tvi_modules takes a TVIModelConfig, got {type(config).__name__}")
-    known = {
-        "observation_key",
-        "action_key",
-        "mask_key",
-        "task_key",
-        "context_key",
-        "prev_action_key",
-        "option_b_key",
-        "option_z_key",
-        "prev_b_key",
-        "prev_z_key",
-        "option_steps_key",
-    }
-    unknown = set(key_overrides) - known
+    modules = (VariationalNetwork, LowLevelPolicy, HighLevelPolicy)
+    accepted = [{name for name in inspect.signature(m).parameters if name.endswith("_key")} for m in modules]
+    unknown = set(key_overrides) - set().union(*accepted)
     if unknown:
         raise TypeError(
-            f"make_tvi_modules got unknown key arguments {sorted(unknown)}; expected some of {sorted(known)}"
+            f"make_tvi_modules got unknown key arguments {sorted(unknown)}; "
+            f"expected some of {sorted(set().union(*accepted))}"
         )
-
-    def pick(*names: str) -> dict:
-        return {n: key_overrides[n] for n in names if n in key_overrides}
-
+    q_keys, pi_keys, eta_keys = ({k: v for k, v in key_overrides.items() if k in names} for names in accepted)
     c = config
     sizes = dict(hidden_size=c.hidden_size, num_layers=c.num_layers, z_dim=c.z_dim, min_scale=c.min_scale)
     q = VariationalNetwork(
@@ -70,7 +59,7 @@ def make_tvi_modules(
         **sizes,
         option_lengths=c.option_lengths,
         epsilon=epsilon,
-        **pick("observation_key", "action_key", "mask_key", "option_b_key", "option_z_key"),
+        **q_keys,
     )
     pi = LowLevelPolicy(
         c.state_dim,
@@ -81,7 +70,7 @@ def make_tvi_modules(
         use_phase=c.low_level_phase,
         phase_horizon=c.option_lengths.upper,
         action_scale=c.low_level_scale,
-        **pick("observation_key", "action_key", "prev_action_key", "option_z_key", "option_b_key", "option_steps_key"),
+        **pi_keys,
     )
     eta = HighLevelPolicy(
         c.state_dim,
@@ -91,17 +80,7 @@ def make_tvi_modules(
         context_dim=c.context_dim,
         num_tasks=c.num_tasks,
         task_embedding_dim=c.task_embedding_dim,
-        **pick(
-            "observation_key",
-            "prev_action_key",
-            "prev_z_key",
-            "prev_b_key",
-            "option_steps_key",
-            "option_b_key",
-            "option_z_key",
-            "task_key",
-            "context_key",
-        ),
+        **eta_keys,
     )
     return q, pi, eta
 

@@ -32,7 +32,8 @@ def shift_in_time(value: torch.Tensor, time_dim: int) -> torch.Tensor:
 
 class PreviousStepInputs(TensorDictModuleBase):
     """Sequence mode: writes a_{t-1}, b_{t-1}, z_{t-1} and the option counter from a ``[..., T]``
-    tensordict holding a_t, b_t (e.g. q's samples) and z_t."""
+    tensordict holding a_t, b_t (e.g. q's samples) and z_t. ``prev_b_key`` / ``prev_z_key``
+    ``None``: not written (π alone reads neither)."""
 
     def __init__(
         self,
@@ -40,22 +41,26 @@ class PreviousStepInputs(TensorDictModuleBase):
         option_b_key: NestedKey = K.OPTION_B,
         option_z_key: NestedKey = K.OPTION_Z,
         prev_action_key: NestedKey = K.PREV_ACTION,
-        prev_b_key: NestedKey = K.PREV_B,
-        prev_z_key: NestedKey = K.PREV_Z,
+        prev_b_key: NestedKey | None = K.PREV_B,
+        prev_z_key: NestedKey | None = K.PREV_Z,
         option_steps_key: NestedKey = K.OPTION_STEPS,
     ) -> None:
         super().__init__()
         self.in_keys = [action_key, option_b_key, option_z_key]
-        self.out_keys = [prev_action_key, prev_b_key, prev_z_key, option_steps_key]
+        self.prev_action_key, self.prev_b_key, self.prev_z_key = prev_action_key, prev_b_key, prev_z_key
+        self.option_steps_key = option_steps_key
+        self.out_keys = [k for k in (prev_action_key, prev_b_key, prev_z_key, option_steps_key) if k is not None]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         time_dim = tensordict.batch_dims - 1
         action, b, z = (tensordict.get(k) for k in self.in_keys)
-        prev_action_key, prev_b_key, prev_z_key, steps_key = self.out_keys
-        tensordict.set(prev_action_key, shift_in_time(action, time_dim))
-        tensordict.set(prev_b_key, shift_in_time(b.bool(), time_dim))
-        tensordict.set(prev_z_key, shift_in_time(z, time_dim))
-        tensordict.set(steps_key, steps_in_option(b.bool()))
+        b = b.bool()
+        tensordict.set(self.prev_action_key, shift_in_time(action, time_dim))
+        if self.prev_b_key is not None:
+            tensordict.set(self.prev_b_key, shift_in_time(b, time_dim))
+        if self.prev_z_key is not None:
+            tensordict.set(self.prev_z_key, shift_in_time(z, time_dim))
+        tensordict.set(self.option_steps_key, steps_in_option(b))
         return tensordict
 
 

@@ -110,7 +110,7 @@ class HighLevelPolicy(OptionNetwork):
         )
         super().__init__(*modules, core, head, b, z)
         self.z_dim, self.option_lengths = z_dim, option_lengths
-        self.option_b_key, self.option_z_key = option_b_key, option_z_key
+        self.observation_key, self.option_b_key, self.option_z_key = observation_key, option_b_key, option_z_key
         self.prev_b_key, self.prev_z_key, self.option_steps_key = prev_b_key, prev_z_key, option_steps_key
         self.b_logits_key, self.z_loc_key = (ns, "b_logits"), (ns, "z_loc")
 

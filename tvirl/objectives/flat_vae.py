@@ -27,8 +27,7 @@ class FlatVAELoss(SkillVAELoss):
 
     @property
     def in_keys(self) -> list:
-        k = self.tensor_keys
-        return [k.observation, k.action, k.mask]
+        return [*self.variational.encoder.input_keys, self.tensor_keys.mask]
 
     def _starts(self, td: TensorDictBase) -> torch.Tensor:
         starts = torch.zeros(td.shape, dtype=torch.bool, device=td.device)

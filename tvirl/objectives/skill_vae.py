@@ -14,11 +14,10 @@ from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import LossModule
 
 from tvirl.modules import keys as K
-from tvirl.modules.hierarchical import shift_in_time
+from tvirl.modules.hierarchical import PreviousStepInputs
 from tvirl.modules.low_level import LowLevelPolicy
-from tvirl.modules.options import steps_in_option
 from tvirl.modules.variational import VariationalNetwork
-from tvirl.objectives.utils import _autocast, check_key_pairs, masked_sum, phase_key_pairs
+from tvirl.objectives.utils import _autocast, check_key_pairs, check_module_keys, masked_sum
 
 
 def random_segment_starts(
@@ -49,12 +48,11 @@ class SkillVAELoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Keys (``.set_keys``): ``observation``, ``action``, ``mask``; ``option_z`` and
-        ``prev_action`` (and, for a π that reads the option phase, ``option_b`` and
-        ``option_steps``) are written for π; ``segmentation`` holds given segment starts."""
+        """The keys the loss owns (``.set_keys``): ``mask`` (default: q's) and ``segmentation``
+        (given segment starts) are read from the batch; ``option_z``, ``prev_action``,
+        ``option_b`` and ``option_steps`` are written for π (default: π's in_keys; a key π does
+        not read is refused when set). The observation and action are q's and π's own keys."""
 
-        observation: NestedKey = K.OBSERVATION
-        action: NestedKey = K.ACTION
         mask: NestedKey = K.MASK
         option_z: NestedKey = K.OPTION_Z
         prev_action: NestedKey = K.PREV_ACTION
@@ -87,12 +85,37 @@ class SkillVAELoss(LossModule):
             raise ValueError(f"segment_length must satisfy 1 <= min <= max, got {segment_length}")
         self.segment_length = tuple(segment_length)
         self.use_segmentation = use_segmentation
+        check_module_keys("SkillVAELoss", variational, low_level)
+        self.set_keys(
+            mask=variational.encoder.mask_key or K.MASK,
+            option_z=low_level.option_z_key,
+            prev_action=low_level.prev_action_key,
+            option_b=low_level.option_b_key,
+            option_steps=low_level.option_steps_key,
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """Check the written keys against π's in_keys once, and rebuild the shift."""
+        k, pi = self.tensor_keys, self.low_level
+        pairs = [
+            ("option_z", k.option_z, "low_level.option_z_key", pi.option_z_key),
+            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
+        ]
+        if pi.use_phase:
+            pairs += [
+                ("option_b", k.option_b, "low_level.option_b_key", pi.option_b_key),
+                ("option_steps", k.option_steps, "low_level.option_steps_key", pi.option_steps_key),
+            ]
+        check_key_pairs("SkillVAELoss", pairs)
+        self._previous = PreviousStepInputs(
+            pi.action_key, k.option_b, k.option_z, k.prev_action, None, None, k.option_steps
+        )
 
     @property
     def in_keys(self) -> list:
         """Batch keys the loss needs: observation, action, mask (and the segmentation if used)."""
         k = self.tensor_keys
-        keys = [k.observation, k.action, k.mask]
+        keys = [*self.variational.encoder.input_keys, k.mask]
         return keys + ([k.segmentation] if self.use_segmentation else [])
 
     def _starts(self, td: TensorDictBase) -> torch.Tensor:
@@ -105,21 +128,8 @@ class SkillVAELoss(LossModule):
             return starts
         return random_segment_starts(td.shape, *self.segment_length, device=td.device)
 
-    def _check_keys(self) -> None:
-        k, pi, enc = self.tensor_keys, self.low_level, self.variational.encoder
-        pairs = [
-            ("observation", k.observation, "variational.encoder.input_keys[0]", enc.input_keys[0]),
-            ("action", k.action, "variational.encoder.input_keys[1]", enc.input_keys[1]),
-            ("action", k.action, "low_level.action_key", pi.action_key),
-            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
-            ("option_z", k.option_z, "low_level.option_z_key", pi.option_z_key),
-        ]
-        pairs += phase_key_pairs(k, pi)
-        check_key_pairs("SkillVAELoss", pairs)
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        self._check_keys()
         k, q = self.tensor_keys, self.variational
         if tensordict.batch_dims != 2:
             raise ValueError(f"SkillVAELoss expects a [B, T] batch, got batch_size {tuple(tensordict.shape)}")
@@ -138,10 +148,7 @@ class SkillVAELoss(LossModule):
         seg_mask = offsets < lengths.unsqueeze(-1)
         enc = q.encoder
         segments = TensorDict(
-            {
-                key: td.get(src)[rows.unsqueeze(-1), cols]
-                for key, src in zip(enc.input_keys, (k.observation, k.action))
-            },
+            {key: td.get(key)[rows.unsqueeze(-1), cols] for key in enc.input_keys},
             batch_size=[rows.numel(), width],
         )
         if enc.mask_key is not None:
@@ -155,13 +162,12 @@ class SkillVAELoss(LossModule):
         kl = D.kl_divergence(posterior, D.Normal(torch.zeros_like(loc), torch.ones_like(scale))).sum(-1)
 
         td.set(k.option_z, z_seg[seg_id.clamp(min=0)])
-        td.set(k.prev_action, shift_in_time(td.get(k.action), 1))
-        if self.low_level.use_phase:
-            td.set(k.option_b, starts)
-            td.set(k.option_steps, steps_in_option(starts))
+        td.set(k.option_b, starts)
+        td = self._previous(td)  # a_{t-1} and the option counter (π's phase reads b and the counter)
+        action = td.get(self.low_level.action_key)
         with set_recurrent_mode(True), _autocast(td.device, self.autocast_dtype):
             dist = self.low_level.get_dist(td)
-            lp_pi = dist.log_prob(td.get(k.action))
+            lp_pi = dist.log_prob(action)
         n = mask.sum().clamp(min=1)
         loss_low_level = -masked_sum(lp_pi, mask) / n
         loss_kl = self.kl_weight * kl.sum() / n
@@ -172,7 +178,7 @@ class SkillVAELoss(LossModule):
                 "log_prob_low_level": (-loss_low_level).detach(),
                 "kl": kl.mean().detach(),
                 "mean_segment_length": (n / rows.numel()).detach().float(),
-                "action_mse": masked_sum((dist.mean.detach().float() - td.get(k.action)).pow(2).mean(-1), mask) / n,
+                "action_mse": masked_sum((dist.mean.detach().float() - action).pow(2).mean(-1), mask) / n,
             },
             batch_size=[],
         )

@@ -23,9 +23,9 @@ from tvirl.objectives.utils import (
     RunningBaseline,
     _autocast,
     check_key_pairs,
+    check_module_keys,
     external_in_keys,
     masked_sum,
-    phase_key_pairs,
     reinforce_loss,
 )
 
@@ -74,24 +74,18 @@ class TVILoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Tensordict keys read or written by the loss (set with ``.set_keys(name=key)``).
+        """The keys the loss itself owns (``.set_keys(name=key)``); everything else — the
+        observation, the demonstrated action (π's ``action_key``), q's samples and their
+        log-probs — is read from the modules, as torchrl's ``DDPGLoss`` reads its actor's keys.
 
         Attributes:
-            action: the demonstrated action a_t scored by π. Defaults to ``"action"``.
-            mask: valid steps, [B, T] bool. Defaults to ``("collector", "mask")``.
-            option_b / option_z: q's samples (as written by q). Defaults ``("option", "b")``
-                / ``("option", "z")``; ``option_b_log_prob`` / ``option_z_log_prob`` their
-                log-probs (``<key>_log_prob``).
-            prev_action, prev_b, prev_z, option_steps: the shifted inputs the loss writes for
-                π and η (must match the modules' in_keys).
+            mask: valid steps, [B, T] bool. Defaults to q's mask key (``("collector", "mask")``).
+            prev_action, prev_b, prev_z, option_steps: the shifted inputs the loss writes for π
+                and η (:class:`~tvirl.modules.PreviousStepInputs`). Default to π's and η's in_keys;
+                a key the modules do not read is refused when it is set.
         """
 
-        action: NestedKey = K.ACTION
         mask: NestedKey = K.MASK
-        option_b: NestedKey = K.OPTION_B
-        option_z: NestedKey = K.OPTION_Z
-        option_b_log_prob: NestedKey = ("option", "b_log_prob")
-        option_z_log_prob: NestedKey = ("option", "z_log_prob")
         prev_action: NestedKey = K.PREV_ACTION
         prev_b: NestedKey = K.PREV_B
         prev_z: NestedKey = K.PREV_Z
@@ -157,16 +151,28 @@ class TVILoss(LossModule):
             self.out_keys = [*self.out_keys, "loss_baseline"]
         else:
             raise ValueError(f"baseline must be 'running', 'learned' or 'leave_one_out', got {baseline!r}")
-        self._previous = self._make_previous()
-
-    def _make_previous(self) -> PreviousStepInputs:
-        k = self.tensor_keys
-        return PreviousStepInputs(
-            k.action, k.option_b, k.option_z, k.prev_action, k.prev_b, k.prev_z, k.option_steps
+        check_module_keys("TVILoss", variational, low_level, high_level)
+        self.set_keys(
+            mask=variational.encoder.mask_key or K.MASK,
+            prev_action=low_level.prev_action_key,
+            prev_b=high_level.prev_b_key,
+            prev_z=high_level.prev_z_key,
+            option_steps=high_level.option_steps_key,
         )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._previous = self._make_previous()
+        """Check the written keys against π's and η's in_keys once, and rebuild the shift."""
+        k, pi, eta = self.tensor_keys, self.low_level, self.high_level
+        check_key_pairs("TVILoss", [
+            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
+            ("prev_b", k.prev_b, "high_level.prev_b_key", eta.prev_b_key),
+            ("prev_z", k.prev_z, "high_level.prev_z_key", eta.prev_z_key),
+            ("option_steps", k.option_steps, "high_level.option_steps_key", eta.option_steps_key),
+        ])
+        q = self.variational
+        self._previous = PreviousStepInputs(
+            pi.action_key, q.option_b_key, q.option_z_key, k.prev_action, k.prev_b, k.prev_z, k.option_steps
+        )
 
     @property
     def in_keys(self) -> list:
@@ -175,29 +181,13 @@ class TVILoss(LossModule):
         hidden = [*self.low_level.core.hidden_keys, *self.high_level.core.hidden_keys]
         produced = [*self._previous.out_keys, *hidden]
         keys = external_in_keys([self.variational, self.low_level, self.high_level], produced)
-        extra = [key for key in (k.action, k.mask) if key not in keys]
+        extra = [key for key in (self.low_level.action_key, k.mask) if key not in keys]
         return keys + extra
-
-    def _check_keys(self) -> None:
-        k, q, pi, eta = self.tensor_keys, self.variational, self.low_level, self.high_level
-        pairs = [
-            ("action", k.action, "low_level.action_key", pi.action_key),
-            ("option_b", k.option_b, "variational.option_b_key", q.option_b_key),
-            ("option_z", k.option_z, "variational.option_z_key", q.option_z_key),
-            ("option_b", k.option_b, "high_level.option_b_key", eta.option_b_key),
-            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
-            ("prev_z", k.prev_z, "high_level.prev_z_key", eta.prev_z_key),
-            ("prev_b", k.prev_b, "high_level.prev_b_key", eta.prev_b_key),
-            ("option_steps", k.option_steps, "high_level.option_steps_key", eta.option_steps_key),
-        ]
-        pairs += phase_key_pairs(k, pi)
-        check_key_pairs("TVILoss", pairs)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Sample ζ ~ q on the ``[B, T]`` batch, score it under π and η; return the losses."""
-        self._check_keys()
-        k = self.tensor_keys
+        k, q = self.tensor_keys, self.variational
         td = tensordict.copy()
         mask = td.get(k.mask, None)
         if mask is None:
@@ -212,9 +202,9 @@ class TVILoss(LossModule):
         ):
             td = self.variational(td)
             td = self._previous(td)
-            lp_pi = self.low_level.get_dist(td).log_prob(td.get(k.action))
+            lp_pi = self.low_level.get_dist(td).log_prob(td.get(self.low_level.action_key))
             lp_eta_b, lp_eta_z = self.high_level.log_probs(td)
-        lp_q_b, lp_q_z = td.get(k.option_b_log_prob), td.get(k.option_z_log_prob)
+        lp_q_b, lp_q_z = (td.get(m.log_prob_key) for m in q.probabilistic_modules)
         lp_eta = lp_eta_b + lp_eta_z
         n = mask.sum().clamp(min=1)
         w, beta = self.option_weight, self.kl_weight
@@ -225,7 +215,7 @@ class TVILoss(LossModule):
 
         step_value = lp_pi + w * lp_eta - beta * (lp_q_b + lp_q_z)
         if self.option_cost:
-            step_value = step_value - self.option_cost * td.get(k.option_b).float()
+            step_value = step_value - self.option_cost * td.get(q.option_b_key).float()
         step_return = torch.where(mask, step_value.detach(), 0.0)
         returns, lengths = step_return.sum(-1), mask.sum(-1)
         out = {}
@@ -251,7 +241,7 @@ class TVILoss(LossModule):
             advantage = advantage / advantage[mask].std().clamp(min=1e-6)
         loss_reinforce = reinforce_loss(torch.where(mask, lp_q_b, 0.0), advantage, n)
 
-        b = td.get(k.option_b).bool() & mask
+        b = td.get(q.option_b_key).bool() & mask
         starts = b.sum().clamp(min=1)
         out.update(
             loss_low_level=loss_low_level,

@@ -41,14 +41,32 @@ def check_key_pairs(loss_name: str, pairs: Iterable[tuple[str, NestedKey, str, N
             )
 
 
-def phase_key_pairs(keys, low_level) -> list[tuple[str, NestedKey, str, NestedKey]]:
-    """The (option_b, option_steps) key pairs a loss must check when π reads the option phase."""
-    if not low_level.use_phase:
-        return []
-    return [
-        ("option_b", keys.option_b, "low_level.option_b_key", low_level.option_b_key),
-        ("option_steps", keys.option_steps, "low_level.option_steps_key", low_level.option_steps_key),
+def check_module_keys(loss_name: str, variational, low_level, high_level=None) -> None:
+    """Raise a KeyError naming both sides when q, π (and η) disagree on a key one writes and
+    another reads: q encodes the observation and π's action, η and π read q's samples."""
+    q, pi, eta = variational, low_level, high_level
+    pairs = [
+        ("variational.encoder.input_keys[0]", q.encoder.input_keys[0], "low_level.observation_key", pi.observation_key),
+        ("variational.encoder.input_keys[1]", q.encoder.input_keys[1], "low_level.action_key", pi.action_key),
+        ("variational.option_z_key", q.option_z_key, "low_level.option_z_key", pi.option_z_key),
     ]
+    if eta is not None:
+        pairs += [
+            ("variational.encoder.input_keys[0]", q.encoder.input_keys[0], "high_level.observation_key",
+             eta.observation_key),
+            ("variational.option_b_key", q.option_b_key, "high_level.option_b_key", eta.option_b_key),
+            ("variational.option_z_key", q.option_z_key, "high_level.option_z_key", eta.option_z_key),
+        ]
+        if pi.use_phase:
+            pairs += [
+                ("variational.option_b_key", q.option_b_key, "low_level.option_b_key", pi.option_b_key),
+                ("high_level.option_steps_key", eta.option_steps_key, "low_level.option_steps_key",
+                 pi.option_steps_key),
+            ]
+    for left, left_key, right, right_key in pairs:
+        if left_key != right_key:
+            raise KeyError(f"{loss_name}: {left} is {left_key!r} but {right} is {right_key!r}; build the "
+                           "modules with matching keys (make_tvi_modules renames each key in every module)")
 
 
 def masked_sum(value: Tensor, mask: Tensor) -> Tensor:

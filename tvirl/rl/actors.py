@@ -57,7 +57,7 @@ class FlatActor(TensorDictSequential):
                              hidden_size=hidden_size, num_layers=num_layers)
         head = TensorDictModule(nn.Linear(hidden_size, action_dim), in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
         super().__init__(core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
-        self.delta_key, self.action_dim = FLAT_DELTA, action_dim
+        self.delta_key, self.action_dim, self.prev_action_key = FLAT_DELTA, action_dim, prev_action_key
 
     @property
     def core(self) -> RecurrentCore:

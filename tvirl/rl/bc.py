@@ -11,23 +11,24 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
+from tvirl.modules import LowLevelPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules import keys as K
-from tvirl.modules.hierarchical import shift_in_time
-from tvirl.modules.options import steps_in_option
 
 
-def prepare_demo_batch(batch: TensorDictBase, z_dim: int | None = None, option_length: int = 1) -> TensorDictBase:
-    """Add a_{t-1} (``prev_action``) and, for π alone, a constant option z = 0 with an option
-    starting every ``option_length`` steps (b and the counter, which a phase π reads)."""
+def prepare_demo_batch(batch: TensorDictBase, actor: torch.nn.Module, option_length: int = 1) -> TensorDictBase:
+    """Add the demonstrated a_{t-1} at the actor's ``prev_action_key`` and, for π alone
+    (a :class:`~tvirl.modules.LowLevelPolicy`), a constant option z = 0 with an option starting
+    every ``option_length`` steps (b and the counter, which a phase π reads), at π's keys."""
     time_dim = batch.batch_dims - 1
-    batch.set(K.PREV_ACTION, shift_in_time(batch.get(K.ACTION), time_dim))
-    if z_dim is not None:
-        batch.set(K.OPTION_Z, batch.get(K.OBSERVATION).new_zeros(*batch.batch_size, z_dim))
-        t = torch.arange(batch.shape[time_dim], device=batch.device)
-        start = (t % option_length == 0).expand(batch.batch_size)
-        batch.set(K.OPTION_B, start)
-        batch.set(K.OPTION_STEPS, steps_in_option(start))
-    return batch
+    if not isinstance(actor, LowLevelPolicy):
+        batch.set(actor.prev_action_key, shift_in_time(batch.get(K.ACTION), time_dim))
+        return batch
+    batch.set(actor.option_z_key, batch.get(K.OBSERVATION).new_zeros(*batch.batch_size, actor.z_dim))
+    t = torch.arange(batch.shape[time_dim], device=batch.device)
+    batch.set(actor.option_b_key, (t % option_length == 0).expand(batch.batch_size))
+    shift = PreviousStepInputs(K.ACTION, actor.option_b_key, actor.option_z_key, actor.prev_action_key, None, None,
+                               actor.option_steps_key)
+    return shift(batch)
 
 
 def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch: TensorDictBase) -> torch.Tensor:
@@ -46,19 +47,18 @@ def behaviour_clone(
     *,
     updates: int,
     lr: float,
-    z_dim: int | None = None,
     option_length: int = 1,
     grad_clip: float = 10.0,
 ) -> list[float]:
     """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
-    :class:`~tvirl.data.sampler.TrajectoryBatcher`); returns the losses. ``z_dim`` and
-    ``option_length``: π alone (see :func:`prepare_demo_batch`)."""
+    :class:`~tvirl.data.sampler.TrajectoryBatcher`); returns the losses. ``option_length``:
+    π alone (see :func:`prepare_demo_batch`)."""
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
     losses: list[float] = []
     while len(losses) < updates:
         for batch in batches:
-            loss = bc_loss(actor, delta_key, prepare_demo_batch(batch, z_dim, option_length))
+            loss = bc_loss(actor, delta_key, prepare_demo_batch(batch, actor, option_length))
             optim.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, grad_clip)
