@@ -243,3 +243,27 @@ def test_both_losses_feed_the_option_phase_to_pi():
     loss = SkillVAELoss(q, pi)
     with pytest.raises(KeyError, match="option_steps"):
         loss.set_keys(option_steps=("other", "steps"))
+
+
+def test_masked_reductions_keep_nan_out_of_masked_steps():
+    from tvirl.objectives.utils import masked_mean, masked_sum
+
+    value = torch.tensor([[1.0, 2.0, float("nan")], [4.0, float("inf"), 0.0]])
+    mask = torch.tensor([[True, True, False], [True, False, False]])
+    assert masked_sum(value, mask) == 7.0 and masked_mean(value, mask) == pytest.approx(7.0 / 3)
+    torch.testing.assert_close(masked_mean(value, mask, dim=1), torch.tensor([1.5, 4.0]))
+    features = value.unsqueeze(-1).expand(2, 3, 2)  # trailing dims broadcast; steps are counted once
+    torch.testing.assert_close(masked_mean(features, mask, dim=1), torch.tensor([[1.5, 1.5], [4.0, 4.0]]))
+
+
+def test_behaviour_cloning_loss_ignores_nan_in_padding():
+    from tvirl.rl import bc_loss
+
+    batch = TensorDict({"action": torch.tensor([[[1.0], [float("nan")]]]),
+                        ("collector", "mask"): torch.tensor([[True, False]])}, [1, 2])
+
+    def actor(td):
+        td.set("delta", torch.zeros(1, 2, 1))
+        return td
+
+    assert bc_loss(actor, "delta", batch) == 1.0

@@ -15,6 +15,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tvirl.data import contract as C
 from tvirl.modules import LowLevelPolicy, VariationalNetwork
 from tvirl.modules.low_level import open_loop_rollout
+from tvirl.objectives.utils import masked_mean
 
 
 @torch.no_grad()
@@ -39,4 +40,4 @@ def reconstruction_errors(predicted: torch.Tensor, batch: TensorDictBase) -> tor
     mask = batch.get(C.MASK)
     target = batch.get((C.NEXT, C.OBSERVATION))
     squared = ((predicted[:, 1:] - target) ** 2).mean(-1)
-    return (squared * mask).sum(1) / mask.sum(1)
+    return masked_mean(squared, mask, dim=1)

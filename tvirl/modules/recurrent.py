@@ -24,6 +24,8 @@ from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.modules import recurrent_mode
 
+from tvirl.data.contract import MASK
+
 
 def concat_inputs(tensordict: TensorDictBase, keys: Sequence[NestedKey]) -> torch.Tensor:
     """Concatenate entries along the feature dim; entries without one (b, counters) become
@@ -164,7 +166,7 @@ class BidirectionalEncoder(TensorDictModuleBase):
         *,
         hidden_size: int,
         num_layers: int,
-        mask_key: NestedKey | None = ("collector", "mask"),
+        mask_key: NestedKey | None = MASK,
     ) -> None:
         super().__init__()
         self.input_keys = list(in_keys)

@@ -17,7 +17,7 @@ from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import PreviousStepInputs
 from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.variational import VariationalNetwork
-from tvirl.objectives.utils import _autocast, check_key_pairs, check_module_keys, masked_sum
+from tvirl.objectives.utils import _autocast, check_key_pairs, check_module_keys, masked_mean
 
 
 def random_segment_starts(
@@ -169,7 +169,7 @@ class SkillVAELoss(LossModule):
             dist = self.low_level.get_dist(td)
             lp_pi = dist.log_prob(action)
         n = mask.sum().clamp(min=1)
-        loss_low_level = -masked_sum(lp_pi, mask) / n
+        loss_low_level = -masked_mean(lp_pi, mask)
         loss_kl = self.kl_weight * kl.sum() / n
         return TensorDict(
             {
@@ -178,7 +178,7 @@ class SkillVAELoss(LossModule):
                 "log_prob_low_level": (-loss_low_level).detach(),
                 "kl": kl.mean().detach(),
                 "mean_segment_length": (n / rows.numel()).detach().float(),
-                "action_mse": masked_sum((dist.mean.detach().float() - action).pow(2).mean(-1), mask) / n,
+                "action_mse": masked_mean((dist.mean.detach().float() - action).pow(2).mean(-1), mask),
             },
             batch_size=[],
         )

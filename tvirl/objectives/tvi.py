@@ -25,6 +25,7 @@ from tvirl.objectives.utils import (
     check_key_pairs,
     check_module_keys,
     external_in_keys,
+    masked_mean,
     masked_sum,
     reinforce_loss,
 )
@@ -209,7 +210,7 @@ class TVILoss(LossModule):
         n = mask.sum().clamp(min=1)
         w, beta = self.option_weight, self.kl_weight
 
-        loss_low_level = -masked_sum(lp_pi, mask) / n
+        loss_low_level = -masked_mean(lp_pi, mask)
         loss_high_level = -w * masked_sum(lp_eta, mask) / n
         loss_kl = beta * masked_sum(lp_q_z + lp_q_b.detach(), mask) / n
 
@@ -251,8 +252,8 @@ class TVILoss(LossModule):
             mean_option_length=(n / starts).detach().float(),
             termination_rate=(starts / n).detach().float(),
             log_prob_low_level=(-loss_low_level).detach(),
-            log_prob_high_level=(masked_sum(lp_eta, mask) / n).detach(),
-            log_prob_variational=(masked_sum(lp_q_b + lp_q_z, mask) / n).detach(),
+            log_prob_high_level=masked_mean(lp_eta, mask).detach(),
+            log_prob_variational=masked_mean(lp_q_b + lp_q_z, mask).detach(),
             objective=(returns.sum() / n).detach(),
             baseline=(per_step_baseline * lengths.unsqueeze(-1)).sum().div(n).detach(),
             advantage_std=advantage.detach()[mask].std() if n > 1 else advantage.detach().abs().sum(),

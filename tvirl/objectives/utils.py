@@ -69,9 +69,23 @@ def check_module_keys(loss_name: str, variational, low_level, high_level=None) -
                            "modules with matching keys (make_tvi_modules renames each key in every module)")
 
 
-def masked_sum(value: Tensor, mask: Tensor) -> Tensor:
-    """Sum of ``value`` over valid steps (``mask`` True), zeros elsewhere (NaN-safe)."""
-    return torch.where(mask, value, torch.zeros_like(value)).sum()
+def masked_sum(value: Tensor, mask: Tensor, dim: int | None = None) -> Tensor:
+    """Sum of ``value`` over valid steps (``mask`` True; trailing dims of ``value`` broadcast),
+    all of them or along ``dim``. ``torch.where``, not a product: a NaN or inf in a masked
+    step (padding) stays out."""
+    mask = mask.reshape(*mask.shape, *[1] * (value.dim() - mask.dim()))
+    kept = torch.where(mask, value, torch.zeros_like(value))
+    return kept.sum() if dim is None else kept.sum(dim)
+
+
+def masked_mean(value: Tensor, mask: Tensor, dim: int | None = None) -> Tensor:
+    """:func:`masked_sum` divided by the number of valid steps (at least 1): the per-step mean
+    every tvirl loss reports."""
+    if dim is None:
+        count = mask.sum()
+    else:  # ``dim`` counts in ``value``'s dims: align the mask first
+        count = mask.reshape(*mask.shape, *[1] * (value.dim() - mask.dim())).sum(dim)
+    return masked_sum(value, mask, dim) / count.clamp(min=1)
 
 
 def reinforce_loss(log_prob: Tensor, advantage: Tensor, normaliser: Tensor | float) -> Tensor:
@@ -115,9 +129,7 @@ class LearnedBaseline(nn.Module):
 
     def forward(self, features: Tensor, mask: Tensor) -> Tensor:
         """Predicted per-step return of each trajectory (``[B]``) from ``features`` [B, T, F]."""
-        m = mask.unsqueeze(-1).to(features.dtype)
-        pooled = (features.detach() * m).sum(-2) / m.sum(-2).clamp(min=1)
-        return self.net(pooled).squeeze(-1)
+        return self.net(masked_mean(features.detach(), mask, dim=-2)).squeeze(-1)
 
 
 class LeaveOneOutBaseline(nn.Module):

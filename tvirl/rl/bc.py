@@ -13,6 +13,7 @@ from torchrl.modules import set_recurrent_mode
 
 from tvirl.modules import LowLevelPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules import keys as K
+from tvirl.objectives.utils import masked_mean
 
 
 def prepare_demo_batch(batch: TensorDictBase, actor: torch.nn.Module, option_length: int = 1) -> TensorDictBase:
@@ -36,8 +37,7 @@ def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch:
     with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
         out = actor(batch.clone(False))
     error = (out.get(delta_key) - batch.get(K.ACTION)).pow(2).mean(-1)
-    mask = batch.get(K.MASK).to(error.dtype)
-    return (error * mask).sum() / mask.sum().clamp_min(1.0)
+    return masked_mean(error, batch.get(K.MASK))
 
 
 def behaviour_clone(

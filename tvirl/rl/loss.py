@@ -8,7 +8,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import DDPGLoss
 
-MASK_KEY = ("collector", "mask")
+from tvirl.data.contract import MASK
 
 
 class SequenceDDPGLoss(DDPGLoss):
@@ -37,20 +37,20 @@ class SequenceDDPGLoss(DDPGLoss):
                              f"{sequence_length} and {burn_in}")
         super().__init__(actor_network, value_network, **kwargs)
         self.sequence_length, self.burn_in = sequence_length, burn_in
-        self.loss_mask_key = MASK_KEY
+        self.loss_mask_key = MASK
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         if tensordict.ndim != 1 or tensordict.numel() % self.sequence_length:
             raise ValueError(f"expected a flat batch of slices of {self.sequence_length} steps, got a batch of "
                              f"shape {tuple(tensordict.shape)}")
         sequences = tensordict.reshape(-1, self.sequence_length)
-        if MASK_KEY in sequences.keys(True):
-            sequences = sequences.exclude(MASK_KEY)
+        if MASK in sequences.keys(True):
+            sequences = sequences.exclude(MASK)
         with set_recurrent_mode(True):
             loss_value, metadata = self.loss_value(sequences)
             trained = torch.arange(self.sequence_length, device=sequences.device) >= self.burn_in
             masked = sequences.clone(False)
-            masked.set(MASK_KEY, trained.expand(sequences.shape))
+            masked.set(MASK, trained.expand(sequences.shape))
             loss_actor, metadata_actor = self.loss_actor(masked)
         metadata.update(metadata_actor)
         return TensorDict({"loss_actor": loss_actor, "loss_value": loss_value, **metadata}, batch_size=[])
