@@ -13,7 +13,7 @@ from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.modules import EpsilonSchedule, WarmupSchedule, make_tvi_modules, model_config_from_hydra
 from tvirl.objectives import SkillVAELoss, TVILoss
-from tvirl.trainers import TVITrainer
+from tvirl.trainers import SetCoefficient, TVITrainer
 
 
 def make_device(name: str) -> torch.device:
@@ -62,8 +62,12 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         joint_epochs=cfg.train.joint_epochs,
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
-        epsilon=EpsilonSchedule(cfg.exploration.start, cfg.exploration.end, cfg.exploration.epochs),
-        option_weight=WarmupSchedule(*cfg.loss.option_weight, cfg.loss.option_warmup_epochs),
+        schedules=[
+            SetCoefficient(q, "epsilon", EpsilonSchedule(cfg.exploration.start, cfg.exploration.end,
+                                                         cfg.exploration.epochs)),
+            SetCoefficient(joint, "option_weight", WarmupSchedule(*cfg.loss.option_weight,
+                                                                  cfg.loss.option_warmup_epochs)),
+        ],
         batches_per_epoch=cfg.train.get("batches_per_epoch"),
         checkpoint_every=cfg.train.checkpoint_every,
         log_every=cfg.train.log_every,

@@ -1,5 +1,5 @@
 """Training loops built from tvirl's data, modules and objectives."""
 
-from tvirl.trainers.tvi import NonFiniteLossError, TVITrainer
+from tvirl.trainers.tvi import NonFiniteLossError, SetCoefficient, TVITrainer
 
-__all__ = ["NonFiniteLossError", "TVITrainer"]
+__all__ = ["NonFiniteLossError", "SetCoefficient", "TVITrainer"]

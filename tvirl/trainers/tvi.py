@@ -1,15 +1,18 @@
 """The TVI training loop: π pretrained as a segment VAE, then q, π and η jointly.
 
-The loop owns what a long run needs: the ε and option-weight schedules, gradient clipping,
-logging, atomic checkpoints every few epochs, resuming from the last one (same epoch, update
-count and data order), a wall-clock budget, and a stop with a clear message when a loss
-becomes NaN/inf (the last good checkpoint is kept untouched).
+The loop owns what a long run needs: calling the recipe's schedule hooks every epoch, gradient
+clipping, logging, atomic checkpoints every few epochs, resuming from the last one (same epoch,
+update count and data order), a wall-clock budget, and a stop with a clear message when a loss
+becomes NaN/inf (the last good checkpoint is kept untouched). It treats the losses as generic
+``LossModule``\ s: what a schedule changes inside them is the hook's business.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -19,11 +22,24 @@ from tqdm import tqdm
 
 from tvirl.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from tvirl.data.sampler import TrajectoryBatcher
-from tvirl.modules import EpsilonSchedule, WarmupSchedule
 
 
 class NonFiniteLossError(RuntimeError):
     """A loss became NaN or infinite; training stopped."""
+
+
+@dataclass
+class SetCoefficient:
+    """A schedule hook: ``hook(epoch)`` sets ``target.<name> = schedule(epoch)`` (e.g. q's
+    ``epsilon`` from an :class:`~tvirl.modules.EpsilonSchedule`, the joint loss's
+    ``option_weight`` from a :class:`~tvirl.modules.WarmupSchedule`)."""
+
+    target: object
+    name: str
+    schedule: Callable[[int], float]
+
+    def __call__(self, epoch: int) -> None:
+        setattr(self.target, self.name, self.schedule(epoch))
 
 
 class TVITrainer:
@@ -35,6 +51,9 @@ class TVITrainer:
         batcher: training batches ([B, T] with a mask), already on the training device.
         run_dir: where ``checkpoint.pt`` is written.
         modules: the networks to checkpoint, by name (``{"q": q, "pi": pi, "eta": eta}``).
+        schedules: hooks called before every epoch with the joint-training epoch (0 during
+            pretraining), e.g. :class:`SetCoefficient`; on resume they are called again, so a
+            schedule is a function of the epoch alone.
         config: a plain dict stored in every checkpoint: ``model`` (``TVIModelConfig.to_dict()``,
             how to rebuild the modules) and ``dataset`` (a ``DatasetRef.to_dict()`` plus the
             dataset's fitted ``preprocessing``), read back by :func:`tvirl.checkpoint.load_tvi`.
@@ -54,8 +73,7 @@ class TVITrainer:
         joint_epochs: int,
         lr: float = 1e-4,
         grad_clip: float | None = 10.0,
-        epsilon: EpsilonSchedule | None = None,
-        option_weight: WarmupSchedule | None = None,
+        schedules: Sequence[Callable[[int], None]] = (),
         batches_per_epoch: int | None = None,
         checkpoint_every: int = 1,
         log_every: int = 10,
@@ -67,8 +85,7 @@ class TVITrainer:
         self.run_dir, self.modules, self.config = Path(run_dir), modules, config
         self.pretrain_epochs, self.joint_epochs = pretrain_epochs, joint_epochs
         self.grad_clip, self.batches_per_epoch = grad_clip, batches_per_epoch
-        self.epsilon = epsilon or EpsilonSchedule()
-        self.option_weight = option_weight or WarmupSchedule()
+        self.schedules = list(schedules)
         self.checkpoint_every, self.log_every = checkpoint_every, log_every
         self.max_minutes, self.logger, self.progress = max_minutes, logger, progress
         params = {id(p): p for loss in (pretrain_loss, joint_loss) for p in loss.parameters()}
@@ -87,7 +104,7 @@ class TVITrainer:
         return {
             "config": self.config,
             "modules": {name: m.state_dict() for name, m in self.modules.items()},
-            "baseline": self.joint_loss.baseline.state_dict(),
+            "losses": {"pretrain": self._loss_state(self.pretrain_loss), "joint": self._loss_state(self.joint_loss)},
             "optimizer": self.optimizer.state_dict(),
             "progress": {"epoch": self.epoch, "update": self.update},
             "rng": torch.get_rng_state(),
@@ -103,7 +120,10 @@ class TVITrainer:
         state = load_checkpoint(self.checkpoint_path)
         for name, module in self.modules.items():
             module.load_state_dict(state["modules"][name])
-        self.joint_loss.baseline.load_state_dict(state["baseline"])
+        losses = state.get("losses") or {"pretrain": {}, "joint": {"baseline": state["baseline"]}}  # older runs
+        for name, loss in (("pretrain", self.pretrain_loss), ("joint", self.joint_loss)):
+            for child, child_state in losses[name].items():
+                loss.get_submodule(child).load_state_dict(child_state)
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch, self.update = state["progress"]["epoch"], state["progress"]["update"]
         torch.set_rng_state(state["rng"])
@@ -130,10 +150,16 @@ class TVITrainer:
         self.update += 1
         return {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
 
+    def _loss_state(self, loss: LossModule) -> dict:
+        """State of the loss's own submodules (e.g. a running baseline), the networks left out:
+        they are checkpointed once, under ``modules``."""
+        networks = {id(m) for m in self.modules.values()}
+        return {name: child.state_dict() for name, child in loss.named_children() if id(child) not in networks}
+
     def _set_schedules(self) -> None:
-        joint_epoch = self.epoch - self.pretrain_epochs
-        self.modules["q"].epsilon = self.epsilon(max(joint_epoch, 0))
-        self.joint_loss.option_weight = self.option_weight(max(joint_epoch, 0))
+        joint_epoch = max(self.epoch - self.pretrain_epochs, 0)
+        for hook in self.schedules:
+            hook(joint_epoch)
 
     def fit(self) -> dict[str, float]:
         """Train until the last epoch (or the time budget); returns the last logged values."""
