@@ -1,25 +1,16 @@
 # python recipes/hier_ddpg.py method=<tvi|flat_rl|flat_il|hrl|hrl_init> env.task=<Task> [checkpoint=<TVI run>]
 #   [train=smoke] [key=value ...]   (train=<name> merges conf/hier_ddpg/train/<name>.yaml first)
 defaults:
-  - _self_
+  - /data@data: robosuite    # conf/data/robosuite.yaml (conf/hier_ddpg/data links to ../data)
+  - _self_                   # after the data config, so the data entries below override it
   - train: default           # conf/hier_ddpg/train/<name>.yaml (smoke: the pipeline in < 2 min)
 
 method: tvi
 checkpoint: null             # TVI run dir or checkpoint.pt: required by tvi; gives every method its sizes,
                              # normalisation and (flat_il, hrl_init) demonstrations
-data:                        # demonstrations (flat_il, hrl_init) in conf/data/robosuite.yaml's layout;
-  path: null                 # null: the checkpoint's dataset (and its normalisation statistics)
-  source: robosuite
-  name: robosuite_demos
-  root: null
-  params: {strict: true, obs_keys: [joint_pos, gripper], context_keys: [robot_state, object_state],
-           use_actions: true, filter_key: null, train_filter: train, test_filter: valid}
-  preprocessing:
-    - {name: rescale_gripper, dims: [-1]}
-    - {name: normalize}
-    - {name: state_difference_actions}
-  split: {test_fraction: 0.1, seed: 0}
-  rebuild: false
+data:                        # demonstrations (flat_il, hrl_init): conf/data/robosuite.yaml, the layout and
+  path: null                 # preprocessing TVI learns from (no rescale_gripper: the env's own gripper scale);
+  name: robosuite_demos      # path null: the checkpoint's dataset (and its normalisation statistics)
 env:
   task: Lift
   robot: Sawyer
