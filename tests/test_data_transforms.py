@@ -11,8 +11,10 @@ from tvirl.data.transforms import (
     Normalize,
     RescaleGripper,
     StateDifferenceActions,
+    actions_are_state_differences,
     apply_preprocessing,
     make_transform,
+    observation_affine,
 )
 
 
@@ -76,3 +78,24 @@ def test_make_transform_rejects_bad_specs() -> None:
     with pytest.raises(ValueError, match="'downsample': bad parameters"):
         make_transform({"name": "downsample", "factr": 2})
     assert isinstance(make_transform({"name": "normalize", "fields": ["observation"]}), Normalize)
+
+
+def test_each_step_owns_its_affine_map_and_a_fitted_list_composes_them() -> None:
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(30, 3)) * [1.0, 2.0, 0.3] + [0.0, 5.0, 0.2]
+    traj = Trajectory(observation=obs, action=None)
+    specs = [{"name": "rescale_gripper", "dims": [-1]}, {"name": "normalize"}, {"name": "state_difference_actions"}]
+    (out,), fitted = apply_preprocessing(specs, [traj], [0])
+    for spec, step_in in zip(fitted[:2], (obs, RescaleGripper(dims=[-1], low=fitted[0]["low"],
+                                                              high=fitted[0]["high"])(traj).observation)):
+        step = make_transform(spec)  # rebuilt from the fitted config, statistics included
+        np.testing.assert_allclose(step.affine(3).apply(step_in), step(Trajectory(observation=step_in)).observation)
+    composed = observation_affine(fitted, 3)
+    np.testing.assert_allclose(composed.apply(obs), out.observation, atol=1e-12)
+    np.testing.assert_allclose(composed.inverse(out.observation), obs, atol=1e-12)
+    np.testing.assert_allclose(out.action, np.diff(out.observation, axis=0))
+    assert actions_are_state_differences(fitted)
+    assert not actions_are_state_differences([{"name": "state_difference_actions"}, *fitted[:2]])  # states moved after
+    assert not actions_are_state_differences([])  # recorded actions are not assumed to be state differences
+    with pytest.raises(ValueError, match="'downsample' changes the dataset's time base"):
+        observation_affine([{"name": "downsample", "factor": 20}], 3)

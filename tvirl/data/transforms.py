@@ -10,17 +10,46 @@ Configured by name, as in the recipes' ``data.preprocessing`` lists::
 
     [{"name": "downsample", "factor": 20}, {"name": "normalize"},
      {"name": "state_difference_actions"}]
+
+Each step also says what it did to the units, for code that must map live (env) states into the
+stored ones: :meth:`Preprocess.affine` (its per-dim map of the state, or ``None`` when it is not
+one, e.g. a change of time base) and :meth:`Preprocess.keeps_state_differences`;
+:func:`observation_affine` and :func:`actions_are_state_differences` fold a fitted list.
 """
 
 from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
 from tvirl.data.contract import DataValidationError, Trajectory
+
+
+@dataclass(frozen=True)
+class Affine:
+    """A per-dim map of states, ``x' = (x - loc) / scale`` (float64 arrays)."""
+
+    loc: np.ndarray
+    scale: np.ndarray
+
+    @classmethod
+    def identity(cls, dim: int) -> Affine:
+        return cls(np.zeros(dim), np.ones(dim))
+
+    def then(self, other: Affine) -> Affine:
+        """This map followed by ``other``: ``x'' = (x - (loc + other.loc * scale)) / (scale * other.scale)``."""
+        return Affine(self.loc + other.loc * self.scale, self.scale * other.scale)
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.loc) / self.scale
+
+    def inverse(self, y: np.ndarray) -> np.ndarray:
+        """Stored units back to raw ones."""
+        return y * self.scale + self.loc
 
 
 class Preprocess(abc.ABC):
@@ -30,6 +59,16 @@ class Preprocess(abc.ABC):
 
     def fit(self, train: Sequence[Trajectory]) -> None:
         """Estimate statistics from the training trajectories (default: nothing to fit)."""
+
+    def affine(self, dim: int) -> Affine | None:
+        """The map this (fitted) step applies to ``dim``-dim states, step by step; ``None``
+        (default) when it is not such a map (e.g. it changes the time base)."""
+        return None
+
+    def keeps_state_differences(self, before: bool) -> bool:
+        """Whether a_t = s_{t+1} − s_t holds after this step, given whether it held before
+        (default: no — the step changes states or actions on their own)."""
+        return False
 
     @abc.abstractmethod
     def __call__(self, traj: Trajectory) -> Trajectory: ...
@@ -121,6 +160,16 @@ class RescaleGripper(Preprocess):
         obs[:, self.dims] = 2.0 * (obs[:, self.dims] - self.low) / span - 1.0
         return traj.replace(observation=obs.astype(traj.observation.dtype))
 
+    def affine(self, dim: int) -> Affine:
+        # x' = 2 (x - low) / span - 1  <=>  x' = (x - (low + span / 2)) / (span / 2)
+        if self.low is None or self.high is None:
+            raise RuntimeError("rescale_gripper: fit() must run before its affine map is known")
+        map_ = Affine.identity(dim)
+        for d, low, high in zip(self.dims, self.low, self.high):
+            span = high - low if high - low > 1e-12 else 1.0
+            map_.loc[d], map_.scale[d] = low + span / 2, span / 2
+        return map_
+
     def config(self) -> dict:
         return {
             "name": self.name,
@@ -135,13 +184,18 @@ class Normalize(Preprocess):
 
     name = "normalize"
 
-    def __init__(self, fields: Sequence[str] = ("observation",), eps: float = 1e-6) -> None:
+    def __init__(
+        self, fields: Sequence[str] = ("observation",), eps: float = 1e-6,
+        stats: dict[str, dict[str, list[float]]] | None = None,
+    ) -> None:
         self.fields = list(fields)
         self.eps = float(eps)
-        self.stats: dict[str, dict[str, list[float]]] = {}
+        self.stats: dict[str, dict[str, list[float]]] = dict(stats or {})
 
     def fit(self, train: Sequence[Trajectory]) -> None:
         for name in self.fields:
+            if name in self.stats:  # given (a fitted config read back): keep it
+                continue
             values = [getattr(t, name) for t in train]
             if any(v is None for v in values):
                 raise DataValidationError(
@@ -161,6 +215,20 @@ class Normalize(Preprocess):
             changes[name] = ((value - mean) / std).astype(value.dtype)
         return traj.replace(**changes)
 
+    def affine(self, dim: int) -> Affine:
+        if "observation" not in self.fields:
+            return Affine.identity(dim)
+        if "observation" not in self.stats:
+            raise RuntimeError("normalize: fit() must run before its affine map is known")
+        stats = self.stats["observation"]
+        mean, std = np.asarray(stats["mean"], dtype=np.float64), np.asarray(stats["std"], dtype=np.float64)
+        if mean.size != dim:
+            raise ValueError(f"normalize stats have {mean.size} dims, the state has {dim}")
+        return Affine(mean, std)
+
+    def keeps_state_differences(self, before: bool) -> bool:
+        return before and not {"observation", "action"} & set(self.fields)
+
     def config(self) -> dict:
         return {"name": self.name, "fields": self.fields, "eps": self.eps, "stats": self.stats}
 
@@ -176,6 +244,12 @@ class StateDifferenceActions(Preprocess):
 
     def __call__(self, traj: Trajectory) -> Trajectory:
         return traj.replace(action=np.diff(traj.observation, axis=0))
+
+    def affine(self, dim: int) -> Affine:
+        return Affine.identity(dim)  # states unchanged
+
+    def keeps_state_differences(self, before: bool) -> bool:
+        return True
 
     def config(self) -> dict:
         return {"name": self.name}
@@ -195,6 +269,31 @@ def make_transform(spec: dict) -> Preprocess:
         return TRANSFORMS[name](**spec)
     except TypeError as err:
         raise ValueError(f"preprocessing transform {name!r}: bad parameters {spec}: {err}") from err
+
+
+def observation_affine(fitted: Sequence[dict], dim: int) -> Affine:
+    """The composed map of a dataset's fitted preprocessing (its metadata ``preprocessing``):
+    stored state = ``observation_affine(...).apply(raw state)``. A step that is no per-step
+    map of the state (e.g. ``downsample``) is refused: raw states cannot be mapped one by one."""
+    composed = Affine.identity(dim)
+    for spec in fitted:
+        step = make_transform(spec)
+        affine = step.affine(dim)
+        if affine is None:
+            raise ValueError(
+                f"preprocessing step {step.name!r} changes the dataset's time base or units: no per-step map "
+                f"of the state (steps with one: {sorted(n for n, c in TRANSFORMS.items() if c.affine is not Preprocess.affine)})"
+            )
+        composed = composed.then(affine)
+    return composed
+
+
+def actions_are_state_differences(fitted: Sequence[dict]) -> bool:
+    """Whether s_{t+1} = s_t + a_t holds in data made by this fitted preprocessing."""
+    holds = False
+    for spec in fitted:
+        holds = make_transform(spec).keeps_state_differences(holds)
+    return holds
 
 
 def apply_preprocessing(

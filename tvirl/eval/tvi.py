@@ -11,6 +11,7 @@ import torch
 from tvirl.data import contract as C
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset
+from tvirl.data.transforms import actions_are_state_differences
 from tvirl.eval.plots import plot_option_embedding, plot_reconstructions
 from tvirl.eval.reconstruction import infer_options, reconstruct_states, reconstruction_errors
 from tvirl.eval.segmentation import (
@@ -21,12 +22,6 @@ from tvirl.eval.segmentation import (
     cluster_segments,
 )
 from tvirl.modules import LowLevelPolicy, VariationalNetwork
-
-
-def actions_are_state_differences(dataset: DemonstrationDataset) -> bool:
-    """Whether s_{t+1} = s_t + a_t holds in the stored data (the open-loop rollout needs it)."""
-    steps = dataset.metadata["preprocessing"]
-    return bool(steps) and steps[-1]["name"] == "state_difference_actions"
 
 
 def evaluate(
@@ -49,7 +44,7 @@ def evaluate(
     out_dir.mkdir(parents=True, exist_ok=True)
     variational.eval(), low_level.eval()
     batcher = TrajectoryBatcher(dataset, split, batch_size, max_length=None, shuffle=False, device=device)
-    integrate = actions_are_state_differences(dataset)
+    integrate = actions_are_state_differences(dataset.metadata["preprocessing"])  # the open-loop rollout needs it
     has_skills = dataset.metadata["has_skills"]
     errors, lengths, pred_bounds, true_bounds, codes, true_ids, plots = [], [], [], [], [], [], []
     seen = 0

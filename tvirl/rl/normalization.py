@@ -1,7 +1,7 @@
 """Units adapter between the offline dataset and the robosuite env.
 
 TVI modules work in the dataset's units: the observation went through the fitted
-preprocessing (``rescale_gripper`` then ``normalize``) and actions are state differences
+preprocessing (e.g. ``normalize``; each step gives its affine map) and actions are state differences
 ``a_t = s_{t+1} - s_t`` in those normalised units. The env takes joint-velocity commands in
 [-1, 1]. :class:`JointSpaceMap` holds the composed affine observation map and the
 state-difference → command gains derived from ``control_freq`` and ``max_joint_velocity``:
@@ -25,6 +25,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs import ObservationNorm
 
+from tvirl.data.transforms import actions_are_state_differences, observation_affine
+
 ARM_DOF = 7
 
 
@@ -46,42 +48,15 @@ class JointSpaceMap:
         max_joint_velocity: float,
         gripper_step: float = 0.1,
     ) -> JointSpaceMap:
-        """Compose a dataset's fitted preprocessing list (its metadata ``preprocessing``).
-
-        Only ``rescale_gripper``, ``normalize`` (of ``observation``) and
-        ``state_difference_actions`` keep the env's step-by-step units; anything else (e.g.
-        ``downsample``) changes the time base and is refused.
-        """
-        loc = torch.zeros(state_dim, dtype=torch.float64)
-        scale = torch.ones(state_dim, dtype=torch.float64)  # normalised = (raw - loc) / scale
-        seen = set()
-        for spec in fitted:
-            name = spec.get("name")
-            if name == "rescale_gripper":
-                for d, low, high in zip(spec["dims"], spec["low"], spec["high"]):
-                    span = high - low if high - low > 1e-12 else 1.0
-                    # x' = 2 (x - low) / span - 1  <=>  x' = (x - (low + span / 2)) / (span / 2)
-                    loc[d], scale[d] = loc[d] + (low + span / 2) * scale[d], scale[d] * span / 2
-            elif name == "normalize":
-                if "observation" not in spec.get("fields", ["observation"]):
-                    continue
-                stats = spec["stats"]["observation"]
-                mean = torch.tensor(stats["mean"], dtype=torch.float64)
-                std = torch.tensor(stats["std"], dtype=torch.float64)
-                if mean.numel() != state_dim:
-                    raise ValueError(f"normalize stats have {mean.numel()} dims, the env state has {state_dim}")
-                loc, scale = loc + mean * scale, scale * std
-            elif name == "state_difference_actions":
-                pass
-            else:
-                raise ValueError(
-                    f"preprocessing step {name!r} changes the dataset's time base or units; the env "
-                    "runs one stored step per control step (expected only rescale_gripper, "
-                    "normalize, state_difference_actions)"
-                )
-            seen.add(name)
-        if fitted and "state_difference_actions" not in seen:
-            raise ValueError("the dataset's actions are not state differences (state_difference_actions)")
+        """Compose a dataset's fitted preprocessing list (its metadata ``preprocessing``): each
+        step gives its own affine map of the state (:meth:`tvirl.data.transforms.Preprocess.affine`);
+        a step without one (e.g. ``downsample``, a change of time base) is refused, and so are
+        actions that are not state differences."""
+        affine = observation_affine(fitted, state_dim)
+        if fitted and not actions_are_state_differences(fitted):
+            raise ValueError("the dataset's actions are not state differences (state_difference_actions last)")
+        loc = torch.as_tensor(affine.loc, dtype=torch.float64)
+        scale = torch.as_tensor(affine.scale, dtype=torch.float64)  # normalised = (raw - loc) / scale
         gain = scale * control_freq / max_joint_velocity
         gain[ARM_DOF:] = scale[ARM_DOF:] / gripper_step
         f32 = torch.get_default_dtype()
