@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 from hier_ddpg_utils import env_factory, make_collector, make_exploration
 
 from tvirl.envs import RobosuiteEnv
+from tvirl.modules import TVIModelConfig
 from tvirl.rl import DeterministicActor, FlatActor, JointSpaceMap
 
 
@@ -67,8 +68,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=2000, help="timed frames per measurement")
     parser.add_argument("--frames-per-batch", type=int, default=200)
     parser.add_argument("--max-steps", type=int, default=500)
-    parser.add_argument("--hidden", type=int, default=128)
-    parser.add_argument("--layers", type=int, default=8)
+    parser.add_argument("--hidden", type=int, default=TVIModelConfig.hidden_size)
+    parser.add_argument("--layers", type=int, default=TVIModelConfig.num_layers)
     args = parser.parse_args()
     torch.set_num_threads(1)
     cfg = config(args)

@@ -21,7 +21,7 @@ import time  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from tvirl.modules import TVIModelConfig, make_tvi_modules  # noqa: E402
+from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules  # noqa: E402
 from tvirl.objectives import SkillVAELoss, TVILoss  # noqa: E402
 
 
@@ -57,9 +57,9 @@ def time_updates(loss, batch: TensorDict, repeats: int, warmup: int) -> list[flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--hidden", type=int, default=128)
-    parser.add_argument("--layers", type=int, default=8)
-    parser.add_argument("--z-dim", type=int, default=64)
+    parser.add_argument("--hidden", type=int, default=TVIModelConfig.hidden_size)
+    parser.add_argument("--layers", type=int, default=TVIModelConfig.num_layers)
+    parser.add_argument("--z-dim", type=int, default=TVIModelConfig.z_dim)
     parser.add_argument("--state-dim", type=int, default=16)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--lengths", type=int, nargs=2, default=(60, 100))
@@ -73,8 +73,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
+    # options of 12 to 16 steps, the authors' duration prior (the timed comparison with their code)
     q, pi, eta = make_tvi_modules(TVIModelConfig(
-        args.state_dim, args.state_dim, hidden_size=args.hidden, num_layers=args.layers, z_dim=args.z_dim
+        args.state_dim, args.state_dim, hidden_size=args.hidden, num_layers=args.layers, z_dim=args.z_dim,
+        option_lengths=OptionLengths(12, 16),
     ))
     q, pi, eta = q.to(device), pi.to(device), eta.to(device)
     batch = make_batch(args.batch, *args.lengths, args.state_dim, device)

@@ -187,6 +187,7 @@ def test_set_keys_for_a_project_with_its_own_keys():
         loss.set_keys(observations="x")
     with pytest.raises(KeyError, match="'prev_z' is 'z_before' but high_level.prev_z_key"):
         loss.set_keys(prev_z="z_before")  # a written key η does not read: refused once, when set
+    assert loss.tensor_keys.prev_z == ("skill_vars", "last_z")  # and the loss keeps its keys
     with pytest.raises(KeyError, match="high_level.observation_key is 'observation'; build the modules"):
         TVILoss(q, pi, tiny()[2])  # modules that disagree: refused at construction
 

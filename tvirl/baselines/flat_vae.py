@@ -24,7 +24,7 @@ from tvirl.baselines.tvi_adapter import PolicyRollout
 from tvirl.data.contract import SourceData, Trajectory
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset
-from tvirl.modules import LowLevelPolicy, OptionLengths, VariationalNetwork
+from tvirl.modules import LowLevelPolicy, OptionLengths, TVIModelConfig, VariationalNetwork
 from tvirl.objectives.flat_vae import FlatVAELoss
 
 
@@ -32,8 +32,8 @@ class FlatVAE(PolicyRollout):
     """LSTM VAE with a single z per trajectory (the paper's flat VAE baseline).
 
     Args:
-        hidden, layers, z_dim: network sizes (paper: 128, 8, 64, as for TVI).
-        min_scale: floor of the Normal scales of z and actions (as in ``make_tvi_modules``).
+        hidden, layers, z_dim, min_scale: network sizes and the floor of the Normal scales;
+            defaults: :class:`~tvirl.modules.TVIModelConfig`'s (TVI's).
         kl_weight: β of the KL term (per valid step, as in :class:`SkillVAELoss`).
         lr, grad_clip: Adam step size and gradient-norm clip.
         batch_size: trajectories per update.
@@ -48,10 +48,10 @@ class FlatVAE(PolicyRollout):
     def __init__(
         self,
         *,
-        hidden: int = 128,
-        layers: int = 8,
-        z_dim: int = 64,
-        min_scale: float = 1e-3,
+        hidden: int = TVIModelConfig.hidden_size,
+        layers: int = TVIModelConfig.num_layers,
+        z_dim: int = TVIModelConfig.z_dim,
+        min_scale: float = TVIModelConfig.min_scale,
         kl_weight: float = 0.01,
         lr: float = 1e-3,
         grad_clip: float | None = 10.0,

@@ -17,7 +17,7 @@ from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import PreviousStepInputs
 from tvirl.modules.low_level import LowLevelPolicy
 from tvirl.modules.variational import VariationalNetwork
-from tvirl.objectives.utils import _autocast, check_key_pairs, check_module_keys, masked_mean
+from tvirl.objectives.utils import WritesModuleInputs, _autocast, check_module_keys, masked_mean
 
 
 def random_segment_starts(
@@ -34,7 +34,7 @@ def random_segment_starts(
     return flags[:, :T]
 
 
-class SkillVAELoss(LossModule):
+class SkillVAELoss(WritesModuleInputs, LossModule):
     """−Σ log π(a_t | s, a_<t, z_seg(t)) + β Σ_segments KL(q(z | segment) ‖ N(0, I)), per valid step.
 
     Each trajectory is cut into back-to-back segments — random lengths in ``segment_length``
@@ -86,29 +86,24 @@ class SkillVAELoss(LossModule):
         self.segment_length = tuple(segment_length)
         self.use_segmentation = use_segmentation
         check_module_keys("SkillVAELoss", variational, low_level)
-        self.set_keys(
-            mask=variational.encoder.mask_key or K.MASK,
-            option_z=low_level.option_z_key,
-            prev_action=low_level.prev_action_key,
-            option_b=low_level.option_b_key,
-            option_steps=low_level.option_steps_key,
-        )
+        self._adopt_module_keys(mask=variational.encoder.mask_key or K.MASK)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """Check the written keys against π's in_keys once, and rebuild the shift."""
-        k, pi = self.tensor_keys, self.low_level
-        pairs = [
-            ("option_z", k.option_z, "low_level.option_z_key", pi.option_z_key),
-            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
-        ]
+    def _module_inputs(self) -> dict[str, tuple[str, NestedKey]]:
+        """What the loss writes for π (b and the counter only where π reads the option phase)."""
+        pi = self.low_level
+        inputs = {
+            "option_z": ("low_level.option_z_key", pi.option_z_key),
+            "prev_action": ("low_level.prev_action_key", pi.prev_action_key),
+        }
         if pi.use_phase:
-            pairs += [
-                ("option_b", k.option_b, "low_level.option_b_key", pi.option_b_key),
-                ("option_steps", k.option_steps, "low_level.option_steps_key", pi.option_steps_key),
-            ]
-        check_key_pairs("SkillVAELoss", pairs)
+            inputs["option_b"] = ("low_level.option_b_key", pi.option_b_key)
+            inputs["option_steps"] = ("low_level.option_steps_key", pi.option_steps_key)
+        return inputs
+
+    def _rebuild(self) -> None:
+        k = self.tensor_keys
         self._previous = PreviousStepInputs(
-            pi.action_key, k.option_b, k.option_z, k.prev_action, None, None, k.option_steps
+            self.low_level.action_key, k.option_b, k.option_z, k.prev_action, None, None, k.option_steps
         )
 
     @property

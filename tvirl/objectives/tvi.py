@@ -22,7 +22,7 @@ from tvirl.objectives.utils import (
     LeaveOneOutBaseline,
     RunningBaseline,
     _autocast,
-    check_key_pairs,
+    WritesModuleInputs,
     check_module_keys,
     external_in_keys,
     masked_mean,
@@ -31,7 +31,7 @@ from tvirl.objectives.utils import (
 )
 
 
-class TVILoss(LossModule):
+class TVILoss(WritesModuleInputs, LossModule):
     """Maximises E_{ζ~q}[Σ_t log π(a_t|·) + w Σ_t log η(ζ_t|·) − β log q(ζ|τ)] on ``[B, T]`` batches.
 
     Per step, ``log η(ζ_t) = log η(b_t) + b_t log η(z_t)`` and ``log q(ζ_t)`` likewise (forced
@@ -153,26 +153,23 @@ class TVILoss(LossModule):
         else:
             raise ValueError(f"baseline must be 'running', 'learned' or 'leave_one_out', got {baseline!r}")
         check_module_keys("TVILoss", variational, low_level, high_level)
-        self.set_keys(
-            mask=variational.encoder.mask_key or K.MASK,
-            prev_action=low_level.prev_action_key,
-            prev_b=high_level.prev_b_key,
-            prev_z=high_level.prev_z_key,
-            option_steps=high_level.option_steps_key,
-        )
+        self._adopt_module_keys(mask=variational.encoder.mask_key or K.MASK)
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """Check the written keys against π's and η's in_keys once, and rebuild the shift."""
-        k, pi, eta = self.tensor_keys, self.low_level, self.high_level
-        check_key_pairs("TVILoss", [
-            ("prev_action", k.prev_action, "low_level.prev_action_key", pi.prev_action_key),
-            ("prev_b", k.prev_b, "high_level.prev_b_key", eta.prev_b_key),
-            ("prev_z", k.prev_z, "high_level.prev_z_key", eta.prev_z_key),
-            ("option_steps", k.option_steps, "high_level.option_steps_key", eta.option_steps_key),
-        ])
-        q = self.variational
+    def _module_inputs(self) -> dict[str, tuple[str, NestedKey]]:
+        """The shifted inputs the loss writes, and the π/η keys that read them."""
+        pi, eta = self.low_level, self.high_level
+        return {
+            "prev_action": ("low_level.prev_action_key", pi.prev_action_key),
+            "prev_b": ("high_level.prev_b_key", eta.prev_b_key),
+            "prev_z": ("high_level.prev_z_key", eta.prev_z_key),
+            "option_steps": ("high_level.option_steps_key", eta.option_steps_key),
+        }
+
+    def _rebuild(self) -> None:
+        k, q = self.tensor_keys, self.variational
         self._previous = PreviousStepInputs(
-            pi.action_key, q.option_b_key, q.option_z_key, k.prev_action, k.prev_b, k.prev_z, k.option_steps
+            self.low_level.action_key, q.option_b_key, q.option_z_key, k.prev_action, k.prev_b, k.prev_z,
+            k.option_steps,
         )
 
     @property

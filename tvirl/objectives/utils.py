@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Iterable
 
 import torch
@@ -39,6 +40,37 @@ def check_key_pairs(loss_name: str, pairs: Iterable[tuple[str, NestedKey, str, N
                 f"{loss_name} key '{name}' is {loss_key!r} but {module_attr} is {module_key!r}; "
                 f"call loss.set_keys({name}={module_key!r}) or build the modules with matching keys"
             )
+
+
+class WritesModuleInputs:
+    """Mixin of a ``LossModule`` that writes some of its modules' inputs (e.g. the shifted
+    a_{t-1}, b_{t-1}, z_{t-1}): :meth:`_module_inputs` names them, ``loss key name ->
+    (module attribute, the module's key)``. :meth:`_adopt_module_keys` sets those loss keys to
+    the modules' keys; ``set_keys`` checks them once (a key the modules do not read is refused
+    and the previous keys are kept), then calls :meth:`_rebuild`."""
+
+    def _module_inputs(self) -> dict[str, tuple[str, NestedKey]]:
+        raise NotImplementedError
+
+    def _rebuild(self) -> None:
+        """Rebuild what depends on the keys (e.g. the ``PreviousStepInputs`` module)."""
+
+    def _adopt_module_keys(self, **own_keys: NestedKey) -> None:
+        self.set_keys(**own_keys, **{name: key for name, (_, key) in self._module_inputs().items()})
+
+    def set_keys(self, **kwargs) -> None:
+        before = dataclasses.replace(self.tensor_keys)
+        try:
+            super().set_keys(**kwargs)
+        except KeyError:
+            self._tensor_keys = before
+            raise
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        k = self.tensor_keys
+        pairs = [(name, getattr(k, name), attr, key) for name, (attr, key) in self._module_inputs().items()]
+        check_key_pairs(type(self).__name__, pairs)
+        self._rebuild()
 
 
 def check_module_keys(loss_name: str, variational, low_level, high_level=None) -> None:
