@@ -39,7 +39,9 @@ def test_defaults_are_the_recipes_and_the_papers_sizes():
     ({"z_dim": 0}, "z_dim must be an int >= 1"),
     ({"num_layers": 2.0}, "num_layers must be an int"),
     ({"estimator": "magic"}, "estimator must be one of"),
-    ({"low_level_scale": -1.0}, "low_level_scale"),
+    ({"low_level_scale": -1.0}, "low_level_scale must be a number > 0"),
+    ({"min_scale": "1e-3"}, "min_scale must be a number > 0, got '1e-3'"),
+    ({"low_level_phase": "yes"}, "low_level_phase must be a bool"),
 ])
 def test_from_dict_rejects_bad_values_by_name(change, message):
     with pytest.raises((ValueError, TypeError), match=message):
@@ -71,8 +73,10 @@ def test_old_checkpoints_convert_and_unknown_ones_say_how():
     config = model_config({"modules": {}, "config": {"model": old}})
     assert (config.hidden_size, config.num_layers, config.option_lengths) == (8, 1, OptionLengths(3, None))
     assert convert_legacy_model({"state_dim": 5, "action_dim": 3})["option_lengths"] == {"min": 12, "max": 16}
-    with pytest.raises(ValueError, match="convert_legacy_model"):
+    with pytest.raises(ValueError, match=r"unknown keys \['width'\].*convert_legacy_model maps"):
         model_config({"modules": {}, "config": {"model": {**old, "width": 3}}})
+    with pytest.raises(ValueError, match="another tvirl version"):
+        model_config({"modules": {}, "config": {"model": {**TVIModelConfig(5, 3).to_dict(), "exact_terms": 2}}})
     with pytest.raises(ValueError, match="not a TVI checkpoint"):
         model_config({"config": {}})
 

@@ -4,6 +4,10 @@ A checkpoint is a plain dict of tensors, state dicts, numbers, strings, lists an
 (configs are stored as plain containers, never pickled objects). It is written to a
 temporary file beside the target and moved into place with ``os.replace``, so a crash while
 saving leaves the previous checkpoint intact.
+
+A TVI run's checkpoint (``<run_dir>/checkpoint.pt``) also holds ``config["model"]``
+(``TVIModelConfig.to_dict()``) and ``config["dataset"]`` (name, request, root and fitted
+preprocessing of its data): :func:`load_tvi` is the one reader, for evaluation and downstream use.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 LEGACY_MODEL_NAMES = {"hidden": "hidden_size", "layers": "num_layers"}  # old make_tvi_modules kwargs
 
 
-def model_config(state: dict, path: str | Path = "checkpoint"):
+def model_config(state: dict, path: str | Path = "checkpoint") -> TVIModelConfig:
     """The :class:`~tvirl.modules.TVIModelConfig` a TVI checkpoint stores in ``config["model"]``.
 
     Checkpoints written before the config existed hold the keyword arguments of the old
@@ -61,13 +65,16 @@ def model_config(state: dict, path: str | Path = "checkpoint"):
     if "modules" not in state or "model" not in state.get("config", {}):
         raise ValueError(f"{path} is not a TVI checkpoint (expected 'modules' and config['model'])")
     model = dict(state["config"]["model"])
-    if "option_lengths" not in model:
+    legacy = "option_lengths" not in model
+    if legacy:
         model = convert_legacy_model(model)
     try:
         return TVIModelConfig.from_dict(model)
     except (TypeError, ValueError) as err:
-        raise ValueError(f"{path}: config['model'] is not a TVIModelConfig ({err}); rewrite it with "
-                         "tvirl.checkpoint.convert_legacy_model(old)") from err
+        how = ("it is neither TVIModelConfig.to_dict() nor the old make_tvi_modules kwargs that "
+               "tvirl.checkpoint.convert_legacy_model maps (hidden, layers, min_length, max_length): rename its "
+               "keys to TVIModelConfig's fields" if legacy else "was it written by another tvirl version?")
+        raise ValueError(f"{path}: config['model'] is not a TVIModelConfig ({err}); {how}") from err
 
 
 def convert_legacy_model(old: dict) -> dict:

@@ -59,10 +59,12 @@ class TVIModelConfig:
             _check_int(name, getattr(self, name), minimum=0)
         if not isinstance(self.option_lengths, OptionLengths):
             raise TypeError(f"TVIModelConfig.option_lengths must be an OptionLengths, got {self.option_lengths!r}")
-        if not self.min_scale > 0:
-            raise ValueError(f"TVIModelConfig.min_scale must be > 0, got {self.min_scale}")
-        if self.low_level_scale is not None and not self.low_level_scale > 0:
-            raise ValueError(f"TVIModelConfig.low_level_scale must be > 0 or None, got {self.low_level_scale}")
+        for name in ("low_level_prev_action", "low_level_memoryless", "low_level_phase"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"TVIModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        _check_positive("min_scale", self.min_scale)
+        if self.low_level_scale is not None:
+            _check_positive("low_level_scale", self.low_level_scale)
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"TVIModelConfig.estimator must be one of {list(ESTIMATORS)}, got {self.estimator!r}")
 
@@ -130,3 +132,8 @@ def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[st
 def _check_int(name: str, value: Any, minimum: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"TVIModelConfig.{name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_positive(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ValueError(f"TVIModelConfig.{name} must be a number > 0, got {value!r}")
