@@ -109,7 +109,8 @@ def run(cfg: DictConfig) -> None:
         save_checkpoint({"loss": loss.state_dict(), "policy": policy.state_dict(),
                          "actor_optim": actor_optim.state_dict(), "critic_optim": critic_optim.state_dict(),
                          "frames": frames, "updates": updates_done, "history": history, "rng": torch.get_rng_state(),
-                         "config": OmegaConf.to_container(cfg, resolve=True)}, state_path)
+                         "config": OmegaConf.to_container(cfg, resolve=True),
+                         "model": models.info["model"]}, state_path)  # TVIModelConfig.to_dict() of the actor
 
     def record(train: dict) -> None:
         history.append({"frames": frames, **train, **evaluator(actor)})

@@ -18,7 +18,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.checkpoint import load_tvi
 from tvirl.envs import RobosuiteEnv, collect_demos
-from tvirl.modules import HierarchicalPolicy
+from tvirl.modules import HierarchicalPolicy, TVIModelConfig
 from tvirl.rl import (
     PI_DELTA,
     DeterministicActor,
@@ -131,6 +131,7 @@ def test_resume_continues_with_buffer_and_step_count(tvi_run: Path, tmp_path: Pa
     assert [h["frames"] for h in metrics["history"]] == [0, 40, 80]
     state = torch.load(run_dir / "state.pt", weights_only=True)
     assert state["frames"] == 80
+    assert TVIModelConfig.from_dict(state["model"]).hidden_size == 16  # the actor's sizes (train=smoke)
     cfg = ddpg_config(run_dir, "method=flat_rl")
     buffer = make_replay_buffer(cfg, torch.device("cpu"))
     buffer.loads(run_dir / "replay_buffer")

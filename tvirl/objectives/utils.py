@@ -10,6 +10,10 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import Tensor, nn
 
+from tvirl.modules.high_level import HighLevelPolicy
+from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.variational import VariationalNetwork
+
 
 def external_in_keys(modules: Iterable[TensorDictModuleBase], produced: Iterable[NestedKey] = ()) -> list:
     """Keys the modules read that none of them (nor ``produced``) writes: a loss's ``in_keys``."""
@@ -73,7 +77,12 @@ class WritesModuleInputs:
         self._rebuild()
 
 
-def check_module_keys(loss_name: str, variational, low_level, high_level=None) -> None:
+def check_module_keys(
+    loss_name: str,
+    variational: VariationalNetwork,
+    low_level: LowLevelPolicy,
+    high_level: HighLevelPolicy | None = None,
+) -> None:
     """Raise a KeyError naming both sides when q, π (and η) disagree on a key one writes and
     another reads: q encodes the observation and π's action, η and π read q's samples."""
     q, pi, eta = variational, low_level, high_level

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from tvirl.checkpoint import load_tvi
-from tvirl.data.storage import DemonstrationDataset, load_dataset
+from tvirl.data.storage import DemonstrationDataset
 from tvirl.modules import HighLevelPolicy, LowLevelPolicy, TVIModelConfig
 from tvirl.rl.actors import PI_DELTA
 from tvirl.rl.normalization import JointSpaceMap
