@@ -17,13 +17,14 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from tvirl.modules import make_segmental_modules, make_tvi_modules  # noqa: E402
+from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules  # noqa: E402
 from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss  # noqa: E402
 
 
@@ -59,7 +60,7 @@ def time_updates(loss, batch: TensorDict, repeats: int, warmup: int) -> list[flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--hidden", type=int, default=128)
+    parser.add_argument("--hidden", type=int, default=128, help="REINFORCE's sizes (default: the paper's)")
     parser.add_argument("--layers", type=int, default=8)
     parser.add_argument("--z-dim", type=int, default=64)
     parser.add_argument("--state-dim", type=int, default=16)
@@ -69,18 +70,20 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--precision", choices=["fp32", "bf16", "both"], default="both")
-    parser.add_argument("--exact-sizes", type=int, nargs=3, default=(64, 1, 16), metavar=("HIDDEN", "LAYERS", "Z"),
-                        help="the exact estimator's sizes (the recipe's defaults)")
-    parser.add_argument("--option-length", type=int, nargs=2, default=(10, 26))
+    parser.add_argument("--exact-sizes", type=int, nargs=3, metavar=("HIDDEN", "LAYERS", "Z"),
+                        default=(TVIModelConfig.hidden_size, TVIModelConfig.num_layers, TVIModelConfig.z_dim),
+                        help="the exact estimator's sizes (default: the recipe's, TVIModelConfig's)")
     parser.add_argument("--num-samples", type=int, default=1,
                         help="segmentations per trajectory (>1: leave-one-out baseline, as the recipe's default 2)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
-    q, pi, eta = make_tvi_modules(
-        args.state_dim, args.state_dim, hidden=args.hidden, layers=args.layers, z_dim=args.z_dim
-    )
+    # options of 12 to 16 steps, the authors' duration prior (the timed comparison with their code)
+    q, pi, eta = make_tvi_modules(TVIModelConfig(
+        args.state_dim, args.state_dim, hidden_size=args.hidden, num_layers=args.layers, z_dim=args.z_dim,
+        option_lengths=OptionLengths(12, 16), estimator="reinforce",
+    ))
     q, pi, eta = q.to(device), pi.to(device), eta.to(device)
     batch = make_batch(args.batch, *args.lengths, args.state_dim, device)
     steps = int(batch.get(("collector", "mask")).sum())
@@ -91,15 +94,13 @@ def main() -> None:
         f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')} cpu_load_1min={os.getloadavg()[0]:.1f}"
     )
     hidden, layers, z_dim = args.exact_sizes
-    posterior, eta_exact = make_segmental_modules(
-        args.state_dim, args.state_dim, action_rms=0.05, hidden_size=hidden, num_layers=layers, z_dim=z_dim,
-        min_length=args.option_length[0], max_length=args.option_length[1])
-    q_small, pi_small, eta_small = make_tvi_modules(args.state_dim, args.state_dim, hidden=hidden, layers=layers,
-                                                    z_dim=z_dim, min_length=args.option_length[0],
-                                                    max_length=args.option_length[1])
+    small = TVIModelConfig(args.state_dim, args.state_dim, hidden_size=hidden, num_layers=layers, z_dim=z_dim,
+                           action_rms=0.05)  # the recipe's option lengths
+    posterior, _, eta_exact = make_tvi_modules(small)
+    q_small, pi_small, eta_small = make_tvi_modules(dataclasses.replace(small, estimator="reinforce"))
     rates = {}
     for name, loss in (
-        (f"exact_update [{layers}x{hidden}, z {z_dim}, lengths {tuple(args.option_length)}]",
+        (f"exact_update [{layers}x{hidden}, z {z_dim}, lengths ({small.option_lengths.min}, {small.option_lengths.max})]",
          SegmentalTVILoss(posterior.to(device), eta_exact.to(device))),
         (f"reinforce_joint_update [{layers}x{hidden}, z {z_dim}]",
          TVILoss(q_small.to(device), pi_small.to(device), eta_small.to(device))),

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.data import contract as C
-from tvirl.modules import high_level_rollout, make_segmental_modules, segment_rollout
+from tvirl.modules import OptionLengths, TVIModelConfig, high_level_rollout, make_segmental_modules, segment_rollout
 from tvirl.modules.segmental import legendre_increments
 from tvirl.modules.semi_markov import log_partition
 from tvirl.objectives import SegmentalTVILoss
@@ -26,10 +26,19 @@ def batch_of(states: torch.Tensor, lengths: list[int]) -> TensorDict:
                        C.NEXT: {C.OBSERVATION: states[:, 1:] * mask.unsqueeze(-1)}}, batch_size=[B, T])
 
 
+def segmental(lengths: tuple[int, int], **kw):
+    """(posterior, η) of a 2-D segmental model with the given option lengths."""
+    return make_segmental_modules(TVIModelConfig(2, 2, option_lengths=OptionLengths(*lengths), **kw))
+
+
 def tiny_model(**kw):
-    args = dict(action_rms=0.1, hidden_size=16, num_layers=1, z_dim=4, min_length=3, max_length=6,
-                basis_degree=3, high_level_hidden_size=16, high_level_num_layers=1)
-    return make_segmental_modules(2, 2, **{**args, **kw})
+    return segmental((3, 6), **{**dict(action_rms=0.1, hidden_size=16, z_dim=4, basis_degree=3), **kw})
+
+
+def test_the_option_length_reaches_the_posterior_decoder_and_eta_from_the_config_alone():
+    posterior, eta = tiny_model()
+    assert (posterior.min_length, posterior.max_length, posterior.decoder.horizon) == (3, 6, 6)
+    assert eta.option_lengths == OptionLengths(3, 6)
 
 
 def test_legendre_increments_integrate_to_the_polynomials():
@@ -120,8 +129,7 @@ def toy_trajectories(n: int, seed: int) -> tuple[torch.Tensor, list[list[int]]]:
 
 def test_training_on_a_toy_problem_finds_the_boundaries():
     torch.manual_seed(0)
-    posterior, _ = make_segmental_modules(2, 2, action_rms=0.3, hidden_size=32, num_layers=1, z_dim=4,
-                                          min_length=4, max_length=12, basis_degree=2)
+    posterior, _ = segmental((4, 12), action_rms=0.3, hidden_size=32, z_dim=4, basis_degree=2)
     states, _ = toy_trajectories(64, 0)
     train = batch_of(states, [24] * 64)
     loss = SegmentalTVILoss(posterior)
@@ -147,8 +155,8 @@ def test_high_level_cloning_recovers_a_fixed_segmentation():
     """η, behaviour-cloned on a fixed segmentation (options every 5 steps, z by position),
     reproduces its starts and codes in its own rollout."""
     torch.manual_seed(0)
-    posterior, eta = make_segmental_modules(2, 2, action_rms=0.1, hidden_size=32, num_layers=1, z_dim=2,
-                                            min_length=4, max_length=8, basis_degree=2)
+    posterior, eta = segmental((4, 8), action_rms=0.1, hidden_size=32, z_dim=2, basis_degree=2,
+                               high_level_hidden_size=64)
     B, T = 4, 20
     starts = (torch.arange(T) % 5 == 0).expand(B, T)
     z = torch.stack([torch.tensor([1.0, -1.0]), torch.tensor([-1.0, 1.0])])[(torch.arange(T) // 5) % 2]

@@ -7,22 +7,23 @@ defaults:
   - preset: null             # conf/preset/<name>.yaml: paper | csl
   - train: default           # last: train=smoke shrinks whatever the preset chose
 
-model:
-  estimator: exact           # exact: option boundaries marginalised by a semi-Markov DP (default);
-                             # reinforce: b sampled from q, REINFORCE (the paper's)
-  hidden_size: 64            # LSTM units of q (and eta, unless high_level_* say otherwise)
-  num_layers: 1
-  z_dim: 16
-  min_scale: 1.0e-3          # floor of the softplus scales of q and eta
-  option_length: [10, 26]    # [min, max] option length in stored steps; a data config may set its own
-  # exact estimator only
-  basis_degree: 6            # pi: Legendre polynomials in the option's phase per action dim
-  high_level_hidden_size: null  # eta's LSTM (null: hidden_size / num_layers)
+model:                       # tvirl.modules.TVIModelConfig; null = its default (the one place defaults live)
+  estimator: null            # exact (default): option boundaries marginalised by a semi-Markov DP;
+                             # reinforce: b sampled from q, REINFORCE (the paper's; preset=paper)
+  hidden_size: null          # LSTM units of q (and eta) (default 64; paper: 128)
+  num_layers: null           # default 1 (paper: 8)
+  z_dim: null                # default 16 (paper: 64)
+  min_scale: null            # floor of the softplus scales of q and eta (and the reinforce pi) (default 1e-3)
+  option_length: null        # [min, max] option length in stored steps (default [10, 26]); a data config may set its own
+  # exact estimator only (beta and the option cost are loss.kl_weight and loss.option_cost)
+  basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 6)
+  learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
+  high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)
   high_level_num_layers: null
   # reinforce estimator only (pi is a causal LSTM over (s, a_{t-1}, z))
-  low_level_prev_action: true  # feed a_{t-1} to pi (the paper's); false makes pi lean on z
-  low_level_memoryless: false  # true: pi(a_t | s_t, z_t) without history (z must carry the motion)
-  low_level_phase: false     # true: pi also reads the option phase (steps since the option began)
+  low_level_prev_action: null  # feed a_{t-1} to pi (default true, the paper's); false makes pi lean on z
+  low_level_memoryless: null   # true: pi(a_t | s_t, z_t) without history (z must carry the motion)
+  low_level_phase: null      # true: pi also reads the option phase (steps since the option began)
   low_level_scale: null      # a fixed action scale for pi (null: learned, softplus + min_scale)
 loss:
   kl_weight: 1.0             # beta on KL(q(z | option) || N(0, I)): 1 pays each option's code in full

@@ -24,7 +24,7 @@ from tvirl.baselines.tvi_adapter import PolicyRollout
 from tvirl.data.contract import SourceData, Trajectory
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset
-from tvirl.modules import LowLevelPolicy, VariationalNetwork
+from tvirl.modules import LowLevelPolicy, OptionLengths, TVIModelConfig, VariationalNetwork
 from tvirl.objectives.flat_vae import FlatVAELoss
 
 
@@ -32,8 +32,8 @@ class FlatVAE(PolicyRollout):
     """LSTM VAE with a single z per trajectory (the paper's flat VAE baseline).
 
     Args:
-        hidden, layers, z_dim: network sizes (paper: 128, 8, 64, as for TVI).
-        min_scale: floor of the Normal scales of z and actions (as in ``make_tvi_modules``).
+        hidden, layers, z_dim, min_scale: network sizes and the floor of the Normal scales;
+            defaults: :class:`~tvirl.modules.TVIModelConfig`'s (TVI's).
         kl_weight: β of the KL term (per valid step, as in :class:`SkillVAELoss`).
         lr, grad_clip: Adam step size and gradient-norm clip.
         batch_size: trajectories per update.
@@ -48,10 +48,10 @@ class FlatVAE(PolicyRollout):
     def __init__(
         self,
         *,
-        hidden: int = 128,
-        layers: int = 8,
-        z_dim: int = 64,
-        min_scale: float = 1e-3,
+        hidden: int = TVIModelConfig.hidden_size,
+        layers: int = TVIModelConfig.num_layers,
+        z_dim: int = TVIModelConfig.z_dim,
+        min_scale: float = TVIModelConfig.min_scale,
         kl_weight: float = 0.01,
         lr: float = 1e-3,
         grad_clip: float | None = 10.0,
@@ -73,7 +73,7 @@ class FlatVAE(PolicyRollout):
         """Fresh encoder, decoder and loss for ``state_dim``-dim states (actions: differences)."""
         torch.manual_seed(self.seed)
         sizes = dict(hidden_size=self.hidden, num_layers=self.layers, z_dim=self.z_dim, min_scale=self.min_scale)
-        self.variational = VariationalNetwork(state_dim, state_dim, **sizes, min_length=1, max_length=None).to(self.device)
+        self.variational = VariationalNetwork(state_dim, state_dim, **sizes, option_lengths=OptionLengths(1, None)).to(self.device)
         self.low_level = LowLevelPolicy(state_dim, state_dim, **sizes).to(self.device)
         self.loss = FlatVAELoss(self.variational, self.low_level, kl_weight=self.kl_weight)
         self.state_dim_ = state_dim

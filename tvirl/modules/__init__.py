@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import inspect
+
+from tensordict.utils import NestedKey
+
 from tvirl.modules import keys
+from tvirl.modules.config import ESTIMATORS, TVIModelConfig, model_config_from_hydra
 from tvirl.modules.distributions import ConstrainedBernoulli, DiagonalNormal, OptionNormal, OptionTermination
 from tvirl.modules.hierarchical import CarryOptionState, HierarchicalPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules.high_level import HighLevelPolicy
@@ -10,6 +15,7 @@ from tvirl.modules.low_level import LowLevelPolicy, open_loop_rollout
 from tvirl.modules.options import (
     EpsilonSchedule,
     LinearSchedule,
+    OptionLengths,
     WarmupSchedule,
     constrained_starts,
     hold,
@@ -31,116 +37,66 @@ from tvirl.modules.variational import VariationalNetwork
 
 
 def make_tvi_modules(
-    state_dim: int,
-    action_dim: int,
-    *,
-    hidden: int = 128,
-    layers: int = 8,
-    z_dim: int = 64,
-    context_dim: int = 0,
-    num_tasks: int = 0,
-    task_embedding_dim: int = 16,
-    min_length: int = 12,
-    max_length: int | None = 16,
-    epsilon: float = 0.0,
-    min_scale: float = 1e-3,
-    low_level_prev_action: bool = True,
-    low_level_memoryless: bool = False,
-    low_level_phase: bool = False,
-    low_level_scale: float | None = None,
-    **key_overrides,
-) -> tuple[VariationalNetwork, LowLevelPolicy, HighLevelPolicy]:
-    """Build (q, π, η) with the paper's sizes by default (8-layer LSTMs, 128 units, z of 64).
+    config: TVIModelConfig, *, epsilon: float = 0.0, **key_overrides: NestedKey
+) -> tuple[VariationalNetwork | SegmentalPosterior, LowLevelPolicy | SegmentDecoder, HighLevelPolicy]:
+    """Build (q, π, η) from ``config``: q and η share ``config.option_lengths``.
 
-    ``low_level_prev_action=False`` drops a_{t-1} from π's inputs, ``low_level_memoryless=True``
-    its history, ``low_level_phase=True`` adds the option phase (steps since the option began,
-    over ``max_length`` or ``2 * min_length``) and ``low_level_scale=σ`` fixes π's action scale
-    (see :class:`LowLevelPolicy`).
+    ``estimator="exact"``: q is the :class:`SegmentalPosterior` and π its :class:`SegmentDecoder`
+    (see :func:`make_segmental_modules`). ``"reinforce"``: the paper's networks, π's option
+    phase (``config.low_level_phase``) divided by the upper length bound.
 
-    ``key_overrides`` renames tensordict keys: ``observation_key``, ``action_key``,
+    ``epsilon`` is q's initial exploration (a training schedule sets it later).
+    ``key_overrides`` renames tensordict keys (``observation_key``, ``action_key``,
     ``mask_key``, ``task_key``, ``context_key``, ``prev_action_key``, ``option_b_key``,
-    ``option_z_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``; each is passed to
-    the modules that read or write it.
+    ``option_z_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``): each goes to every
+    module whose constructor takes it, so the modules agree and the losses read them from there.
     """
-    known = {
-        "observation_key",
-        "action_key",
-        "mask_key",
-        "task_key",
-        "context_key",
-        "prev_action_key",
-        "option_b_key",
-        "option_z_key",
-        "prev_b_key",
-        "prev_z_key",
-        "option_steps_key",
-    }
-    unknown = set(key_overrides) - known
+    if not isinstance(config, TVIModelConfig):
+        raise TypeError(f"make_tvi_modules takes a TVIModelConfig, got {type(config).__name__}")
+    if config.estimator == "exact":
+        posterior, eta = make_segmental_modules(config, **key_overrides)
+        return posterior, posterior.decoder, eta
+    modules = (VariationalNetwork, LowLevelPolicy, HighLevelPolicy)
+    accepted = [{name for name in inspect.signature(m).parameters if name.endswith("_key")} for m in modules]
+    unknown = set(key_overrides) - set().union(*accepted)
     if unknown:
         raise TypeError(
-            f"make_tvi_modules got unknown key arguments {sorted(unknown)}; expected some of {sorted(known)}"
+            f"make_tvi_modules got unknown key arguments {sorted(unknown)}; "
+            f"expected some of {sorted(set().union(*accepted))}"
         )
-
-    def pick(*names: str) -> dict:
-        return {n: key_overrides[n] for n in names if n in key_overrides}
-
-    sizes = dict(hidden_size=hidden, num_layers=layers, z_dim=z_dim, min_scale=min_scale)
-    lengths = dict(min_length=min_length, max_length=max_length)
+    q_keys, pi_keys, eta_keys = ({k: v for k, v in key_overrides.items() if k in names} for names in accepted)
+    c = config
+    sizes = dict(hidden_size=c.hidden_size, num_layers=c.num_layers, z_dim=c.z_dim, min_scale=c.min_scale)
     q = VariationalNetwork(
-        state_dim,
-        action_dim,
+        c.state_dim,
+        c.action_dim,
         **sizes,
-        **lengths,
+        option_lengths=c.option_lengths,
         epsilon=epsilon,
-        **pick("observation_key", "action_key", "mask_key", "option_b_key", "option_z_key"),
+        **q_keys,
     )
     pi = LowLevelPolicy(
-        state_dim,
-        action_dim,
+        c.state_dim,
+        c.action_dim,
         **sizes,
-        use_prev_action=low_level_prev_action,
-        memoryless=low_level_memoryless,
-        use_phase=low_level_phase,
-        phase_horizon=max_length or 2 * min_length,
-        action_scale=low_level_scale,
-        **pick("observation_key", "action_key", "prev_action_key", "option_z_key", "option_b_key", "option_steps_key"),
+        use_prev_action=c.low_level_prev_action,
+        memoryless=c.low_level_memoryless,
+        use_phase=c.low_level_phase,
+        phase_horizon=c.option_lengths.upper,
+        action_scale=c.low_level_scale,
+        **pi_keys,
     )
     eta = HighLevelPolicy(
-        state_dim,
-        action_dim,
+        c.state_dim,
+        c.action_dim,
         **sizes,
-        **lengths,
-        context_dim=context_dim,
-        num_tasks=num_tasks,
-        task_embedding_dim=task_embedding_dim,
-        **pick(
-            "observation_key",
-            "prev_action_key",
-            "prev_z_key",
-            "prev_b_key",
-            "option_steps_key",
-            "option_b_key",
-            "option_z_key",
-            "task_key",
-            "context_key",
-        ),
+        option_lengths=c.option_lengths,
+        context_dim=c.context_dim,
+        num_tasks=c.num_tasks,
+        task_embedding_dim=c.task_embedding_dim,
+        **eta_keys,
     )
     return q, pi, eta
-
-
-def build_tvi_modules(model: dict) -> tuple:
-    """(q, π, η) from a stored model config: ``estimator`` (``"exact"``, or ``"reinforce"`` when
-    absent, as in checkpoints written before the exact estimator) and the build arguments of
-    :func:`make_segmental_modules` or :func:`make_tvi_modules`. For ``exact``, q is the
-    :class:`SegmentalPosterior` and π its :class:`SegmentDecoder`."""
-    kwargs = {k: v for k, v in model.items() if k != "estimator"}
-    estimator = model.get("estimator", "reinforce")
-    if estimator == "exact":
-        posterior, eta = make_segmental_modules(**kwargs)
-        return posterior, posterior.decoder, eta
-    if estimator != "reinforce":
-        raise ValueError(f"unknown estimator {estimator!r} in the model config (expected 'exact' or 'reinforce')")
-    return make_tvi_modules(**kwargs)
 
 
 __all__ = [
@@ -148,11 +104,13 @@ __all__ = [
     "CarryOptionState",
     "ConstrainedBernoulli",
     "DiagonalNormal",
+    "ESTIMATORS",
     "EpsilonSchedule",
     "HierarchicalPolicy",
     "HighLevelPolicy",
     "LinearSchedule",
     "LowLevelPolicy",
+    "OptionLengths",
     "OptionNormal",
     "OptionTermination",
     "PreviousStepInputs",
@@ -161,15 +119,16 @@ __all__ = [
     "SegmentalPosterior",
     "SpanEncoder",
     "SplitHead",
+    "TVIModelConfig",
     "VariationalNetwork",
     "WarmupSchedule",
-    "build_tvi_modules",
     "constrained_starts",
     "hold",
     "keys",
     "high_level_rollout",
     "make_segmental_modules",
     "make_tvi_modules",
+    "model_config_from_hydra",
     "open_loop_rollout",
     "option_index",
     "segment_rollout",

@@ -24,6 +24,8 @@ from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.modules import recurrent_mode
 
+from tvirl.data.contract import MASK
+
 
 def concat_inputs(tensordict: TensorDictBase, keys: Sequence[NestedKey]) -> torch.Tensor:
     """Concatenate entries along the feature dim; entries without one (b, counters) become
@@ -79,8 +81,8 @@ class RecurrentCore(TensorDictModuleBase):
         out_key: NestedKey,
         hidden_keys: tuple[NestedKey, NestedKey],
         *,
-        hidden_size: int = 128,
-        num_layers: int = 8,
+        hidden_size: int,
+        num_layers: int,
         memoryless: bool = False,
     ) -> None:
         super().__init__()
@@ -162,9 +164,9 @@ class BidirectionalEncoder(TensorDictModuleBase):
         input_size: int,
         out_key: NestedKey,
         *,
-        hidden_size: int = 128,
-        num_layers: int = 8,
-        mask_key: NestedKey | None = ("collector", "mask"),
+        hidden_size: int,
+        num_layers: int,
+        mask_key: NestedKey | None = MASK,
     ) -> None:
         super().__init__()
         self.input_keys = list(in_keys)
@@ -196,7 +198,7 @@ class SplitHead(nn.Module):
     ``"loc"`` parts are returned as is, ``"scale"`` parts go through softplus + ``min_scale``.
     Always computed in float32."""
 
-    def __init__(self, in_features: int, parts: Sequence[tuple[str, int]], min_scale: float = 1e-3) -> None:
+    def __init__(self, in_features: int, parts: Sequence[tuple[str, int]], min_scale: float) -> None:
         super().__init__()
         self.kinds = [kind for kind, _ in parts]
         self.sizes = [size for _, size in parts]

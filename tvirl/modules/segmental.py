@@ -29,6 +29,7 @@ from torchrl.modules import set_recurrent_mode
 
 from tvirl.modules import keys as K
 from tvirl.modules._common import external_in_keys
+from tvirl.modules.config import TVIModelConfig
 from tvirl.modules.options import hold
 from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.recurrent import BidirectionalEncoder
@@ -309,45 +310,37 @@ def segment_rollout(decoder: SegmentDecoder, start: torch.Tensor, option_b: torc
     return torch.stack(states, 1)
 
 
-def make_segmental_modules(
-    state_dim: int,
-    action_dim: int,
-    *,
-    action_rms: float,
-    hidden_size: int = 64,
-    num_layers: int = 1,
-    z_dim: int = 16,
-    min_length: int = 10,
-    max_length: int = 26,
-    basis_degree: int = 6,
-    kl_weight: float = 1.0,
-    option_cost: float = 0.0,
-    learn_durations: bool = False,
-    high_level_hidden_size: int = 64,
-    high_level_num_layers: int = 1,
-    context_dim: int = 0,
-    num_tasks: int = 0,
-    task_embedding_dim: int = 16,
-    min_scale: float = 1e-3,
-) -> tuple[SegmentalPosterior, HighLevelPolicy]:
-    """Build the segmental model (q's span encoder and π's decoder, in one posterior) and η.
+def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -> tuple[SegmentalPosterior, HighLevelPolicy]:
+    """Build the exact estimator's model from its config: the segmental posterior (q's span
+    encoder and π's segment decoder, scored together) and η (which also reads the option's age).
 
-    ``action_rms`` (the training actions' root-mean-square std over dims) sets π's initial
-    action scale and its floor (10⁻³ of it), so the likelihood has the data's units.
+    ``config.action_rms`` (the training actions' RMS std over dims) sets π's initial action scale
+    and its floor (10⁻³ of it), so the likelihood has the data's units. ``key_overrides``:
+    ``observation_key``, ``action_key``, ``mask_key``, ``option_b_key``, ``option_z_key`` (q and η)
+    and η's own keys (``prev_action_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``,
+    ``task_key``, ``context_key``).
     """
-    if action_rms <= 0:
-        raise ValueError(f"action_rms must be > 0 (the data's action spread), got {action_rms}")
-    encoder = SpanEncoder(state_dim, action_dim, z_dim, hidden_size=hidden_size, num_layers=num_layers,
-                          min_scale=min_scale)
-    decoder = SegmentDecoder(state_dim, action_dim, z_dim, max_length, hidden_size=hidden_size,
-                             degree=basis_degree, init_scale=action_rms, floor=1e-3 * action_rms)
-    posterior = SegmentalPosterior(encoder, decoder, min_length=min_length, max_length=max_length,
-                                   kl_weight=kl_weight, option_cost=option_cost, learn_durations=learn_durations)
-    eta = HighLevelPolicy(state_dim, action_dim, hidden_size=high_level_hidden_size,
-                          num_layers=high_level_num_layers, z_dim=z_dim, context_dim=context_dim,
-                          num_tasks=num_tasks, task_embedding_dim=task_embedding_dim,
-                          min_length=min_length, max_length=max_length, min_scale=min_scale,
-                          read_option_steps=True)
+    c, lengths = config, config.option_lengths
+    q_names = ("observation_key", "action_key", "mask_key", "option_b_key", "option_z_key")
+    eta_names = ("observation_key", "prev_action_key", "prev_b_key", "prev_z_key", "option_steps_key",
+                 "option_b_key", "option_z_key", "task_key", "context_key")
+    unknown = set(key_overrides) - set(q_names) - set(eta_names)
+    if unknown:
+        raise TypeError(f"make_segmental_modules got unknown key arguments {sorted(unknown)}")
+    q_keys = {k: v for k, v in key_overrides.items() if k in q_names}
+    encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size, num_layers=c.num_layers,
+                          min_scale=c.min_scale,
+                          **{k: v for k, v in q_keys.items() if k in ("observation_key", "action_key", "mask_key")})
+    decoder = SegmentDecoder(c.state_dim, c.action_dim, c.z_dim, lengths.max, hidden_size=c.hidden_size,
+                             degree=c.basis_degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms)
+    posterior = SegmentalPosterior(encoder, decoder, min_length=lengths.min, max_length=lengths.max,
+                                   kl_weight=c.kl_weight, option_cost=c.option_cost,
+                                   learn_durations=c.learn_durations, **q_keys)
+    eta = HighLevelPolicy(c.state_dim, c.action_dim, hidden_size=c.high_level_hidden_size or c.hidden_size,
+                          num_layers=c.high_level_num_layers or c.num_layers, z_dim=c.z_dim,
+                          option_lengths=lengths, min_scale=c.min_scale, context_dim=c.context_dim,
+                          num_tasks=c.num_tasks, task_embedding_dim=c.task_embedding_dim, read_option_steps=True,
+                          **{k: v for k, v in key_overrides.items() if k in eta_names})
     return posterior, eta
 
 
@@ -362,7 +355,7 @@ def high_level_rollout(high_level: HighLevelPolicy, decoder: SegmentDecoder,
     :class:`~tvirl.modules.CarryOptionState` does.
     """
     eta, (B, T) = high_level, batch.shape
-    obs_key, prev_action_key = eta.core.input_keys[:2]
+    obs_key, prev_action_key = eta.core.input_keys[:2]  # η's s_t and a_{t-1}
     carried = {eta.option_b_key, eta.option_z_key, obs_key, prev_action_key, eta.prev_z_key, eta.prev_b_key,
                eta.option_steps_key}
     given = [key for key in external_in_keys([eta]) if key not in carried and key in batch.keys(True)]

@@ -30,7 +30,7 @@ from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.options import hold
 from tvirl.modules.segmental import SegmentalPosterior
 from tvirl.modules.semi_markov import NEG, log_partition, viterbi
-from tvirl.objectives.utils import external_in_keys, masked_sum
+from tvirl.objectives.utils import external_in_keys, masked_mean
 
 
 class SegmentalTVILoss(LossModule):
@@ -71,15 +71,10 @@ class SegmentalTVILoss(LossModule):
         super().__init__()
         self.posterior, self.high_level = posterior, high_level
         if high_level is not None:
-            if (high_level.min_length, high_level.max_length) != (posterior.min_length, posterior.max_length):
-                raise ValueError(
-                    f"η's option-length bounds {high_level.min_length}/{high_level.max_length} differ from the "
-                    f"posterior's {posterior.min_length}/{posterior.max_length}: build both from one config"
-                )
             self._previous = PreviousStepInputs(
                 posterior.action_key, high_level.option_b_key, high_level.option_z_key,
-                option_steps_key=high_level.option_steps_key, prev_b_key=high_level.prev_b_key,
-                prev_z_key=high_level.prev_z_key,
+                prev_action_key=high_level.core.input_keys[1], prev_b_key=high_level.prev_b_key,
+                prev_z_key=high_level.prev_z_key, option_steps_key=high_level.option_steps_key,
             )
         if posterior.mask_key != self.tensor_keys.mask:
             self.set_keys(mask=posterior.mask_key)
@@ -149,4 +144,4 @@ class SegmentalTVILoss(LossModule):
         td = self._previous(td)
         with set_recurrent_mode(True):
             lp_b, lp_z = eta.log_probs(td)
-        return -masked_sum(lp_b + lp_z, mask) / mask.sum().clamp_min(1)
+        return -masked_mean(lp_b + lp_z, mask)

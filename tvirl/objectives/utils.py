@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Iterable
 
 import torch
@@ -9,6 +10,9 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from tvirl.modules._common import external_in_keys  # noqa: F401  (re-exported for the losses)
+from tvirl.modules.high_level import HighLevelPolicy
+from tvirl.modules.low_level import LowLevelPolicy
+from tvirl.modules.variational import VariationalNetwork
 
 
 def _autocast(device: torch.device | None, dtype: torch.dtype | None) -> torch.autocast:
@@ -30,19 +34,87 @@ def check_key_pairs(loss_name: str, pairs: Iterable[tuple[str, NestedKey, str, N
             )
 
 
-def phase_key_pairs(keys, low_level) -> list[tuple[str, NestedKey, str, NestedKey]]:
-    """The (option_b, option_steps) key pairs a loss must check when π reads the option phase."""
-    if not low_level.use_phase:
-        return []
-    return [
-        ("option_b", keys.option_b, "low_level.option_b_key", low_level.option_b_key),
-        ("option_steps", keys.option_steps, "low_level.option_steps_key", low_level.option_steps_key),
+class WritesModuleInputs:
+    """Mixin of a ``LossModule`` that writes some of its modules' inputs (e.g. the shifted
+    a_{t-1}, b_{t-1}, z_{t-1}): :meth:`_module_inputs` names them, ``loss key name ->
+    (module attribute, the module's key)``. :meth:`_adopt_module_keys` sets those loss keys to
+    the modules' keys; ``set_keys`` checks them once (a key the modules do not read is refused
+    and the previous keys are kept), then calls :meth:`_rebuild`."""
+
+    def _module_inputs(self) -> dict[str, tuple[str, NestedKey]]:
+        raise NotImplementedError
+
+    def _rebuild(self) -> None:
+        """Rebuild what depends on the keys (e.g. the ``PreviousStepInputs`` module)."""
+
+    def _adopt_module_keys(self, **own_keys: NestedKey) -> None:
+        self.set_keys(**own_keys, **{name: key for name, (_, key) in self._module_inputs().items()})
+
+    def set_keys(self, **kwargs) -> None:
+        before = dataclasses.replace(self.tensor_keys)
+        try:
+            super().set_keys(**kwargs)
+        except KeyError:
+            self._tensor_keys = before
+            raise
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        k = self.tensor_keys
+        pairs = [(name, getattr(k, name), attr, key) for name, (attr, key) in self._module_inputs().items()]
+        check_key_pairs(type(self).__name__, pairs)
+        self._rebuild()
+
+
+def check_module_keys(
+    loss_name: str,
+    variational: VariationalNetwork,
+    low_level: LowLevelPolicy,
+    high_level: HighLevelPolicy | None = None,
+) -> None:
+    """Raise a KeyError naming both sides when q, π (and η) disagree on a key one writes and
+    another reads: q encodes the observation and π's action, η and π read q's samples."""
+    q, pi, eta = variational, low_level, high_level
+    pairs = [
+        ("variational.encoder.input_keys[0]", q.encoder.input_keys[0], "low_level.observation_key", pi.observation_key),
+        ("variational.encoder.input_keys[1]", q.encoder.input_keys[1], "low_level.action_key", pi.action_key),
+        ("variational.option_z_key", q.option_z_key, "low_level.option_z_key", pi.option_z_key),
     ]
+    if eta is not None:
+        pairs += [
+            ("variational.encoder.input_keys[0]", q.encoder.input_keys[0], "high_level.observation_key",
+             eta.observation_key),
+            ("variational.option_b_key", q.option_b_key, "high_level.option_b_key", eta.option_b_key),
+            ("variational.option_z_key", q.option_z_key, "high_level.option_z_key", eta.option_z_key),
+        ]
+        if pi.use_phase:
+            pairs += [
+                ("variational.option_b_key", q.option_b_key, "low_level.option_b_key", pi.option_b_key),
+                ("high_level.option_steps_key", eta.option_steps_key, "low_level.option_steps_key",
+                 pi.option_steps_key),
+            ]
+    for left, left_key, right, right_key in pairs:
+        if left_key != right_key:
+            raise KeyError(f"{loss_name}: {left} is {left_key!r} but {right} is {right_key!r}; build the "
+                           "modules with matching keys (make_tvi_modules renames each key in every module)")
 
 
-def masked_sum(value: Tensor, mask: Tensor) -> Tensor:
-    """Sum of ``value`` over valid steps (``mask`` True), zeros elsewhere (NaN-safe)."""
-    return torch.where(mask, value, torch.zeros_like(value)).sum()
+def masked_sum(value: Tensor, mask: Tensor, dim: int | None = None) -> Tensor:
+    """Sum of ``value`` over valid steps (``mask`` True; trailing dims of ``value`` broadcast),
+    all of them or along ``dim``. ``torch.where``, not a product: a NaN or inf in a masked
+    step (padding) stays out."""
+    mask = mask.reshape(*mask.shape, *[1] * (value.dim() - mask.dim()))
+    kept = torch.where(mask, value, torch.zeros_like(value))
+    return kept.sum() if dim is None else kept.sum(dim)
+
+
+def masked_mean(value: Tensor, mask: Tensor, dim: int | None = None) -> Tensor:
+    """:func:`masked_sum` divided by the number of valid steps (at least 1): the per-step mean
+    every tvirl loss reports."""
+    if dim is None:
+        count = mask.sum()
+    else:  # ``dim`` counts in ``value``'s dims: align the mask first
+        count = mask.reshape(*mask.shape, *[1] * (value.dim() - mask.dim())).sum(dim)
+    return masked_sum(value, mask, dim) / count.clamp(min=1)
 
 
 def reinforce_loss(log_prob: Tensor, advantage: Tensor, normaliser: Tensor | float) -> Tensor:
@@ -86,9 +158,7 @@ class LearnedBaseline(nn.Module):
 
     def forward(self, features: Tensor, mask: Tensor) -> Tensor:
         """Predicted per-step return of each trajectory (``[B]``) from ``features`` [B, T, F]."""
-        m = mask.unsqueeze(-1).to(features.dtype)
-        pooled = (features.detach() * m).sum(-2) / m.sum(-2).clamp(min=1)
-        return self.net(pooled).squeeze(-1)
+        return self.net(masked_mean(features.detach(), mask, dim=-2)).squeeze(-1)
 
 
 class LeaveOneOutBaseline(nn.Module):

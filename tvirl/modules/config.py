@@ -1,0 +1,180 @@
+"""TVIModelConfig: the one description of a TVI model (dims, sizes, option lengths, variants).
+
+Every model default lives here. The recipes build it once from Hydra
+(:func:`model_config_from_hydra`), :func:`tvirl.modules.make_tvi_modules` builds (q, π, η)
+from it and every checkpoint stores :meth:`TVIModelConfig.to_dict` (plain containers, so
+``torch.load(weights_only=True)`` reads it back). To add a setting, add a field with its
+default and, if it constrains others, a check in ``__post_init__``; :meth:`from_dict` picks it
+up and rejects keys it does not know.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from tvirl.modules.options import OptionLengths
+
+# How q's terminations get gradients: "exact" marginalises them by a semi-Markov DP
+# (SegmentalTVILoss, the default); "reinforce" samples them and uses the score function (TVILoss,
+# the paper's).
+ESTIMATORS = ("exact", "reinforce")
+
+
+@dataclass(frozen=True)
+class TVIModelConfig:
+    """What (q, π, η) are: the data's dims, the network sizes, the option-length bounds, the
+    π variant and the estimator of q's termination gradients.
+
+    Attributes:
+        state_dim, action_dim: s_t and a_t dims. context_dim: η's task-context dims (0: none).
+        num_tasks: η's task-id embedding table size (0: no task input); task_embedding_dim its width.
+        hidden_size, num_layers: every LSTM's width and depth (paper: 128, 8). z_dim: option dims
+            (paper: 64). The defaults are the exact estimator's (64, 1, 16); ``preset=paper`` sets the paper's.
+        min_scale: floor of the softplus scales of π, q and η.
+        option_lengths: bounds shared by q, η and π's phase (default [10, 26], what the recipes run).
+        low_level_prev_action / low_level_memoryless / low_level_phase / low_level_scale: the π
+            variant (see :class:`~tvirl.modules.LowLevelPolicy`: a_{t-1} input, no history, option
+            phase input, a fixed action scale instead of a learned one).
+        estimator: gradient estimator for q's discrete terminations, one of :data:`ESTIMATORS`.
+
+        The exact estimator's model (:func:`~tvirl.modules.make_segmental_modules`) also reads:
+        action_rms: the training actions' RMS std over dims (the data's units; required, set
+            from the dataset's statistics): π's initial action scale and its floor.
+        basis_degree: π's Legendre polynomials in the option's phase per action dim.
+        kl_weight, option_cost: β on KL(q(z | option) ‖ N(0, I)) and the extra nats per option,
+            both part of every option's score and so of the posterior over boundaries.
+        learn_durations: learn the duration prior log p(L) (else uniform over the allowed lengths).
+        high_level_hidden_size, high_level_num_layers: η's LSTM (None: hidden_size, num_layers).
+    """
+
+    state_dim: int
+    action_dim: int
+    context_dim: int = 0
+    num_tasks: int = 0
+    task_embedding_dim: int = 16
+    hidden_size: int = 64
+    num_layers: int = 1
+    z_dim: int = 16
+    min_scale: float = 1e-3
+    option_lengths: OptionLengths = field(default_factory=lambda: OptionLengths(10, 26))
+    low_level_prev_action: bool = True
+    low_level_memoryless: bool = False
+    low_level_phase: bool = False
+    low_level_scale: float | None = None
+    estimator: str = "exact"
+    action_rms: float | None = None
+    basis_degree: int = 6
+    kl_weight: float = 1.0
+    option_cost: float = 0.0
+    learn_durations: bool = False
+    high_level_hidden_size: int | None = None
+    high_level_num_layers: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("state_dim", "action_dim", "hidden_size", "num_layers", "z_dim", "task_embedding_dim"):
+            _check_int(name, getattr(self, name), minimum=1)
+        for name in ("context_dim", "num_tasks"):
+            _check_int(name, getattr(self, name), minimum=0)
+        if not isinstance(self.option_lengths, OptionLengths):
+            raise TypeError(f"TVIModelConfig.option_lengths must be an OptionLengths, got {self.option_lengths!r}")
+        for name in ("low_level_prev_action", "low_level_memoryless", "low_level_phase"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"TVIModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        _check_positive("min_scale", self.min_scale)
+        if self.low_level_scale is not None:
+            _check_positive("low_level_scale", self.low_level_scale)
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"TVIModelConfig.estimator must be one of {list(ESTIMATORS)}, got {self.estimator!r}")
+        _check_int("basis_degree", self.basis_degree, minimum=1)
+        for name in ("high_level_hidden_size", "high_level_num_layers"):
+            if getattr(self, name) is not None:
+                _check_int(name, getattr(self, name), minimum=1)
+        if self.kl_weight < 0 or self.option_cost < 0:
+            raise ValueError(f"TVIModelConfig.kl_weight and option_cost must be >= 0, got {self.kl_weight}, "
+                             f"{self.option_cost}")
+        if self.estimator == "exact":
+            if self.action_rms is None:
+                raise ValueError("TVIModelConfig.action_rms is required by the exact estimator (the training "
+                                 "actions' RMS std: model_config_from_hydra reads it from the dataset statistics)")
+            _check_positive("action_rms", self.action_rms)
+            if self.option_lengths.max is None:
+                raise ValueError("the exact estimator needs a maximum option length (option_lengths.max)")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain containers (option_lengths as ``{"min", "max"}``): checkpoint- and JSON-safe."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> TVIModelConfig:
+        """The inverse of :meth:`to_dict`; ``option_lengths`` may also be ``[min, max]``.
+        Unknown keys are an error that names them (nothing is dropped silently)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"TVIModelConfig got unknown keys {unknown}; known keys: {sorted(names)}")
+        missing = sorted(f.name for f in dataclasses.fields(cls) if f.name not in values
+                         and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+        if missing:
+            raise ValueError(f"TVIModelConfig is missing required keys {missing}")
+        values = dict(values)
+        if "option_lengths" in values:
+            values["option_lengths"] = option_lengths(values["option_lengths"])
+        return cls(**values)
+
+
+def option_lengths(value: OptionLengths | Mapping | list | tuple) -> OptionLengths:
+    """An :class:`OptionLengths` from itself, ``{"min", "max"}`` or ``[min, max]``."""
+    if isinstance(value, OptionLengths):
+        return value
+    if isinstance(value, Mapping):
+        unknown = sorted(set(value) - {"min", "max"})
+        if unknown or "min" not in value:
+            raise ValueError(f"option_lengths needs keys 'min' and 'max', got {sorted(value)}")
+        return OptionLengths(value["min"], value.get("max"))
+    if isinstance(value, (list, tuple)) and len(value) == 2:
+        return OptionLengths(*value)
+    raise ValueError(f"option_lengths must be [min, max] or {{'min': ..., 'max': ...}}, got {value!r}")
+
+
+def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[str, Any]) -> TVIModelConfig:
+    """The model config of a recipe's Hydra config: dims from the dataset metadata
+    (``observation_dim``, ``action_dim``, ``context_dim``, ``num_tasks`` — a single task gives
+    no task input), the rest from ``cfg.model``, where ``null`` means the default above.
+
+    ``cfg.model.option_length`` ([min, max]) is overridden by ``cfg.data.option_length`` when a
+    data config sets one (its skills' time scale). The exact estimator's ``action_rms`` comes
+    from the dataset's training statistics, and its option score's β and cost from ``cfg.loss``
+    (``kl_weight``, ``option_cost``), the same knobs the REINFORCE loss reads.
+    """
+    values = {key: value for key, value in dict(cfg["model"]).items() if value is not None}
+    lengths = values.pop("option_length", None)
+    data_lengths = (cfg.get("data") or {}).get("option_length")
+    if data_lengths is not None:
+        lengths = data_lengths
+    if lengths is not None:
+        values["option_lengths"] = option_lengths(list(lengths))
+    num_tasks = int(dataset_metadata.get("num_tasks", 0))
+    dims = {
+        "state_dim": int(dataset_metadata["observation_dim"]),
+        "action_dim": int(dataset_metadata["action_dim"]),
+        "context_dim": int(dataset_metadata.get("context_dim", 0)),
+        "num_tasks": num_tasks if num_tasks > 1 else 0,
+    }
+    if values.get("estimator", TVIModelConfig.estimator) == "exact":
+        std = dataset_metadata["train_statistics"]["action"]["std"]
+        dims["action_rms"] = float(sum(v * v for v in std) / len(std)) ** 0.5
+        loss = cfg.get("loss") or {}
+        values.update({k: float(loss[k]) for k in ("kl_weight", "option_cost") if loss.get(k) is not None})
+    return TVIModelConfig.from_dict({**dims, **values})
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"TVIModelConfig.{name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_positive(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ValueError(f"TVIModelConfig.{name} must be a number > 0, got {value!r}")
