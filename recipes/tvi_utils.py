@@ -34,7 +34,7 @@ def make_losses(cfg: DictConfig, q, pi, eta) -> tuple[SkillVAELoss, TVILoss]:
     joint = TVILoss(
         q, pi, eta, kl_weight=cfg.loss.kl_weight, option_weight=cfg.loss.option_weight[0],
         num_samples=cfg.loss.num_samples, baseline=cfg.loss.baseline, credit=cfg.loss.credit,
-        option_cost=cfg.loss.option_cost,
+        option_cost=cfg.loss.option_cost, detach_high_level=bool(cfg.loss.get("detach_high_level", False)),
         autocast_dtype=autocast,
     )
     return pretrain, joint

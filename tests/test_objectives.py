@@ -268,3 +268,20 @@ def test_behaviour_cloning_loss_ignores_nan_in_padding():
         return td
 
     assert bc_loss(actor, "delta", batch) == 1.0
+
+
+def test_detached_high_level_and_immediate_credit_the_authors_code_setting():
+    """detach_high_level: η's loss reaches η only, and η's likelihood leaves q's return;
+    credit='immediate': each b_t is scored by its own step's value (minus the running baseline)."""
+    q, pi, eta = tiny()
+    q.epsilon = 0.1
+    loss = TVILoss(q, pi, eta, kl_weight=0.1, detach_high_level=True, credit="immediate")
+    loss(toy_batch())  # initialise the running baseline
+    torch.manual_seed(5)
+    out = loss(toy_batch(seed=2))
+    g = grads_of(out["loss_high_level"], q, pi, eta)
+    assert g["eta"] > 0 and g["q_z_head"] == 0 and g["q_encoder"] == 0 and g["q_b_head"] == 0
+    objective = float(out["log_prob_low_level"]) - 0.1 * float(out["log_prob_variational"])
+    assert float(out["objective"]) == pytest.approx(objective, rel=1e-5)  # no η term in q's return
+    with pytest.raises(ValueError, match="'trajectory', 'reward_to_go' or 'immediate'"):
+        TVILoss(q, pi, eta, credit="per_step")

@@ -123,7 +123,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset, epochs", [(None, 2), ("paper", 3)])
+@pytest.mark.parametrize("preset, epochs", [(None, 2), ("paper", 3), ("csl", 3)])
 def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, preset: str | None, epochs: int) -> None:
     """The default recipe and every preset run train=smoke end to end, resume and re-evaluate."""
     run_dir = tmp_path / "run"

@@ -36,7 +36,8 @@ loss:
                              # segments (ground truth on synthetic data: an oracle, not a benchmark setting)
   num_samples: 1             # segmentations sampled per trajectory (K > 1 costs K x per update)
   baseline: running          # REINFORCE baseline: running | learned | leave_one_out (needs num_samples > 1)
-  credit: reward_to_go       # b_t scored by the return from t on (or: trajectory)
+  credit: reward_to_go       # b_t scored by the return from t on (or: trajectory | immediate)
+  detach_high_level: false   # true: eta only behaviour-clones q's samples (the authors' code)
 train:                       # the schedule (train/<name>.yaml adds batch sizes and logging)
   pretrain_epochs: 5         # reinforce: pi as a segment VAE first (the exact estimator needs none)
   joint_epochs: 30           # then q, pi and eta jointly

@@ -58,13 +58,16 @@ class TVILoss(WritesModuleInputs, LossModule):
         credit: ``"trajectory"`` — every b_t's score is weighted by its trajectory's advantage
             R_i − baseline_i; ``"reward_to_go"`` — b_t's score by the return from step t on
             (Σ_{s≥t} r_s − baseline × remaining steps): still unbiased (earlier terms do not
-            depend on b_t) and lower variance.
+            depend on b_t) and lower variance; ``"immediate"`` — b_t's score by its own step's
+            value alone (biased: the authors' code's per-step reward).
         num_samples: K segmentations ζ ~ q drawn per trajectory (the batch is stacked K times);
             every loss term averages over them.
         option_cost: c ≥ 0 nats charged to the REINFORCE return per option start (a geometric
             prior on option durations, ``log p(b_t = 1) − log p(b_t = 0) = −c``, on top of η's
             learned one): η adapts to whatever q does, so without it an extra option costs only
             what the z it carries is worth. 0 (default) is the paper's objective.
+        detach_high_level: η only behaviour-clones q's samples: its inputs are detached and its
+            likelihood is no part of q's return (the authors' code); ``False`` is the paper's eq. 3.
         autocast_dtype: e.g. ``torch.bfloat16``: run the LSTMs under ``torch.autocast`` (heads,
             log-probs and parameters stay float32). About 2-3x faster on CPUs with AMX/AVX512-BF16
             and on GPUs; ``None`` (default) is full float32.
@@ -124,14 +127,16 @@ class TVILoss(WritesModuleInputs, LossModule):
         credit: str = "trajectory",
         num_samples: int = 1,
         option_cost: float = 0.0,
+        detach_high_level: bool = False,
         autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
+        self.detach_high_level = bool(detach_high_level)
         if option_cost < 0:
             raise ValueError(f"option_cost must be >= 0, got {option_cost}")
         self.option_cost = float(option_cost)
-        if credit not in ("trajectory", "reward_to_go"):
-            raise ValueError(f"credit must be 'trajectory' or 'reward_to_go', got {credit!r}")
+        if credit not in ("trajectory", "reward_to_go", "immediate"):
+            raise ValueError(f"credit must be 'trajectory', 'reward_to_go' or 'immediate', got {credit!r}")
         self.credit = credit
         self.autocast_dtype = autocast_dtype
         self.variational, self.low_level, self.high_level = variational, low_level, high_level
@@ -201,7 +206,7 @@ class TVILoss(WritesModuleInputs, LossModule):
             td = self.variational(td)
             td = self._previous(td)
             lp_pi = self.low_level.get_dist(td).log_prob(td.get(self.low_level.action_key))
-            lp_eta_b, lp_eta_z = self.high_level.log_probs(td)
+            lp_eta_b, lp_eta_z = self.high_level.log_probs(td.detach() if self.detach_high_level else td)
         lp_q_b, lp_q_z = (td.get(m.log_prob_key) for m in q.probabilistic_modules)
         lp_eta = lp_eta_b + lp_eta_z
         n = mask.sum().clamp(min=1)
@@ -211,7 +216,8 @@ class TVILoss(WritesModuleInputs, LossModule):
         loss_high_level = -w * masked_sum(lp_eta, mask) / n
         loss_kl = beta * masked_sum(lp_q_z + lp_q_b.detach(), mask) / n
 
-        step_value = lp_pi + w * lp_eta - beta * (lp_q_b + lp_q_z)
+        # detach_high_level: η is only behaviour-cloned on q's samples, its likelihood is no reward for q
+        step_value = lp_pi + (0.0 if self.detach_high_level else w) * lp_eta - beta * (lp_q_b + lp_q_z)
         if self.option_cost:
             step_value = step_value - self.option_cost * td.get(q.option_b_key).float()
         step_return = torch.where(mask, step_value.detach(), 0.0)
@@ -228,6 +234,8 @@ class TVILoss(WritesModuleInputs, LossModule):
         if self.credit == "reward_to_go":
             to_go = step_return.flip(-1).cumsum(-1).flip(-1)
             remaining = mask.flip(-1).cumsum(-1).flip(-1)
+        elif self.credit == "immediate":  # b_t scored by its own step's value alone (biased)
+            to_go, remaining = step_return, mask.to(step_return.dtype)
         else:
             to_go, remaining = returns.unsqueeze(-1).expand_as(step_return), lengths.unsqueeze(-1)
         if isinstance(self.baseline, LeaveOneOutBaseline):
