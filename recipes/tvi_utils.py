@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -47,6 +48,14 @@ def make_logger(cfg: DictConfig, run_dir: Path):
                       **({"project": cfg.logger.project} if cfg.logger.backend == "wandb" else {}))
 
 
+def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
+    """``train.joint_epochs``, raised so that joint training makes at least ``train.min_updates``
+    updates: a schedule in epochs alone gives a small dataset (90 demonstrations: 3 batches) too
+    few updates to learn anything, a large one more than it needs."""
+    per_epoch = len(batcher) if cfg.train.get("batches_per_epoch") is None else min(len(batcher), cfg.train.batches_per_epoch)
+    return max(int(cfg.train.joint_epochs), math.ceil(int(cfg.train.get("min_updates") or 0) / max(per_epoch, 1)))
+
+
 def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device):
     """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta))."""
     model = model_config_from_hydra(cfg, dataset.metadata)
@@ -63,7 +72,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
     trainer = TVITrainer(
         pretrain, joint, batcher, run_dir, {"q": q, "eta": eta} if exact else {"q": q, "pi": pi, "eta": eta}, config,
         pretrain_epochs=0 if exact else cfg.train.pretrain_epochs,
-        joint_epochs=cfg.train.joint_epochs,
+        joint_epochs=joint_epochs(cfg, batcher),
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
         schedules=[] if exact else [

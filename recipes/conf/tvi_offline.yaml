@@ -40,7 +40,8 @@ loss:
   detach_high_level: false   # true: eta only behaviour-clones q's samples (the authors' code)
 train:                       # the schedule (train/<name>.yaml adds batch sizes and logging)
   pretrain_epochs: 5         # reinforce: pi as a segment VAE first (the exact estimator needs none)
-  joint_epochs: 30           # then q, pi and eta jointly
+  joint_epochs: 30           # then q, pi and eta jointly ...
+  min_updates: 1500          # ... for at least this many updates (more epochs on a small dataset)
   max_minutes: 12            # stop training (checkpoint, then evaluate) after this wall-clock budget
 autocast: null               # bf16: LSTMs under bfloat16 autocast (about 2x faster on AMX CPUs / GPUs)
 exploration:                 # reinforce only: epsilon-greedy on b, epsilon-scaled z noise, linear decay

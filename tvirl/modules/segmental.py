@@ -288,25 +288,36 @@ class SegmentalPosterior(TensorDictModuleBase):
         return tensordict
 
 
+class OptionPlayer:
+    """Plays options open loop: at an option start π draws the whole option from the current
+    (predicted) state, then each step adds the option's next action (s_{t+1} = s_t + a_t)."""
+
+    def __init__(self, decoder: SegmentDecoder, start: torch.Tensor) -> None:
+        self.decoder, self.state = decoder, start
+        self.plan: torch.Tensor | None = None
+        self.k = torch.zeros(start.shape[0], dtype=torch.long, device=start.device)
+        self.rows = torch.arange(start.shape[0], device=start.device)
+
+    @torch.no_grad()
+    def step(self, new: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """One step: options start where ``new`` [B] (with codes z [B, Z]); returns a_t."""
+        if self.plan is None or bool(new.any()):
+            fresh = self.decoder(z, self.state)
+            self.plan = fresh if self.plan is None else torch.where(new.view(-1, 1, 1), fresh, self.plan)
+            self.k = torch.where(new, torch.zeros_like(self.k), self.k)
+        action = self.plan[self.rows, self.k.clamp_max(self.decoder.horizon - 1)]
+        self.state, self.k = self.state + action, self.k + 1
+        return action
+
+
 def segment_rollout(decoder: SegmentDecoder, start: torch.Tensor, option_b: torch.Tensor,
                     option_z: torch.Tensor) -> torch.Tensor:
-    """Open-loop states ``[B, T+1, D]`` from ``start [B, D]``: each option is drawn from the
-    *predicted* state at its start, s_{t+1} = s_t + π's mean action (state-difference actions)."""
-    B, T = option_b.shape
-    states, state = [start], start
-    k = torch.zeros(B, dtype=torch.long, device=start.device)
-    plan = None
-    with torch.no_grad():
-        for t in range(T):
-            new = option_b[:, t].bool()
-            if t == 0 or bool(new.any()):
-                fresh = decoder(option_z[:, t], state)
-                plan = fresh if plan is None else torch.where(new.view(B, 1, 1), fresh, plan)
-                k = torch.where(new, torch.zeros_like(k), k)
-            step = plan[torch.arange(B), k.clamp_max(decoder.horizon - 1)]
-            state = state + step
-            states.append(state)
-            k = k + 1
+    """Open-loop states ``[B, T+1, D]`` from ``start [B, D]`` with given options (e.g. q's MAP
+    starts and codes): each option is drawn from the *predicted* state at its start."""
+    player, states = OptionPlayer(decoder, start), [start]
+    for t in range(option_b.shape[1]):
+        player.step(option_b[:, t].bool(), option_z[:, t])
+        states.append(player.state)
     return torch.stack(states, 1)
 
 
@@ -367,29 +378,22 @@ def high_level_rollout(high_level: HighLevelPolicy, decoder: SegmentDecoder,
         eta.prev_b_key: torch.zeros(B, dtype=torch.bool, device=start.device),
         eta.option_steps_key: torch.zeros(B, dtype=torch.long, device=start.device),
     }, batch_size=[B])
-    states, starts, plan = [start], [], None
-    k = torch.zeros(B, dtype=torch.long, device=start.device)
-    rows = torch.arange(B, device=start.device)
+    player, states, starts = OptionPlayer(decoder, start), [start], []
     with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False), torch.no_grad():
         for t in range(T):
             for key in given:
                 td.set(key, batch.get(key)[:, t])
             td = eta(td)
-            b, z, state = td.get(eta.option_b_key).bool(), td.get(eta.option_z_key), td.get(obs_key)
-            fresh = decoder(z, state)
-            plan = fresh if plan is None else torch.where(b.view(B, 1, 1), fresh, plan)
-            k = torch.where(b, torch.zeros_like(k), k)
-            action = plan[rows, k.clamp_max(decoder.horizon - 1)]
-            state = state + action
-            states.append(state)
+            b, z = td.get(eta.option_b_key).bool(), td.get(eta.option_z_key)
+            action = player.step(b, z)
+            states.append(player.state)
             starts.append(b)
             steps = td.get(eta.option_steps_key)
             td = TensorDict({
-                obs_key: state, prev_action_key: action, eta.prev_z_key: z, eta.prev_b_key: b,
+                obs_key: player.state, prev_action_key: action, eta.prev_z_key: z, eta.prev_b_key: b,
                 eta.option_steps_key: torch.where(b, torch.ones_like(steps), steps + 1),
                 **{key: td.get(("next", *_as_tuple(key))) for key in eta.core.hidden_keys},
             }, batch_size=[B])
-            k = k + 1
     return torch.stack(states, 1), torch.stack(starts, 1)
 
 

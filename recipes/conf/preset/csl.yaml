@@ -20,4 +20,5 @@ optim:
 train:
   pretrain_epochs: 5
   joint_epochs: 30
+  min_updates: 0
   max_minutes: 27

@@ -3,6 +3,7 @@
 train:
   pretrain_epochs: 1
   joint_epochs: 2
+  min_updates: 0
   batches_per_epoch: 4       # cap on updates per epoch (null: the whole split)
   batch_size: 16
   max_length: ${data.max_length}
