@@ -180,3 +180,28 @@ def test_too_short_a_trajectory_is_named():
     batch = batch_of(torch.zeros(2, 9, 2), [8, 2])
     with pytest.raises(ValueError, match=r"row\(s\) \[1\] have \[2\] steps, fewer than the minimum option length 3"):
         SegmentalTVILoss(posterior)(batch)
+
+
+def test_renamed_keys_train_one_step():
+    """Every key the segmental model reads or writes, renamed through make_tvi_modules."""
+    from tvirl.modules import make_tvi_modules
+
+    keys = dict(observation_key="obs", action_key="act", mask_key="valid", option_b_key=("o", "b"),
+                option_z_key=("o", "z"), prev_action_key="act_prev", prev_b_key=("o", "pb"),
+                prev_z_key=("o", "pz"), option_steps_key=("o", "age"))
+    q, pi, eta = make_tvi_modules(TVIModelConfig(2, 2, action_rms=0.1, hidden_size=8, z_dim=2,
+                                                 option_lengths=OptionLengths(3, 6)), **keys)
+    states = torch.randn(2, 13, 2).cumsum(1) * 0.1
+    batch = TensorDict({"obs": states[:, :-1], "act": states[:, 1:] - states[:, :-1],
+                        "valid": torch.ones(2, 12, dtype=torch.bool)}, [2, 12])
+    loss = SegmentalTVILoss(q, eta)
+    assert set(loss.in_keys) == {"obs", "act", "valid"}
+    before = [p.detach().clone() for p in loss.parameters()]
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    out = loss(batch)
+    (out["loss_segmental"] + out["loss_high_level"]).backward()
+    opt.step()
+    assert any(not torch.equal(a, b) for a, b in zip(before, loss.parameters()))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        written = q(batch.copy())
+    assert written.get(("o", "b")).shape == (2, 12) and written.get(("o", "z")).shape == (2, 12, 2)

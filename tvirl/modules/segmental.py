@@ -106,25 +106,37 @@ class SegmentDecoder(nn.Module):
         """Mean actions ``[..., horizon, action_dim]`` of options with codes z from states ``start``."""
         return torch.einsum("kj,...jd->...kd", self.basis, self.basis_weights(z, start))
 
-    def segment_log_likelihood(self, z: torch.Tensor, start: torch.Tensor, windows: torch.Tensor,
-                               lengths: torch.Tensor) -> torch.Tensor:
-        """Σ_{k<L} log N(a_{i+k} | mean_k, σ²) of every candidate ``[B, T, num_lengths]``.
+    def segment_statistics(self, windows: torch.Tensor, lengths: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The data's sums over each candidate's steps (no gradient: they hold no parameters).
 
-        ``windows [B, T, horizon, D]`` holds a_{i+k} (zero past a row's end), ``z [B, T, num_lengths,
-        Z]``, ``start [B, T, D]`` and ``lengths [num_lengths]``. With mean_k = Σ_j Ψ_kj w_j the squared
-        error expands into Σ_k |a_k|² − 2 Σ_j w_j·(Σ_k Ψ_kj a_k) + Σ_jm w_j·w_m (Σ_k Ψ_kj Ψ_km): the
-        sums over k depend on the data and L alone (no gradient), so each candidate costs
-        O(degree² · D) instead of O(L · D) — the same value, exactly, without the per-step means.
+        ``windows [B, T, horizon, D]`` holds a_{i+k} (zero past a row's end), ``lengths
+        [num_lengths]``. Returns ``energy`` Σ_k |a_k|² ``[B, T, nL]``, ``projected`` Σ_k Ψ_kj a_k
+        ``[B, T, nL, degree, D]``, ``gram`` Σ_k Ψ_kj Ψ_km ``[nL, degree, degree]`` and ``fit``,
+        the least-squares basis weights of each candidate ``[B, T, nL, degree, D]`` (ridge 10⁻⁶).
         """
-        w = self.basis_weights(z, start.unsqueeze(2))  # [B, T, num_lengths, degree, D]
-        upto = (torch.arange(self.horizon, device=z.device) < lengths[:, None]).to(windows.dtype)  # [nL, H]
+        upto = (torch.arange(self.horizon, device=windows.device) < lengths[:, None]).to(windows.dtype)
         with torch.no_grad():
             energy = torch.einsum("lk,btkd->btl", upto, windows.pow(2))
             projected = torch.einsum("lk,kj,btkd->btljd", upto, self.basis, windows)
-        gram = torch.einsum("lk,kj,km->ljm", upto, self.basis, self.basis)
-        cross = (w * projected).sum((-1, -2))
-        quadratic = (w * torch.einsum("ljm,btlmd->btljd", gram, w)).sum((-1, -2))
-        sq = (energy - 2 * cross + quadratic).clamp_min(0.0)
+            gram = torch.einsum("lk,kj,km->ljm", upto, self.basis, self.basis)
+            ridge = 1e-6 * torch.eye(self.degree, device=gram.device)
+            fit = torch.einsum("ljm,btlmd->btljd", torch.linalg.inv(gram + ridge), projected)
+        return {"energy": energy, "projected": projected, "gram": gram, "fit": fit}
+
+    def segment_log_likelihood(self, z: torch.Tensor, start: torch.Tensor, stats: dict[str, torch.Tensor],
+                               lengths: torch.Tensor) -> torch.Tensor:
+        """Σ_{k<L} log N(a_{i+k} | mean_k, σ²) of every candidate ``[B, T, num_lengths]``.
+
+        ``z [B, T, num_lengths, Z]``, ``start [B, T, D]``, ``stats`` from
+        :meth:`segment_statistics`, ``lengths [num_lengths]``. With mean_k = Σ_j Ψ_kj w_j the squared
+        error expands into Σ_k |a_k|² − 2 Σ_j w_j·(Σ_k Ψ_kj a_k) + Σ_jm w_j·w_m (Σ_k Ψ_kj Ψ_km): the
+        sums over k depend on the data and L alone, so each candidate costs O(degree² · D)
+        instead of O(L · D) — the same value, exactly, without the per-step means.
+        """
+        w = self.basis_weights(z, start.unsqueeze(2))  # [B, T, num_lengths, degree, D]
+        cross = (w * stats["projected"]).sum((-1, -2))
+        quadratic = (w * torch.einsum("ljm,btlmd->btljd", stats["gram"], w)).sum((-1, -2))
+        sq = (stats["energy"] - 2 * cross + quadratic).clamp_min(0.0)
         scale = self.scale
         return -0.5 * sq / scale**2 - lengths * self.action_dim * (scale.log() + 0.5 * math.log(2 * math.pi))
 
@@ -149,6 +161,7 @@ class SpanEncoder(nn.Module):
         hidden_size: int = 128,
         num_layers: int = 2,
         min_scale: float = 1e-3,
+        fit_degree: int = 0,
         observation_key: NestedKey = K.OBSERVATION,
         action_key: NestedKey = K.ACTION,
         mask_key: NestedKey = K.MASK,
@@ -163,12 +176,17 @@ class SpanEncoder(nn.Module):
         self.project = nn.Linear(2 * hidden_size, hidden_size)
         self.project_start = nn.Linear(state_dim, hidden_size, bias=False)
         self.project_length = nn.Linear(1, hidden_size, bias=False)
+        # fit_degree > 0: q also reads each candidate's least-squares basis weights (the polynomial
+        # fit π would make with unlimited code), the sufficient statistics of its actions
+        self.project_fit = nn.Linear(fit_degree * action_dim, hidden_size, bias=False) if fit_degree else None
         self.head = nn.Sequential(nn.ELU(), nn.Linear(hidden_size, hidden_size), nn.ELU(),
                                   nn.Linear(hidden_size, 2 * z_dim))
         self.hidden_size, self.min_scale = hidden_size, min_scale
 
-    def forward(self, tensordict: TensorDictBase, lengths: torch.Tensor, max_length: int):
-        """z loc and scale ``[B, T, num_lengths, Z]`` for every candidate (start, length)."""
+    def forward(self, tensordict: TensorDictBase, lengths: torch.Tensor, max_length: int,
+                fit: torch.Tensor | None = None):
+        """z loc and scale ``[B, T, num_lengths, Z]`` for every candidate (start, length);
+        ``fit [B, T, num_lengths, degree, D]``: the candidates' least-squares basis weights."""
         mask = tensordict.get(self.lstm.mask_key)
         features = self.lstm(tensordict.copy()).get(self.lstm.out_keys[0]) * mask.unsqueeze(-1)
         B, T, H = features.shape[0], features.shape[1], self.hidden_size
@@ -183,7 +201,10 @@ class SpanEncoder(nn.Module):
         span = torch.stack([fwd[:, n : n + T] - bwd[:, n : n + T] for n in ahead], 2) + (bwd[:, :T] - fwd[:, :T]).unsqueeze(2)
         per_start = self.project_start(tensordict.get(self.lstm.input_keys[0])) + self.project.bias
         per_length = self.project_length((lengths.float() / max_length).unsqueeze(-1))
-        loc, raw = self.head(span + per_start.unsqueeze(2) + per_length).chunk(2, -1)
+        hidden = span + per_start.unsqueeze(2) + per_length
+        if self.project_fit is not None:
+            hidden = hidden + self.project_fit(fit.flatten(-2))
+        loc, raw = self.head(hidden).chunk(2, -1)
         return loc, F.softplus(raw) + self.min_scale
 
 
@@ -258,13 +279,14 @@ class SegmentalPosterior(TensorDictModuleBase):
         rows = mask.sum(-1)
         check_feasible(rows, self.min_length, self.num_lengths)
         lengths = segment_lengths(self.min_length, self.num_lengths, mask.device)
-        loc, scale = self.encoder(tensordict, lengths, self.max_length)
-        z = loc + scale * torch.randn_like(loc) if sample else loc
         observation, action = tensordict.get(self.observation_key), tensordict.get(self.action_key)
         B, T = mask.shape
         padded = torch.cat([action * mask.unsqueeze(-1), action.new_zeros(B, self.decoder.horizon, action.shape[-1])], 1)
         windows = padded.unfold(1, self.decoder.horizon, 1)[:, :T].transpose(-1, -2)  # [B, T, horizon, D]
-        log_likelihood = self.decoder.segment_log_likelihood(z, observation, windows, lengths)
+        stats = self.decoder.segment_statistics(windows, lengths)
+        loc, scale = self.encoder(tensordict, lengths, self.max_length, fit=stats["fit"])
+        z = loc + scale * torch.randn_like(loc) if sample else loc
+        log_likelihood = self.decoder.segment_log_likelihood(z, observation, stats, lengths)
         kl = 0.5 * (loc.pow(2) + scale.pow(2) - 1.0).sum(-1) - scale.log().sum(-1)
         prior = self.log_duration_prior - self.option_cost
         score = log_likelihood - self.kl_weight * kl + prior
