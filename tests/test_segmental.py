@@ -51,7 +51,7 @@ def test_legendre_increments_integrate_to_the_polynomials():
 
 def test_span_encoder_candidate_equals_its_features_by_hand():
     torch.manual_seed(0)
-    posterior, _ = tiny_model()
+    posterior, _ = tiny_model(fit_features=False)  # the LSTM path alone (the fit path: below)
     batch = batch_of(torch.randn(2, 10, 2).cumsum(1), [9, 7])
     enc = posterior.encoder
     lengths = torch.arange(3, 7)
@@ -81,7 +81,7 @@ def test_candidate_score_is_the_options_elbo():
     mean = posterior.decoder(z, batch.get(C.OBSERVATION)[0, i])[:L]
     sigma = posterior.decoder.scale
     ll = torch.distributions.Normal(mean, sigma).log_prob(batch.get(C.ACTION)[0, i : i + L]).sum()
-    loc, scale = posterior.encoder(batch, torch.arange(3, 7), 6)
+    loc, scale = parts["loc"], parts["scale"]
     kl = torch.distributions.kl_divergence(torch.distributions.Normal(loc[0, i, l], scale[0, i, l]),
                                            torch.distributions.Normal(0.0, 1.0)).sum()
     expected = ll - 0.5 * kl - math.log(4) - 2.0
@@ -163,7 +163,7 @@ def test_high_level_cloning_recovers_a_fixed_segmentation():
     batch = batch_of(torch.zeros(B, T + 1, 2), [T] * B)
     loss = SegmentalTVILoss(posterior, eta)
     opt = torch.optim.Adam(eta.parameters(), lr=1e-2)
-    for _ in range(600):
+    for _ in range(1200):
         value = loss._high_level_loss(batch, starts, z.expand(B, T, 2), batch.get(C.MASK))
         opt.zero_grad()
         value.backward()
@@ -205,3 +205,18 @@ def test_renamed_keys_train_one_step():
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         written = q(batch.copy())
     assert written.get(("o", "b")).shape == (2, 12) and written.get(("o", "z")).shape == (2, 12, 2)
+
+
+def test_fit_statistics_are_the_least_squares_fit_in_an_orthonormal_basis():
+    posterior, _ = tiny_model()
+    dec = posterior.decoder
+    windows = torch.randn(1, 4, dec.horizon, 2)
+    lengths = torch.arange(3, 7)
+    stats = dec.segment_statistics(windows, lengths)
+    for l, L in enumerate(lengths.tolist()):
+        basis, actions = dec.basis[:L].double(), windows[0, 1, :L].double()
+        q, _ = torch.linalg.qr(basis)
+        fitted = basis @ torch.linalg.lstsq(basis, actions).solution  # the best fit, projected
+        coords = stats["fit"][0, 1, l].double()
+        torch.testing.assert_close(coords.pow(2).sum(), fitted.pow(2).sum(), rtol=1e-3, atol=1e-5)
+        torch.testing.assert_close((q.T @ actions).abs(), coords.abs(), rtol=1e-3, atol=1e-4)

@@ -42,7 +42,10 @@ class TVIModelConfig:
         The exact estimator's model (:func:`~tvirl.modules.make_segmental_modules`) also reads:
         action_rms: the training actions' RMS std over dims (the data's units; required, set
             from the dataset's statistics): π's initial action scale and its floor.
-        basis_degree: π's Legendre polynomials in the option's phase per action dim.
+        basis_degree: π's Legendre polynomials in the option's phase per action dim (8: every
+            synthetic skill drawn to 0.0055 RMS by its best fit, ``benchmarks/basis_fit.py``).
+        fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
+            coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features.
         kl_weight, option_cost: β on KL(q(z | option) ‖ N(0, I)) and the extra nats per option,
             both part of every option's score and so of the posterior over boundaries.
         learn_durations: learn the duration prior log p(L) (else uniform over the allowed lengths).
@@ -65,7 +68,8 @@ class TVIModelConfig:
     low_level_scale: float | None = None
     estimator: str = "exact"
     action_rms: float | None = None
-    basis_degree: int = 6
+    basis_degree: int = 8
+    fit_features: bool = True
     kl_weight: float = 1.0
     option_cost: float = 0.0
     learn_durations: bool = False
@@ -79,7 +83,8 @@ class TVIModelConfig:
             _check_int(name, getattr(self, name), minimum=0)
         if not isinstance(self.option_lengths, OptionLengths):
             raise TypeError(f"TVIModelConfig.option_lengths must be an OptionLengths, got {self.option_lengths!r}")
-        for name in ("low_level_prev_action", "low_level_memoryless", "low_level_phase"):
+        for name in ("low_level_prev_action", "low_level_memoryless", "low_level_phase", "fit_features",
+                     "learn_durations"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"TVIModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
         _check_positive("min_scale", self.min_scale)

@@ -111,16 +111,19 @@ class SegmentDecoder(nn.Module):
 
         ``windows [B, T, horizon, D]`` holds a_{i+k} (zero past a row's end), ``lengths
         [num_lengths]``. Returns ``energy`` Σ_k |a_k|² ``[B, T, nL]``, ``projected`` Σ_k Ψ_kj a_k
-        ``[B, T, nL, degree, D]``, ``gram`` Σ_k Ψ_kj Ψ_km ``[nL, degree, degree]`` and ``fit``,
-        the least-squares basis weights of each candidate ``[B, T, nL, degree, D]`` (ridge 10⁻⁶).
+        ``[B, T, nL, degree, D]``, ``gram`` Σ_k Ψ_kj Ψ_km ``[nL, degree, degree]`` and ``fit``, each
+        candidate's actions in an orthonormal basis of its span ``[B, T, nL, degree, D]`` (C⁻¹ Σ_k Ψ a
+        with gram = C Cᵀ: the least-squares fit's coordinates, well scaled even where the
+        polynomials are nearly collinear over a short option).
         """
         upto = (torch.arange(self.horizon, device=windows.device) < lengths[:, None]).to(windows.dtype)
         with torch.no_grad():
             energy = torch.einsum("lk,btkd->btl", upto, windows.pow(2))
             projected = torch.einsum("lk,kj,btkd->btljd", upto, self.basis, windows)
             gram = torch.einsum("lk,kj,km->ljm", upto, self.basis, self.basis)
-            ridge = 1e-6 * torch.eye(self.degree, device=gram.device)
-            fit = torch.einsum("ljm,btlmd->btljd", torch.linalg.inv(gram + ridge), projected)
+            ridge = 1e-6 * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(self.degree, device=gram.device)
+            whiten = torch.linalg.inv(torch.linalg.cholesky(gram.double() + ridge)).to(gram.dtype)
+            fit = torch.einsum("ljm,btlmd->btljd", whiten, projected)
         return {"energy": energy, "projected": projected, "gram": gram, "fit": fit}
 
     def segment_log_likelihood(self, z: torch.Tensor, start: torch.Tensor, stats: dict[str, torch.Tensor],
@@ -176,8 +179,8 @@ class SpanEncoder(nn.Module):
         self.project = nn.Linear(2 * hidden_size, hidden_size)
         self.project_start = nn.Linear(state_dim, hidden_size, bias=False)
         self.project_length = nn.Linear(1, hidden_size, bias=False)
-        # fit_degree > 0: q also reads each candidate's least-squares basis weights (the polynomial
-        # fit π would make with unlimited code), the sufficient statistics of its actions
+        # fit_degree > 0: q also reads each candidate's actions in an orthonormal basis of its span
+        # (the least-squares fit π would make with an unlimited code: sufficient statistics)
         self.project_fit = nn.Linear(fit_degree * action_dim, hidden_size, bias=False) if fit_degree else None
         self.head = nn.Sequential(nn.ELU(), nn.Linear(hidden_size, hidden_size), nn.ELU(),
                                   nn.Linear(hidden_size, 2 * z_dim))
@@ -186,7 +189,7 @@ class SpanEncoder(nn.Module):
     def forward(self, tensordict: TensorDictBase, lengths: torch.Tensor, max_length: int,
                 fit: torch.Tensor | None = None):
         """z loc and scale ``[B, T, num_lengths, Z]`` for every candidate (start, length);
-        ``fit [B, T, num_lengths, degree, D]``: the candidates' least-squares basis weights."""
+        ``fit [B, T, num_lengths, degree, D]``: the candidates' least-squares fit coordinates."""
         mask = tensordict.get(self.lstm.mask_key)
         features = self.lstm(tensordict.copy()).get(self.lstm.out_keys[0]) * mask.unsqueeze(-1)
         B, T, H = features.shape[0], features.shape[1], self.hidden_size
@@ -274,7 +277,8 @@ class SegmentalPosterior(TensorDictModuleBase):
 
     def segment_scores(self, tensordict: TensorDictBase, sample: bool = True) -> dict[str, torch.Tensor]:
         """Every candidate's ELBO ``score [B, T, num_lengths]`` and its parts (``log_likelihood``,
-        ``kl``), the codes ``z`` and the row lengths. ``sample``: z by rsample, else its mean."""
+        ``kl``), the codes ``z`` (with q's ``loc`` and ``scale``) and the row lengths.
+        ``sample``: z by rsample, else its mean."""
         mask = tensordict.get(self.mask_key)
         rows = mask.sum(-1)
         check_feasible(rows, self.min_length, self.num_lengths)
@@ -291,7 +295,8 @@ class SegmentalPosterior(TensorDictModuleBase):
         prior = self.log_duration_prior - self.option_cost
         score = log_likelihood - self.kl_weight * kl + prior
         valid = valid_segments(rows, T, self.min_length, self.num_lengths)
-        return {"score": score, "log_likelihood": log_likelihood, "kl": kl, "z": z, "rows": rows, "valid": valid}
+        return {"score": score, "log_likelihood": log_likelihood, "kl": kl, "z": z, "loc": loc, "scale": scale,
+                "rows": rows, "valid": valid}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the MAP options and the posterior start marginals (no gradient)."""
@@ -362,7 +367,7 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
         raise TypeError(f"make_segmental_modules got unknown key arguments {sorted(unknown)}")
     q_keys = {k: v for k, v in key_overrides.items() if k in q_names}
     encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size, num_layers=c.num_layers,
-                          min_scale=c.min_scale,
+                          min_scale=c.min_scale, fit_degree=c.basis_degree if c.fit_features else 0,
                           **{k: v for k, v in q_keys.items() if k in ("observation_key", "action_key", "mask_key")})
     decoder = SegmentDecoder(c.state_dim, c.action_dim, c.z_dim, lengths.max, hidden_size=c.hidden_size,
                              degree=c.basis_degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms)
