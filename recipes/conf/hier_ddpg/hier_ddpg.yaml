@@ -20,9 +20,10 @@ env:
   control_freq: 20           # Hz; must match the demonstrations' frame rate
   gripper_step: 0.1          # gripper-value change per step that maps to command 1 (only its sign acts)
 model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods):
-  hidden_size: null          # tvirl.modules.TVIModelConfig; null = its default (paper: 8-layer LSTMs, 128 units,
-  num_layers: null           # z of 64; options of 10 to 26 steps)
-  z_dim: null
+  estimator: reinforce       # tvirl.modules.TVIModelConfig; the recurrent actors are the REINFORCE model's
+  hidden_size: 128           # networks, at the paper's sizes (8-layer LSTMs, 128 units, z of 64);
+  num_layers: 8              # null = TVIModelConfig's default
+  z_dim: 64
   option_length: null
 critic:
   hidden_size: 256
