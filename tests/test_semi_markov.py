@@ -112,3 +112,12 @@ def test_infeasible_rows_are_named():
     with pytest.raises(ValueError, match=r"row\(s\) \[0\] \(\[7\] steps\) cannot be split into options of 4..5"):
         check_feasible(torch.tensor([7, 8]), 4, 2)
     check_feasible(torch.tensor([4, 5, 8, 9, 10]), 4, 2)  # all tileable: no error
+
+
+def test_a_broken_row_is_named_with_its_step():
+    from tvirl.modules.semi_markov import first_bad_step
+
+    scores = torch.zeros(2, 12, 3)
+    scores[1, 4:, :] = float("nan")
+    message = first_bad_step(scores, torch.tensor([12, 10]), 2)
+    assert "row 1 (10 steps) breaks at step 6" in message and "non-finite candidate scores" in message

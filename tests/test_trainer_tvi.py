@@ -150,3 +150,22 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
                                capture_output=True, text=True, env=env, timeout=600)
     assert evaluated.returncode == 0, evaluated.stderr[-3000:]
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["boundary_f1"] == metrics["boundary_f1"]
+
+
+def test_exact_dp_without_a_finite_path_stops_and_keeps_the_checkpoint(data_root: Path, tmp_path: Path,
+                                                                        monkeypatch) -> None:
+    trainer, (q, _, _) = tiny_trainer(tmp_path / "dp", "model.estimator=exact", "train.joint_epochs=1")
+    trainer.fit()
+    saved = trainer.checkpoint_path.read_bytes()
+    trainer.joint_epochs = 2
+    real = type(q).segment_scores
+
+    def poisoned(self, tensordict, sample=True):
+        parts = real(self, tensordict, sample)
+        parts["score"] = parts["score"] * float("nan")
+        return parts
+
+    monkeypatch.setattr(type(q), "segment_scores", poisoned)
+    with pytest.raises(NonFiniteLossError, match=r"option DP of row 0 .* breaks at step .*epoch 1, update 2.*checkpoint.pt"):
+        trainer.fit()
+    assert trainer.checkpoint_path.read_bytes() == saved

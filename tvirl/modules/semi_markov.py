@@ -126,3 +126,20 @@ def viterbi(scores: torch.Tensor, lengths: torch.Tensor, min_length: int) -> tup
         option_length[rows[active], start[active]] = length[active]
         t = torch.where(active, start, t)
     return starts, option_length
+
+
+def first_bad_step(scores: torch.Tensor, lengths: torch.Tensor, min_length: int) -> str:
+    """Where the forward recursion first breaks: the row and step whose prefix weight is NaN or
+    unreachable, and how many candidate scores of that row are not finite (for error messages)."""
+    with torch.no_grad():
+        alpha, _ = _recursion(scores.detach(), lengths, min_length, use_max=False)
+    for row in range(alpha.shape[0]):
+        n = int(lengths[row])
+        bad = (~torch.isfinite(alpha[row, : n + 1])) | (alpha[row, : n + 1] < NEG / 2)
+        bad[1:min_length] = False  # steps no option can end at are unreachable by construction
+        if bool(bad.any()):
+            step = int(bad.nonzero()[0])
+            broken = int((~torch.isfinite(scores[row, :n])).sum())
+            return (f"the option DP of row {row} ({n} steps) breaks at step {step} "
+                    f"({broken} non-finite candidate scores in that row)")
+    return "log Z is not finite but no step of the recursion is (a non-finite score past a row's end?)"

@@ -29,7 +29,7 @@ from tvirl.modules.hierarchical import PreviousStepInputs
 from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.options import hold
 from tvirl.modules.segmental import SegmentalPosterior
-from tvirl.modules.semi_markov import NEG, log_partition, viterbi
+from tvirl.modules.semi_markov import NEG, first_bad_step, log_partition, viterbi
 from tvirl.objectives.utils import external_in_keys, masked_mean
 
 
@@ -99,8 +99,7 @@ class SegmentalTVILoss(LossModule):
         score, rows = parts["score"], parts["rows"]
         log_z = log_partition(score, rows, self.posterior.min_length)
         if not bool(torch.isfinite(log_z).all()) or bool((log_z < NEG / 2).any()):
-            bad = (~torch.isfinite(log_z) | (log_z < NEG / 2)).nonzero().flatten().tolist()
-            raise FloatingPointError(f"SegmentalTVILoss: log Z is not finite for rows {bad} (steps {rows[bad].tolist()})")
+            raise FloatingPointError(f"SegmentalTVILoss: {first_bad_step(score, rows, self.posterior.min_length)}")
         n = mask.sum().clamp_min(1)
         loss_segmental = -log_z.sum() / n
         (marginals,) = torch.autograd.grad(log_z.sum(), score, retain_graph=True) if score.requires_grad else (

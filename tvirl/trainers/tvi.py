@@ -135,7 +135,13 @@ class TVITrainer:
         return True
 
     def _step(self, loss_module: LossModule, batch: TensorDictBase) -> dict[str, float]:
-        losses = loss_module(batch)
+        try:
+            losses = loss_module(batch)
+        except FloatingPointError as err:  # e.g. the exact estimator's DP found no finite path
+            raise NonFiniteLossError(
+                f"{err} at epoch {self.epoch}, update {self.update}; training stopped, the last good checkpoint "
+                f"is {self.checkpoint_path}" + ("" if self.checkpoint_path.is_file() else " (none written yet)")
+            ) from err
         terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
         total = sum(terms.values())
         for name, value in {**terms, "loss": total}.items():
