@@ -8,7 +8,9 @@ Each seed is one ``recipes/tvi_offline.py`` run in ``<out>/<name>/seed<k>`` (a r
 ``metrics.json`` is reused, so an interrupted benchmark resumes seed by seed). Prints, per
 configuration, boundary F1 at ±2 and ±5 steps, the median offset of predicted starts from true
 boundaries, options per trajectory, NMI/ARI of the option codes' clusters, open-loop
-reconstruction MSE with q's options, and η's own rollouts (MSE, F1) where the model has them.
+reconstruction MSE with q's options, and η's own rollouts (MSE, F1) where the model has them;
+writes ``<out>/training_curves.png`` (π's action scale, KL per option, log π per step and the
+MAP option length per epoch, every run).
 """
 
 from __future__ import annotations
@@ -77,6 +79,37 @@ def table(out: Path) -> str:
     return "\n".join(lines)
 
 
+CURVES = (("action_scale", "π's action scale σ"), ("kl_per_option", "KL per option (nats)"),
+          ("log_likelihood_per_step", "log π per step (nats)"), ("map_option_length", "steps per option (MAP)"))
+
+
+def plot_curves(out: Path) -> Path | None:
+    """Per-epoch training curves of every run (the exact estimator's logged diagnostics)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = sorted(out.glob("*/seed*/logs/tvi_offline/scalars/epoch/joint"))
+    if not runs:
+        return None
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.2))
+    for run in runs:
+        label = f"{run.parents[4].parent.name}/{run.parents[4].name}"
+        for ax, (key, title) in zip(axes, CURVES):
+            path = run / f"{key}.csv"
+            if path.exists():
+                values = np.loadtxt(path, delimiter=",", ndmin=2)
+                ax.plot(values[:, 0], values[:, 1], label=label)
+                ax.set_title(title, fontsize=9)
+                ax.set_xlabel("epoch")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "training_curves.png", dpi=110)
+    plt.close(fig)
+    return out / "training_curves.png"
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     overrides = argv[argv.index("--") + 1 :] if "--" in argv else []
@@ -95,6 +128,9 @@ def main(argv: list[str] | None = None) -> None:
         with ThreadPoolExecutor(args.parallel) as pool:
             list(pool.map(lambda s: run_seed(config / f"seed{s}", s, overrides, args.threads), args.seeds))
     print(table(out))
+    figure = plot_curves(out)
+    if figure is not None:
+        print(f"training curves: {figure}")
 
 
 if __name__ == "__main__":
