@@ -16,8 +16,8 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
   min_scale: null            # floor of the softplus scales of q and eta (and the reinforce pi) (default 1e-3)
   option_length: null        # [min, max] option length in stored steps (default [10, 26]); a data config may set its own
   # exact estimator only (beta and the option cost are loss.kl_weight and loss.option_cost)
-  basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 8)
-  fit_features: null         # q also reads each candidate's least-squares fit in that basis (default true)
+  basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 6)
+  fit_features: null         # q also reads each candidate's least-squares fit in that basis (default false)
   learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
   high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)
   high_level_num_layers: null

@@ -42,10 +42,13 @@ class TVIModelConfig:
         The exact estimator's model (:func:`~tvirl.modules.make_segmental_modules`) also reads:
         action_rms: the training actions' RMS std over dims (the data's units; required, set
             from the dataset's statistics): π's initial action scale and its floor.
-        basis_degree: π's Legendre polynomials in the option's phase per action dim (8: every
-            synthetic skill drawn to 0.0055 RMS by its best fit, ``benchmarks/basis_fit.py``).
+        basis_degree: π's Legendre polynomials in the option's phase per action dim (6; 8 draws
+            the synthetic oscillations too, ``benchmarks/basis_fit.py``, but found the Lift phases
+            less well: a more flexible option can span two phases).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
-            coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features.
+            coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features
+            (off by default: it raised the likelihood on the synthetic data but moved the Lift
+            boundaries, F1 ±2 1.00 → 0.67 on one seed).
         kl_weight, option_cost: β on KL(q(z | option) ‖ N(0, I)) and the extra nats per option,
             both part of every option's score and so of the posterior over boundaries.
         learn_durations: learn the duration prior log p(L) (else uniform over the allowed lengths).
@@ -68,8 +71,8 @@ class TVIModelConfig:
     low_level_scale: float | None = None
     estimator: str = "exact"
     action_rms: float | None = None
-    basis_degree: int = 8
-    fit_features: bool = True
+    basis_degree: int = 6
+    fit_features: bool = False
     kl_weight: float = 1.0
     option_cost: float = 0.0
     learn_durations: bool = False
