@@ -96,7 +96,7 @@ def make_env(kwargs: dict, joint_map: JointSpaceMap, primer: TensorDictPrimer, s
     env = TransformedEnv(base if base is not None else RobosuiteEnv(**kwargs, seed=seed), Compose(
         InitTracker(),
         joint_map.observation_norm(),
-        CatTensors(["robot_state", "object_state"], "context", del_keys=False),
+        CatTensors(["robot_state", "object_state"], "context", del_keys=False, sort=False),  # the datasets' order
         PreviousStateDifference(),
         primer.clone(),
         RewardSum(),

@@ -14,6 +14,7 @@ zeros (behaviour cloning on demonstrations).
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
@@ -24,7 +25,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tvirl.modules import HierarchicalPolicy, HighLevelPolicy, LowLevelPolicy
 from tvirl.modules import keys as K
 from tvirl.modules.recurrent import RecurrentCore
-from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
+from tvirl.rl.normalization import Affine, DeltaToCommand, JointSpaceMap
 
 FLAT_STATE = (("recurrent_state", "flat_h"), ("recurrent_state", "flat_c"))
 FLAT_DELTA = ("flat", "delta")
@@ -35,7 +36,11 @@ class FlatActor(TensorDictSequential):
     """A causal LSTM over ``concat(s_t, a_{t-1}[, context])`` and a linear state-difference head.
 
     The same core as π and η (:class:`~tvirl.modules.recurrent.RecurrentCore`), so flat and
-    hierarchical methods share sizes.
+    hierarchical methods share sizes. Each input is standardised and the head predicts a
+    standardised state difference (buffers, identity until :meth:`set_statistics` copies in
+    the demonstrations' per-dimension mean and std): the raw inputs span four orders of
+    magnitude (state differences ~0.05, cube position ~0.02 m, velocities ~1), and an
+    unscaled squared error weights the action dims by their variance.
     """
 
     def __init__(
@@ -53,15 +58,35 @@ class FlatActor(TensorDictSequential):
         action_key: NestedKey = K.ACTION,
     ) -> None:
         in_keys = [observation_key, prev_action_key] + ([context_key] if context_dim else [])
-        core = RecurrentCore(in_keys, state_dim + action_dim + context_dim, ("flat", "features"), FLAT_STATE,
-                             hidden_size=hidden, num_layers=layers)
-        head = TensorDictModule(nn.Linear(hidden, action_dim), in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
-        super().__init__(core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
+        dims = [state_dim, action_dim] + ([context_dim] if context_dim else [])
+        scaled = [("flat", f"input{i}") for i in range(len(in_keys))]
+        inputs = [TensorDictModule(Affine(d), in_keys=[k], out_keys=[o]) for k, d, o in zip(in_keys, dims, scaled)]
+        core = RecurrentCore(scaled, sum(dims), ("flat", "features"), FLAT_STATE, hidden_size=hidden,
+                             num_layers=layers)
+        head = TensorDictModule(nn.Sequential(nn.Linear(hidden, action_dim), Affine(action_dim, inverse=True)),
+                                in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
+        super().__init__(*inputs, core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
         self.delta_key, self.action_dim = FLAT_DELTA, action_dim
+        self.input_keys = in_keys
 
     @property
     def core(self) -> RecurrentCore:
-        return self.module[0]
+        return self.module[len(self.input_keys)]
+
+    def set_statistics(self, stats: dict) -> None:
+        """Standardise with ``stats``: ``{"observation" | "context" | "action": (mean, std)}``
+        (the demonstrations'; ``prev_action`` uses the action's); missing entries stay identity."""
+        names = ["observation", "action", "context"]
+        for module, name in zip(self.module[: len(self.input_keys)], names):
+            if name in stats:
+                module.module.set(*stats[name])
+        if "action" in stats:
+            self.module[len(self.input_keys) + 1].module[1].set(*stats["action"])
+
+    @property
+    def delta_scale(self) -> torch.Tensor:
+        """The head's per-dimension output scale (the demonstrations' action std, or 1)."""
+        return self.module[len(self.input_keys) + 1].module[1].scale
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         return self.core.make_tensordict_primer()

@@ -1,6 +1,8 @@
 """Behaviour cloning of a recurrent actor on demonstrations (the ``flat_il`` and ``hrl_init``
-initialisations): masked MSE between the actor's state difference and the demonstrated one,
-on whole ``[B, T]`` trajectories run in recurrent mode from a zero state (exact, as online)."""
+initialisations): masked squared error between the actor's state difference and the
+demonstrated one, each dimension divided by the demonstrations' action std (``scale``), on
+``[B, T]`` sequences run in recurrent mode from a zero state: whole trajectories (exact, as
+online), or random windows of ``window`` steps (robomimic's BC-RNN training)."""
 
 from __future__ import annotations
 
@@ -14,6 +16,20 @@ from torchrl.modules import set_recurrent_mode
 from tvirl.modules import keys as K
 from tvirl.modules.hierarchical import shift_in_time
 from tvirl.modules.options import steps_in_option
+
+
+def demo_statistics(dataset, split: str = "train") -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """Per-dimension (mean, std) of ``observation``, ``action`` and (if stored) ``context`` over
+    every step of the dataset's ``split`` (a :class:`~tvirl.data.storage.DemonstrationDataset`)."""
+    data = dataset.data
+    ids = torch.as_tensor(dataset.split_ids(split), dtype=torch.long)
+    rows = torch.isin(data.get("episode"), ids)
+    stats = {}
+    for key in ("observation", "action", "context"):
+        if key in data.keys():
+            values = data.get(key)[rows].double()
+            stats[key] = (values.mean(0).float(), values.std(0).float())
+    return stats
 
 
 def prepare_demo_batch(batch: TensorDictBase, z_dim: int | None = None, option_length: int = 1) -> TensorDictBase:
@@ -30,11 +46,35 @@ def prepare_demo_batch(batch: TensorDictBase, z_dim: int | None = None, option_l
     return batch
 
 
-def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch: TensorDictBase) -> torch.Tensor:
-    """Masked mean squared error of the actor's state difference against the demonstration."""
+def random_windows(batch: TensorDictBase, window: int, generator: torch.Generator | None = None) -> TensorDictBase:
+    """One window of ``window`` steps per row of a ``[B, T]`` batch (``prev_action`` already set),
+    starting uniformly among the row's valid steps; rows shorter than ``window`` start at 0 and
+    keep their padding masked. The recurrent state of every window starts at zero."""
+    mask = batch.get(K.MASK)
+    lengths = mask.sum(-1)
+    width = min(window, batch.shape[-1])
+    highest = (lengths - width).clamp_min(0)
+    starts = (torch.rand(lengths.shape, generator=generator) * (highest + 1).float()).long().clamp_max(highest)
+    index = starts.unsqueeze(-1) + torch.arange(width)
+    rows = torch.arange(batch.shape[0]).unsqueeze(-1).expand_as(index)
+    out = batch[rows, index]
+    out.set(K.MASK, mask[rows, index])
+    if "is_init" in out.keys():
+        out.set("is_init", torch.zeros_like(out.get("is_init")))
+        out.get("is_init")[:, 0] = True
+    return out
+
+
+def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch: TensorDictBase,
+            scale: torch.Tensor | None = None) -> torch.Tensor:
+    """Masked mean squared error of the actor's state difference against the demonstration,
+    per dimension in units of ``scale`` (e.g. the demonstrations' action std; ``None``: 1)."""
     with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
         out = actor(batch.clone(False))
-    error = (out.get(delta_key) - batch.get(K.ACTION)).pow(2).mean(-1)
+    error = out.get(delta_key) - batch.get(K.ACTION)
+    if scale is not None:
+        error = error / scale.to(error)
+    error = error.pow(2).mean(-1)
     mask = batch.get(K.MASK).to(error.dtype)
     return (error * mask).sum() / mask.sum().clamp_min(1.0)
 
@@ -49,16 +89,25 @@ def behaviour_clone(
     z_dim: int | None = None,
     option_length: int = 1,
     grad_clip: float = 10.0,
+    scale: torch.Tensor | None = None,
+    window: int | None = None,
+    seed: int = 0,
 ) -> list[float]:
     """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
-    :class:`~tvirl.data.sampler.TrajectoryBatcher`); returns the losses. ``z_dim`` and
+    :class:`~tvirl.data.sampler.TrajectoryBatcher` of whole trajectories); returns the losses.
+    ``scale``: see :func:`bc_loss`; ``window``: train on one random window of that many steps
+    per trajectory (:func:`random_windows`; ``None``: whole trajectories). ``z_dim`` and
     ``option_length``: π alone (see :func:`prepare_demo_batch`)."""
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
+    generator = torch.Generator().manual_seed(seed)
     losses: list[float] = []
     while len(losses) < updates:
         for batch in batches:
-            loss = bc_loss(actor, delta_key, prepare_demo_batch(batch, z_dim, option_length))
+            batch = prepare_demo_batch(batch, z_dim, option_length)
+            if window is not None:
+                batch = random_windows(batch, window, generator)
+            loss = bc_loss(actor, delta_key, batch, scale)
             optim.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, grad_clip)

@@ -122,3 +122,24 @@ class DeltaToCommand(TensorDictModule):
 
     def __init__(self, joint_map: JointSpaceMap, delta_key: NestedKey, action_key: NestedKey = "action") -> None:
         super().__init__(_Tanh(joint_map.gain), in_keys=[delta_key], out_keys=[action_key])
+
+
+class Affine(nn.Module):
+    """Per-dimension affine map held in buffers (identity until :meth:`set`):
+    ``(x - loc) / scale`` (standardise an input) or, with ``inverse=True``, ``loc + scale * x``
+    (map a standardised output back to data units)."""
+
+    def __init__(self, dim: int, inverse: bool = False) -> None:
+        super().__init__()
+        self.inverse = inverse
+        self.register_buffer("loc", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+
+    def set(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        """Copy in statistics; scales at or below 1e-6 (constant dims) become 1."""
+        scale = torch.as_tensor(scale, dtype=self.scale.dtype)
+        self.loc.copy_(torch.as_tensor(loc, dtype=self.loc.dtype))
+        self.scale.copy_(torch.where(scale > 1e-6, scale, torch.ones_like(scale)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.loc + self.scale * x if self.inverse else (x - self.loc) / self.scale

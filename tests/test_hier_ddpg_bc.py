@@ -1,0 +1,132 @@
+"""Behaviour cloning for flat_il: standardised inputs and targets, random windows, demonstration
+statistics, and the env's context in the demonstrations' key order."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from tvirl.rl import FLAT_DELTA, FlatActor, JointSpaceMap, behaviour_clone, prepare_demo_batch
+from tvirl.rl.bc import bc_loss, demo_statistics, random_windows
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+sys.path.insert(0, str(RECIPES))
+
+
+class _Demos:
+    """The two things :func:`demo_statistics` reads from a DemonstrationDataset."""
+
+    def __init__(self, data: TensorDict, train: list[int]) -> None:
+        self.data, self._train = data, train
+
+    def split_ids(self, split: str) -> list[int]:
+        return self._train
+
+
+def toy_demos(n: int = 48, steps: int = 12, seed: int = 0) -> TensorDict:
+    """[n, steps] demonstrations of a known policy in the units that broke flat_il: state
+    differences ~0.01 and a context entry that varies by ~0.01 around 0.8 (an object position),
+    which alone decides the second action dim."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, steps, 3, generator=g)
+    context = 0.8 + 0.01 * torch.randn(n, steps, 2, generator=g)
+    action = torch.stack([0.02 * obs[..., 0], 0.01 * (context[..., 0] - 0.8) / 0.01, 0.03 * obs[..., 1]], -1)
+    mask = torch.ones(n, steps, dtype=torch.bool)
+    return TensorDict({"observation": obs, "context": context, "action": action, ("collector", "mask"): mask,
+                       "episode": torch.arange(n).unsqueeze(-1).expand(n, steps)}, [n, steps])
+
+
+def flat_actor(seed: int = 0) -> FlatActor:
+    torch.manual_seed(seed)
+    joint_map = JointSpaceMap.identity(state_dim=3, control_freq=20, max_joint_velocity=1.0)
+    return FlatActor(3, 3, joint_map, hidden=16, layers=1, context_dim=2)
+
+
+def test_demo_statistics_are_per_dim_over_the_train_split_only():
+    data = toy_demos(6, 5).reshape(-1)
+    data["action"][data["episode"] == 5] = 100.0  # a held-out episode must not count
+    mean, std = demo_statistics(_Demos(data, [0, 1, 2, 3, 4]))["action"]
+    train = data["action"][data["episode"] < 5]
+    assert torch.allclose(mean, train.mean(0)) and torch.allclose(std, train.std(0))
+
+
+def test_flat_actor_standardises_its_inputs_and_predicts_standardised_state_differences():
+    batch = toy_demos(4, 6)
+    prepare_demo_batch(batch)
+    actor, plain = flat_actor(), flat_actor()  # same weights, identity statistics
+    stats = {"observation": (torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 3.0])),
+             "context": (torch.tensor([0.8, 0.8]), torch.tensor([0.01, 0.01])),
+             "action": (torch.tensor([0.0, 0.1, -0.1]), torch.tensor([0.02, 0.01, 0.03]))}
+    actor.set_statistics(stats)
+    scaled = batch.clone()
+    scaled["observation"] = (batch["observation"] - stats["observation"][0]) / stats["observation"][1]
+    scaled["prev_action"] = (batch["prev_action"] - stats["action"][0]) / stats["action"][1]
+    scaled["context"] = (batch["context"] - stats["context"][0]) / stats["context"][1]
+    with torch.no_grad():
+        out = bc_loss(actor, FLAT_DELTA, batch), actor(batch.clone())[FLAT_DELTA]
+        ref = plain(scaled.clone())[FLAT_DELTA]
+    assert torch.allclose(out[1], stats["action"][0] + stats["action"][1] * ref, atol=1e-5)
+    assert torch.equal(actor.delta_scale, stats["action"][1])
+
+
+def heldout_normalised_error(actor: FlatActor, batch: TensorDict) -> torch.Tensor:
+    """Per-dim mean squared error over the action variance (1 - R^2) on held-out demos."""
+    with torch.no_grad():
+        from torchrl.modules import set_recurrent_mode
+
+        with set_recurrent_mode(True):
+            pred = actor(prepare_demo_batch(batch.clone()))[FLAT_DELTA]
+    target = batch["action"]
+    return ((pred - target) ** 2).mean((0, 1)) / target.var((0, 1))
+
+
+def test_bc_recovers_a_known_small_scale_policy_only_when_standardised():
+    train, test = toy_demos(48, 12, seed=0), toy_demos(16, 12, seed=1)
+    batches = [train[i : i + 16] for i in range(0, 48, 16)]
+    stats = demo_statistics(_Demos(train.reshape(-1), list(range(48))))
+    fixed = flat_actor()
+    fixed.set_statistics(stats)
+    behaviour_clone(fixed, FLAT_DELTA, batches, updates=300, lr=1e-2, scale=stats["action"][1])
+    raw = flat_actor()
+    behaviour_clone(raw, FLAT_DELTA, batches, updates=300, lr=1e-2)
+    fixed_err, raw_err = heldout_normalised_error(fixed, test), heldout_normalised_error(raw, test)
+    assert (fixed_err < 0.1).all(), fixed_err  # every dim learnt, the context-driven one included
+    assert raw_err[1] > 0.5, raw_err  # raw units: the 0.01-scale context signal is not picked up
+
+
+def test_random_windows_keep_prev_action_of_the_whole_trajectory_and_start_a_sequence():
+    T = 10
+    action = torch.arange(2 * T, dtype=torch.float32).reshape(2, T, 1) + 1
+    mask = torch.arange(T).expand(2, T) < torch.tensor([[T], [4]])
+    batch = TensorDict({"observation": action.clone(), "action": action, ("collector", "mask"): mask,
+                        "is_init": torch.zeros(2, T, dtype=torch.bool)}, [2, T])
+    batch = prepare_demo_batch(batch)
+    g = torch.Generator().manual_seed(0)
+    starts = set()
+    for _ in range(30):
+        w = random_windows(batch, 5, g)
+        assert w.shape == (2, 5)
+        first = int(w["action"][0, 0, 0]) - 1  # row 0's action at t is t + 1
+        starts.add(first)
+        assert w["action"][0, :, 0].tolist() == [float(first + 1 + k) for k in range(5)]
+        assert float(w["prev_action"][0, 0, 0]) == float(first)  # a_{t-1} of the full trajectory (0 at t=0)
+        assert w["is_init"][:, 0].all() and not w["is_init"][:, 1:].any()
+        assert w["collector", "mask"][1].tolist() == [True] * 4 + [False]  # short row: from 0, padding masked
+    assert starts == set(range(T - 5 + 1))  # every start is drawn
+
+
+def test_env_context_is_robot_state_then_object_state_as_in_the_demonstrations():
+    from hier_ddpg_utils import make_env
+
+    from tvirl.envs import RobosuiteEnv
+
+    joint_map = JointSpaceMap.identity(state_dim=8, control_freq=20, max_joint_velocity=1.0)
+    primer = flat_actor().make_tensordict_primer()
+    base = RobosuiteEnv("Lift", max_steps=5, seed=0)
+    env = make_env({}, joint_map, primer, base=base)
+    td = env.reset()
+    assert torch.equal(td["context"], torch.cat([td["robot_state"], td["object_state"]], -1))
+    env.close()
