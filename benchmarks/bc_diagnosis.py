@@ -16,6 +16,8 @@ config and env), then prints, per seed:
   the demo's; and the same for the **open-loop replay** of the policy's own teacher-forced
   predictions on the demo (commands ``tanh(gain·Δ)``) — if replay succeeds where the closed
   loop fails, errors compound online (covariate shift), else the predictions themselves are off;
+  and the replay of the demo's own state differences through the same command map (``demo_replay``:
+  what the interface allows);
 * ``eval``: success over ``--episodes`` seeded episodes (seed ``--eval-seed + i``, as the
   recipe's Evaluator), the phases reached and the gripper timing (first close relative to
   the first step the grip site is within 2 cm of the object).
@@ -31,6 +33,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -50,7 +53,7 @@ from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
 from tvirl.data.storage import load_dataset  # noqa: E402
 from tvirl.envs import RobosuiteEnv  # noqa: E402
 from tvirl.rl import FLAT_DELTA, FlatActor, behaviour_clone, check_dataset, prepare_demo_batch  # noqa: E402
-from tvirl.rl.bc import demo_statistics  # noqa: E402
+from tvirl.rl.bc import demo_statistics, input_noise_scales  # noqa: E402
 
 GRIP_SITE = "gripper0_right_grip_site"
 PHASES = ("none", "reach", "grasp", "lift", "success")
@@ -153,8 +156,7 @@ def heldout_errors(actor, dataset, joint_map) -> dict:
     skill = batch.get(("skill", "id"))
     var = true[mask].var(0)
     err = ((pred - true)[mask] ** 2).mean(0) / var
-    gain = joint_map.gain
-    cmd_pred, cmd_true = torch.tanh(gain * pred), torch.tanh(gain * true)
+    cmd_pred, cmd_true = joint_map.delta_to_command(pred), joint_map.delta_to_command(true)
     grasp_id = 2  # the plans' skill ids: 0 reach, 1 descend, 2 grasp, ...
     before, after = mask & (skill < grasp_id), mask & (skill >= grasp_id)
     return {
@@ -174,14 +176,16 @@ def demo_rollouts(actor, env, dataset, seeds: list[int], joint_map, count: int, 
     preds = teacher_forced(actor, batch)
     mask = batch.get(("collector", "mask"))
     loc, scale = joint_map.obs_loc.numpy(), joint_map.obs_scale.numpy()
-    rows = {"closed_loop": [], "open_loop_replay": []}
+    rows = {"closed_loop": [], "open_loop_replay": [], "demo_replay": []}
     for i, episode in enumerate(ids):
         n = int(mask[i].sum())
         demo = np.concatenate([batch.get("observation")[i, :n].numpy(),
                                batch.get(("next", "observation"))[i, n - 1 : n].numpy()]) * scale + loc
         demo_close = first(batch.get(("skill", "id"))[i, :n].numpy() >= 2)
+        to_command = joint_map.delta_to_command
         runs = {"closed_loop": run_episode(env, seeds[episode], n + margin, actor=actor),
-                "open_loop_replay": run_episode(env, seeds[episode], n, commands=torch.tanh(joint_map.gain * preds[i, :n]))}
+                "open_loop_replay": run_episode(env, seeds[episode], n, commands=to_command(preds[i, :n])),
+                "demo_replay": run_episode(env, seeds[episode], n, commands=to_command(batch.get("action")[i, :n]))}
         for name, ep in runs.items():
             m = min(len(ep["states"]), n + 1)
             err = np.abs(ep["states"][:m, :7] - demo[:m, :7]).max(-1)
@@ -225,16 +229,19 @@ def evaluate(actor, env, episodes: int, seed: int, max_steps: int) -> dict:
 def train(dataset, sig, joint_map, args, seed: int) -> tuple[FlatActor, dict]:
     torch.manual_seed(seed)
     actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden=args.hidden, layers=args.layers,
-                      context_dim=sig.context_dim)
-    scale = None
+                      context_dim=sig.context_dim, prev_action=args.prev_action,
+                      context_keep=range(sig.robot_state_dim, sig.context_dim) if args.context == "object" else None)
+    scale, noise = None, None
+    stats = demo_statistics(dataset)
     if not args.raw_units:
-        stats = demo_statistics(dataset)
         actor.set_statistics(stats)
         scale = stats["action"][1]
+    if args.input_noise:
+        noise = input_noise_scales(stats, args.input_noise)
     batcher = TrajectoryBatcher(dataset, "train", args.batch_size, None, seed=seed)
     start = time.time()
     losses = behaviour_clone(actor, FLAT_DELTA, batcher, updates=args.updates, lr=args.lr, scale=scale,
-                             window=args.window, seed=seed)
+                             window=args.window, input_noise=noise, seed=seed)
     return actor, {"updates": len(losses), "loss_first_last": [losses[0], float(np.mean(losses[-50:]))],
                    "seconds": time.time() - start}
 
@@ -251,8 +258,15 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--lr", type=float, default=None)
     parser.add_argument("--window", type=int, default=None, help="train on random windows of this many steps")
+    parser.add_argument("--prev-action", type=int, choices=(0, 1), default=None,
+                        help="feed a_{t-1} to the actor (default: the recipe's model.flat_prev_action)")
+    parser.add_argument("--context", choices=("object", "all"), default=None,
+                        help="context the actor reads (default: the recipe's model.flat_context)")
+    parser.add_argument("--input-noise", type=float, default=None,
+                        help="BC input noise, in units of each input's std (default: the recipe's bc.input_noise)")
     parser.add_argument("--raw-units", action="store_true", help="no input/target standardisation (before the fix)")
     parser.add_argument("--sorted-context", action="store_true", help="env context in sorted key order (the old bug)")
+    parser.add_argument("--gripper-deadband", type=float, default=None, help="default: the recipe's env value")
     parser.add_argument("--old", action="store_true", help="everything as flat_il did before the fix")
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes")
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -269,12 +283,20 @@ def main() -> None:
                         ("updates", cfg.bc.updates), ("batch_size", cfg.bc.batch_size), ("lr", cfg.bc.lr)):
         if getattr(args, name) is None:
             setattr(args, name, value)
+    if args.prev_action is None:
+        args.prev_action = True if args.old else cfg.model.get("flat_prev_action", True)
+    args.prev_action = bool(args.prev_action)
+    if args.input_noise is None:
+        args.input_noise = 0.0 if args.old else cfg.bc.get("input_noise", 0.0)
+    if args.context is None:
+        args.context = "all" if args.old else cfg.model.get("flat_context", "all")
     if args.window is None and not args.old:
         args.window = cfg.bc.get("window")
     dataset, seeds = open_demos(cfg, args.demos, args.data_root)
     base = RobosuiteEnv(**env_kwargs(cfg), seed=args.eval_seed)
     sig = env_signature(base, cfg)
-    joint_map = check_dataset(dataset, sig, "demos")
+    deadband = args.gripper_deadband if args.gripper_deadband is not None else cfg.env.get("gripper_deadband", 0.0)
+    joint_map = replace(check_dataset(dataset, sig, "demos"), gripper_deadband=0.0 if args.old else deadband)
     print(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
                       "train_demos": len(dataset.split_ids("train")), "test_demos": len(dataset.split_ids("test"))}))
     results = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -37,6 +38,8 @@ from tvirl.rl import (
     SequenceDDPGLoss,
     behaviour_clone,
     check_dataset,
+    demo_statistics,
+    input_noise_scales,
     load_tvi_init,
     make_critic,
 )
@@ -86,7 +89,7 @@ def env_signature(env: RobosuiteEnv, cfg: DictConfig) -> EnvSignature:
     context_dim = spec["robot_state"].shape[-1] + spec["object_state"].shape[-1]
     return EnvSignature(cfg.env.task, get_task(cfg.env.task).task_id, spec["observation"].shape[-1], ACTION_DIM,
                         context_dim, float(cfg.env.control_freq), float(cfg.env.max_joint_velocity),
-                        float(cfg.env.gripper_step))
+                        float(cfg.env.gripper_step), spec["robot_state"].shape[-1])
 
 
 def make_env(kwargs: dict, joint_map: JointSpaceMap, primer: TensorDictPrimer, seed: int | None = None,
@@ -143,6 +146,8 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
         model = {"state_dim": sig.state_dim, "action_dim": sig.action_dim, "hidden": cfg.model.hidden_size,
                      "layers": cfg.model.num_layers, "z_dim": cfg.model.z_dim, "context_dim": sig.context_dim,
                      "num_tasks": 0, "min_length": int(min_len), "max_length": None if max_len is None else int(max_len)}
+    joint_map = dataclasses.replace(joint_map, gripper_deadband=float(cfg.env.gripper_deadband))
+    stats = demo_statistics(dataset) if dataset is not None else {}
     info = {"model": model, "normalisation": "dataset" if (tvi or dataset) else "identity"}
     if cfg.method in HIERARCHICAL:
         if cfg.method == "tvi":
@@ -151,14 +156,18 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             _, pi, eta = make_tvi_modules(**model, action_key=PI_DELTA)
         actor = HierarchicalActor(eta, pi, joint_map)
     else:
+        objects = range(sig.robot_state_dim, sig.context_dim) if cfg.model.flat_context == "object" else None
         actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden=model["hidden"], layers=model["layers"],
-                          context_dim=model["context_dim"])
+                          context_dim=model["context_dim"], prev_action=cfg.model.flat_prev_action,
+                          context_keep=objects)
+        actor.set_statistics(stats)  # the demonstrations' input/output scales (identity without data)
     actor = actor.to(device)
     if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:
         batcher = TrajectoryBatcher(dataset, "train", cfg.bc.batch_size, None, seed=cfg.seed, device=device)
         target, z_dim = (actor, None) if cfg.method == "flat_il" else (actor.low_level, model["z_dim"])
         losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr, z_dim=z_dim,
-                                 option_length=model["min_length"])
+                                 option_length=model["min_length"], scale=stats["action"][1], window=cfg.bc.window,
+                                 input_noise=input_noise_scales(stats, cfg.bc.input_noise), seed=cfg.seed)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,

@@ -130,3 +130,48 @@ def test_env_context_is_robot_state_then_object_state_as_in_the_demonstrations()
     td = env.reset()
     assert torch.equal(td["context"], torch.cat([td["robot_state"], td["object_state"]], -1))
     env.close()
+
+
+def test_gripper_deadband_holds_small_gripper_commands_and_leaves_the_arm_alone():
+    from dataclasses import replace
+
+    from tvirl.rl import DeltaToCommand
+
+    joint_map = replace(JointSpaceMap.identity(state_dim=8, control_freq=20, max_joint_velocity=1.0),
+                        gripper_deadband=0.03)
+    delta = torch.zeros(3, 8)
+    delta[:, :7] = 0.0005  # a tiny arm step stays a (tiny) command
+    delta[:, 7] = torch.tensor([0.002, -0.0029, 0.004])  # gripper gain 10: commands 0.02, -0.029, 0.04
+    out = DeltaToCommand(joint_map, "delta")(TensorDict({"delta": delta}, [3]))["action"]
+    assert torch.allclose(out[:, :7], torch.tanh(delta[:, :7] * 20.0))
+    assert out[0, 7] == 0 and out[1, 7] == 0  # below the deadband: hold (robosuite moves on any sign)
+    assert torch.isclose(out[2, 7], torch.tanh(torch.tensor(0.04)))
+    assert torch.equal(joint_map.delta_to_command(delta), out)
+
+
+def test_flat_actor_reads_only_the_kept_context_entries():
+    torch.manual_seed(0)
+    joint_map = JointSpaceMap.identity(state_dim=3, control_freq=20, max_joint_velocity=1.0)
+    actor = FlatActor(3, 3, joint_map, hidden=8, layers=1, context_dim=5, context_keep=[3, 4], prev_action=False)
+    assert "prev_action" not in actor.in_keys
+    actor.set_statistics({"context": (torch.arange(5.0), torch.full((5,), 2.0))})
+    td = TensorDict({"observation": torch.randn(4, 3), "context": torch.randn(4, 5)}, [4])
+    with torch.no_grad():
+        base = actor(td.clone())[FLAT_DELTA]
+        dropped = td.clone()
+        dropped["context"][:, :3] += 10.0  # e.g. the robot state's velocities
+        kept = td.clone()
+        kept["context"][:, 3] += 1.0
+        assert torch.equal(actor(dropped)[FLAT_DELTA], base)
+        assert not torch.allclose(actor(kept)[FLAT_DELTA], base)
+    assert torch.equal(actor.module[1].module[1].loc, torch.tensor([3.0, 4.0]))  # the kept entries' stats
+
+
+def test_input_noise_has_the_given_per_dim_std_and_leaves_the_targets():
+    from tvirl.rl.bc import add_input_noise
+
+    batch = TensorDict({"observation": torch.zeros(200, 50, 2), "action": torch.ones(200, 50, 2)}, [200, 50])
+    noisy = add_input_noise(batch, {"observation": torch.tensor([0.1, 2.0])}, torch.Generator().manual_seed(0))
+    std = noisy["observation"].reshape(-1, 2).std(0)
+    assert torch.allclose(std, torch.tensor([0.1, 2.0]), rtol=0.03)
+    assert torch.equal(noisy["action"], batch["action"]) and not batch["observation"].any()

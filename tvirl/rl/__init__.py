@@ -8,7 +8,15 @@ from tvirl.rl.actors import (
     FlatActor,
     HierarchicalActor,
 )
-from tvirl.rl.bc import bc_loss, behaviour_clone, prepare_demo_batch
+from tvirl.rl.bc import (
+    add_input_noise,
+    bc_loss,
+    behaviour_clone,
+    demo_statistics,
+    input_noise_scales,
+    prepare_demo_batch,
+    random_windows,
+)
 from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator, saturated_fraction
 from tvirl.rl.loss import SequenceDDPGLoss
@@ -26,6 +34,6 @@ __all__ = [
     "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "FlatActor",
     "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
     "SequenceDDPGLoss", "TVIInit",
-    "bc_loss", "behaviour_clone", "check_dataset", "load_tvi_init", "make_critic", "prepare_demo_batch",
-    "saturated_fraction",
+    "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",
+    "load_tvi_init", "make_critic", "prepare_demo_batch", "random_windows", "saturated_fraction",
 ]

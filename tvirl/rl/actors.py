@@ -14,6 +14,8 @@ zeros (behaviour cloning on demonstrations).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
@@ -36,7 +38,11 @@ class FlatActor(TensorDictSequential):
     """A causal LSTM over ``concat(s_t, a_{t-1}[, context])`` and a linear state-difference head.
 
     The same core as π and η (:class:`~tvirl.modules.recurrent.RecurrentCore`), so flat and
-    hierarchical methods share sizes. Each input is standardised and the head predicts a
+    hierarchical methods share sizes. ``prev_action=False`` drops a_{t-1} from the inputs (a
+    behaviour-cloned policy that sees its last action learns to copy it: low teacher-forced
+    error, drift in closed loop); ``context_keep`` selects the context entries it reads (e.g. the
+    object state only: the robot state's joint velocities and accelerations are the same copy
+    channel). Each input is standardised and the head predicts a
     standardised state difference (buffers, identity until :meth:`set_statistics` copies in
     the demonstrations' per-dimension mean and std): the raw inputs span four orders of
     magnitude (state differences ~0.05, cube position ~0.02 m, velocities ~1), and an
@@ -52,22 +58,31 @@ class FlatActor(TensorDictSequential):
         hidden: int = 128,
         layers: int = 8,
         context_dim: int = 0,
+        context_keep: Sequence[int] | None = None,
+        prev_action: bool = True,
         observation_key: NestedKey = K.OBSERVATION,
         prev_action_key: NestedKey = K.PREV_ACTION,
         context_key: NestedKey = K.CONTEXT,
         action_key: NestedKey = K.ACTION,
     ) -> None:
-        in_keys = [observation_key, prev_action_key] + ([context_key] if context_dim else [])
-        dims = [state_dim, action_dim] + ([context_dim] if context_dim else [])
+        in_keys = [observation_key] + ([prev_action_key] if prev_action else [])
+        in_keys += [context_key] if context_dim else []
+        self.context_keep = None if context_keep is None else torch.as_tensor(list(context_keep), dtype=torch.long)
+        kept = context_dim if self.context_keep is None else len(self.context_keep)
+        dims = [state_dim] + ([action_dim] if prev_action else []) + ([kept] if context_dim else [])
+        self_names = ["observation"] + (["action"] if prev_action else []) + (["context"] if context_dim else [])
         scaled = [("flat", f"input{i}") for i in range(len(in_keys))]
         inputs = [TensorDictModule(Affine(d), in_keys=[k], out_keys=[o]) for k, d, o in zip(in_keys, dims, scaled)]
+        if context_dim and self.context_keep is not None:
+            inputs[-1] = TensorDictModule(nn.Sequential(_Select(self.context_keep), Affine(kept)),
+                                          in_keys=[context_key], out_keys=[scaled[-1]])
         core = RecurrentCore(scaled, sum(dims), ("flat", "features"), FLAT_STATE, hidden_size=hidden,
                              num_layers=layers)
         head = TensorDictModule(nn.Sequential(nn.Linear(hidden, action_dim), Affine(action_dim, inverse=True)),
                                 in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
         super().__init__(*inputs, core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
         self.delta_key, self.action_dim = FLAT_DELTA, action_dim
-        self.input_keys = in_keys
+        self.input_keys, self._stat_names = in_keys, self_names
 
     @property
     def core(self) -> RecurrentCore:
@@ -76,10 +91,15 @@ class FlatActor(TensorDictSequential):
     def set_statistics(self, stats: dict) -> None:
         """Standardise with ``stats``: ``{"observation" | "context" | "action": (mean, std)}``
         (the demonstrations'; ``prev_action`` uses the action's); missing entries stay identity."""
-        names = ["observation", "action", "context"]
-        for module, name in zip(self.module[: len(self.input_keys)], names):
-            if name in stats:
-                module.module.set(*stats[name])
+        for module, name in zip(self.module[: len(self.input_keys)], self._stat_names):
+            if name not in stats:
+                continue
+            mean, std = stats[name]
+            if isinstance(module.module, nn.Sequential):  # a selection of the context entries
+                keep = module.module[0].index
+                module.module[1].set(mean[keep], std[keep])
+            else:
+                module.module.set(mean, std)
         if "action" in stats:
             self.module[len(self.input_keys) + 1].module[1].set(*stats["action"])
 
@@ -90,6 +110,15 @@ class FlatActor(TensorDictSequential):
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         return self.core.make_tensordict_primer()
+
+
+class _Select(nn.Module):
+    def __init__(self, index: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("index", index.clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.index_select(-1, self.index)
 
 
 class HierarchicalActor(HierarchicalPolicy):

@@ -65,6 +65,27 @@ def random_windows(batch: TensorDictBase, window: int, generator: torch.Generato
     return out
 
 
+def add_input_noise(batch: TensorDictBase, noise: dict, generator: torch.Generator | None = None) -> TensorDictBase:
+    """A copy of ``batch`` with N(0, std²) noise on the inputs ``noise`` names (``{key: std}``,
+    std per dimension); the targets are left alone, so the cloned policy must give the same
+    action in a neighbourhood of each demonstrated input (smoothness against compounding errors)."""
+    batch = batch.clone(False)
+    for key, std in noise.items():
+        value = batch.get(key)
+        eps = torch.randn(value.shape, generator=generator).to(value)
+        batch.set(key, value + eps * torch.as_tensor(std).to(value))
+    return batch
+
+
+def input_noise_scales(stats: dict, fraction: float) -> dict:
+    """``{key: fraction · std}`` for ``observation``, ``prev_action`` (the action's std) and
+    ``context`` from :func:`demo_statistics`, for :func:`add_input_noise` (empty for 0)."""
+    if not fraction:
+        return {}
+    names = {"observation": "observation", "prev_action": "action", "context": "context"}
+    return {key: fraction * stats[name][1] for key, name in names.items() if name in stats}
+
+
 def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch: TensorDictBase,
             scale: torch.Tensor | None = None) -> torch.Tensor:
     """Masked mean squared error of the actor's state difference against the demonstration,
@@ -91,12 +112,15 @@ def behaviour_clone(
     grad_clip: float = 10.0,
     scale: torch.Tensor | None = None,
     window: int | None = None,
+    input_noise: dict | None = None,
     seed: int = 0,
 ) -> list[float]:
     """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
     :class:`~tvirl.data.sampler.TrajectoryBatcher` of whole trajectories); returns the losses.
     ``scale``: see :func:`bc_loss`; ``window``: train on one random window of that many steps
-    per trajectory (:func:`random_windows`; ``None``: whole trajectories). ``z_dim`` and
+    per trajectory (:func:`random_windows`; ``None``: whole trajectories); ``input_noise``:
+    ``{key: std}`` Gaussian noise added to those inputs at every update (:func:`add_input_noise`,
+    e.g. a fraction of each input's std). ``z_dim`` and
     ``option_length``: π alone (see :func:`prepare_demo_batch`)."""
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
@@ -107,6 +131,8 @@ def behaviour_clone(
             batch = prepare_demo_batch(batch, z_dim, option_length)
             if window is not None:
                 batch = random_windows(batch, window, generator)
+            if input_noise:
+                batch = add_input_noise(batch, input_noise, generator)
             loss = bc_loss(actor, delta_key, batch, scale)
             optim.zero_grad()
             loss.backward()

@@ -30,11 +30,13 @@ ARM_DOF = 7
 
 @dataclass(frozen=True)
 class JointSpaceMap:
-    """``normalised = (raw - obs_loc) / obs_scale``; ``command = tanh(gain * delta)``."""
+    """``normalised = (raw - obs_loc) / obs_scale``; ``command = tanh(gain * delta)``, with
+    gripper commands below ``gripper_deadband`` in magnitude sent as 0 (see :class:`DeltaToCommand`)."""
 
     obs_loc: torch.Tensor
     obs_scale: torch.Tensor
     gain: torch.Tensor
+    gripper_deadband: float = 0.0
 
     @classmethod
     def from_preprocessing(
@@ -102,6 +104,10 @@ class JointSpaceMap:
         return ObservationNorm(loc=self.obs_loc.clone(), scale=self.obs_scale.clone(), in_keys=[key],
                                standard_normal=True)
 
+    def delta_to_command(self, delta: torch.Tensor) -> torch.Tensor:
+        """The env command of a normalised state difference (what :class:`DeltaToCommand` writes)."""
+        return _Tanh(self.gain.to(delta), self.gripper_deadband)(delta)
+
     def command_to_delta(self, command: torch.Tensor) -> torch.Tensor:
         """Inverse of :class:`DeltaToCommand` (for demonstrations and tests)."""
         command = command.clamp(-1 + 1e-6, 1 - 1e-6)
@@ -109,19 +115,31 @@ class JointSpaceMap:
 
 
 class _Tanh(nn.Module):
-    def __init__(self, gain: torch.Tensor) -> None:
+    def __init__(self, gain: torch.Tensor, gripper_deadband: float = 0.0) -> None:
         super().__init__()
         self.register_buffer("gain", gain.clone())
+        self.gripper_deadband = float(gripper_deadband)
 
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(delta * self.gain)
+        command = torch.tanh(delta * self.gain)
+        if self.gripper_deadband > 0 and command.shape[-1] > ARM_DOF:
+            grip = command[..., ARM_DOF:]
+            command = torch.cat([command[..., :ARM_DOF], grip * (grip.abs() >= self.gripper_deadband)], -1)
+        return command
 
 
 class DeltaToCommand(TensorDictModule):
-    """Writes the env command ``action_key`` from a normalised state difference ``delta_key``."""
+    """Writes the env command ``action_key`` from a normalised state difference ``delta_key``.
+
+    robosuite's gripper driver moves its target a fixed step per control step in the direction
+    of ``sign(command)`` and holds it only for an exact 0; a tanh is never 0, so a predicted
+    "no change" of the gripper with the slightest error would open or close it at full rate.
+    Gripper commands below ``joint_map.gripper_deadband`` (a change of the gripper value under
+    ``gripper_deadband · gripper_step`` per step) are therefore sent as 0: hold.
+    """
 
     def __init__(self, joint_map: JointSpaceMap, delta_key: NestedKey, action_key: NestedKey = "action") -> None:
-        super().__init__(_Tanh(joint_map.gain), in_keys=[delta_key], out_keys=[action_key])
+        super().__init__(_Tanh(joint_map.gain, joint_map.gripper_deadband), in_keys=[delta_key], out_keys=[action_key])
 
 
 class Affine(nn.Module):

@@ -35,6 +35,7 @@ class EnvSignature:
     control_freq: float
     max_joint_velocity: float
     gripper_step: float = 0.1
+    robot_state_dim: int = 0  # the first robot_state_dim context entries are the robot's, the rest the objects'
 
 
 def check_dataset(dataset: DemonstrationDataset, env: EnvSignature, label: str) -> JointSpaceMap:

@@ -28,11 +28,16 @@ env:
   max_joint_velocity: 1.0    # rad/s at command 1
   control_freq: 20           # Hz; must match the demonstrations' frame rate
   gripper_step: 0.1          # gripper-value change per step that maps to command 1 (only its sign acts)
+  gripper_deadband: 0.03     # |gripper command| below this is sent as 0 (hold): robosuite moves the gripper at full
+                             # rate for any nonzero command (docs/hier_ddpg.md, "Why behaviour cloning failed")
 model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods)
   hidden_size: 128           # paper: 8-layer LSTMs, 128 units, z of 64
   num_layers: 8
   z_dim: 64
   option_length: [10, 26]
+  flat_prev_action: false    # flat actors read a_{t-1}? (a cloned policy copies it and drifts in closed loop)
+  flat_context: object       # object: flat actors read only the object state of the context; all: + robot state
+                             # (its joint velocities/accelerations are copied the same way)
 critic:
   hidden_size: 256
   num_layers: 2
@@ -68,6 +73,8 @@ bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   updates: 2000
   batch_size: 16
   lr: 1.0e-3
+  window: null               # null: whole demonstrations from a zero state; k: random k-step windows (BC-RNN)
+  input_noise: 0.0           # Gaussian noise on the BC inputs, in units of each input's std
 eval:
   episodes: 10               # paper: 100
   every_frames: 10000
