@@ -53,7 +53,8 @@ from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
 from tvirl.data.storage import load_dataset  # noqa: E402
 from tvirl.envs import RobosuiteEnv  # noqa: E402
 from tvirl.rl import FLAT_DELTA, FlatActor, behaviour_clone, check_dataset, prepare_demo_batch  # noqa: E402
-from tvirl.rl.bc import demo_statistics, input_noise_scales  # noqa: E402
+from tvirl.rl.bc import GripperTargets, demo_statistics, input_noise_scales  # noqa: E402
+from tvirl.rl.normalization import ARM_DOF  # noqa: E402
 
 GRIP_SITE = "gripper0_right_grip_site"
 PHASES = ("none", "reach", "grasp", "lift", "success")
@@ -238,10 +239,13 @@ def train(dataset, sig, joint_map, args, seed: int) -> tuple[FlatActor, dict]:
         scale = stats["action"][1]
     if args.input_noise:
         noise = input_noise_scales(stats, args.input_noise)
+    gripper = None
+    if args.gripper_targets:
+        gripper = GripperTargets.from_data(stats, joint_map.gain, (ARM_DOF,), args.gripper_targets)
     batcher = TrajectoryBatcher(dataset, "train", args.batch_size, None, seed=seed)
     start = time.time()
     losses = behaviour_clone(actor, FLAT_DELTA, batcher, updates=args.updates, lr=args.lr, scale=scale,
-                             window=args.window, input_noise=noise, seed=seed)
+                             window=args.window, input_noise=noise, gripper=gripper, seed=seed)
     return actor, {"updates": len(losses), "loss_first_last": [losses[0], float(np.mean(losses[-50:]))],
                    "seconds": time.time() - start}
 
@@ -264,6 +268,9 @@ def main() -> None:
                         help="context the actor reads (default: the recipe's model.flat_context)")
     parser.add_argument("--input-noise", type=float, default=None,
                         help="BC input noise, in units of each input's std (default: the recipe's bc.input_noise)")
+    parser.add_argument("--gripper-targets", type=float, default=None,
+                        help="gripper direction targets with this threshold, in gripper-change stds; 0: off "
+                             "(default: the recipe's bc.gripper_targets)")
     parser.add_argument("--raw-units", action="store_true", help="no input/target standardisation (before the fix)")
     parser.add_argument("--sorted-context", action="store_true", help="env context in sorted key order (the old bug)")
     parser.add_argument("--gripper-deadband", type=float, default=None, help="default: the recipe's env value")
@@ -286,6 +293,8 @@ def main() -> None:
     if args.prev_action is None:
         args.prev_action = True if args.old else cfg.model.get("flat_prev_action", True)
     args.prev_action = bool(args.prev_action)
+    if args.gripper_targets is None:
+        args.gripper_targets = 0.0 if args.old else cfg.bc.get("gripper_targets", 0.0)
     if args.input_noise is None:
         args.input_noise = 0.0 if args.old else cfg.bc.get("input_noise", 0.0)
     if args.context is None:

@@ -175,3 +175,17 @@ def test_input_noise_has_the_given_per_dim_std_and_leaves_the_targets():
     std = noisy["observation"].reshape(-1, 2).std(0)
     assert torch.allclose(std, torch.tensor([0.1, 2.0]), rtol=0.03)
     assert torch.equal(noisy["action"], batch["action"]) and not batch["observation"].any()
+
+
+def test_gripper_targets_are_the_direction_of_the_last_substantial_gripper_change():
+    from tvirl.rl.bc import GripperTargets
+
+    # a Lift-like gripper: reset transient, opening, holding open, closing, holding closed
+    grip = torch.tensor([1.4, 1.0, -0.2, -0.05, -0.004, -0.005, 0.3, 0.5, 0.001, -0.002])
+    action = torch.zeros(1, 10, 8)
+    action[0, :, 7], action[0, :, 0] = grip, 0.7
+    stats = {"action": (torch.zeros(8), torch.full((8,), 0.25))}
+    targets = GripperTargets.from_data(stats, torch.full((8,), 4.0), (7,), fraction=0.1)  # threshold 0.025
+    out = targets(action)
+    assert out[0, :, 7].tolist() == [0.25, 0.25, -0.25, -0.25, -0.25, -0.25, 0.25, 0.25, 0.25, 0.25]  # 1 / gain
+    assert torch.equal(out[..., :7], action[..., :7]) and action[0, 4, 7] == -0.004  # arm kept, input untouched

@@ -7,6 +7,7 @@ online), or random windows of ``window`` steps (robomimic's BC-RNN training)."""
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
@@ -86,6 +87,41 @@ def input_noise_scales(stats: dict, fraction: float) -> dict:
     return {key: fraction * stats[name][1] for key, name in names.items() if name in stats}
 
 
+@dataclass(frozen=True)
+class GripperTargets:
+    """Replace the gripper's demonstrated state difference by its *direction* as BC target.
+
+    robosuite's gripper driver integrates ``sign(command)``, and the demonstrated gripper change
+    is ~0 except while the fingers move (holding open before a grasp, holding closed after), so
+    a regression of it leaves the sign of every hold step to the fitting error. The target at
+    step t becomes ``level · sign`` of the gripper's last change larger than ``threshold``
+    (hysteresis: open until the demonstration starts closing, closed from then on), which is
+    what the demonstrator commanded. ``dims``: the gripper entries of the action; ``threshold``
+    and ``level`` per entry, e.g. a fraction of the action std and ``1 / gain`` (command tanh(1)).
+    """
+
+    dims: tuple[int, ...]
+    threshold: torch.Tensor
+    level: torch.Tensor
+
+    @classmethod
+    def from_data(cls, stats: dict, gain: torch.Tensor, dims: tuple[int, ...], fraction: float = 0.1) -> GripperTargets:
+        """Threshold ``fraction`` of the demonstrations' gripper-change std, level ``1 / gain``."""
+        dims = tuple(dims)
+        return cls(dims, fraction * stats["action"][1][list(dims)], 1.0 / gain[list(dims)])
+
+    def __call__(self, action: torch.Tensor) -> torch.Tensor:
+        """``[..., T, D]`` state differences with the gripper entries replaced."""
+        action = action.clone()
+        for k, d in enumerate(self.dims):
+            delta = action[..., d]
+            t = torch.arange(delta.shape[-1], device=delta.device).expand_as(delta)
+            last = torch.where(delta.abs() > self.threshold[k].to(delta), t, -1).cummax(-1).values
+            direction = torch.sign(delta.gather(-1, last.clamp_min(0))) * (last >= 0)
+            action[..., d] = direction * self.level[k].to(delta)
+        return action
+
+
 def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch: TensorDictBase,
             scale: torch.Tensor | None = None) -> torch.Tensor:
     """Masked mean squared error of the actor's state difference against the demonstration,
@@ -113,6 +149,7 @@ def behaviour_clone(
     scale: torch.Tensor | None = None,
     window: int | None = None,
     input_noise: dict | None = None,
+    gripper: GripperTargets | None = None,
     seed: int = 0,
 ) -> list[float]:
     """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
@@ -120,7 +157,8 @@ def behaviour_clone(
     ``scale``: see :func:`bc_loss`; ``window``: train on one random window of that many steps
     per trajectory (:func:`random_windows`; ``None``: whole trajectories); ``input_noise``:
     ``{key: std}`` Gaussian noise added to those inputs at every update (:func:`add_input_noise`,
-    e.g. a fraction of each input's std). ``z_dim`` and
+    e.g. a fraction of each input's std); ``gripper``: gripper direction targets
+    (:class:`GripperTargets`). ``z_dim`` and
     ``option_length``: π alone (see :func:`prepare_demo_batch`)."""
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
@@ -129,6 +167,8 @@ def behaviour_clone(
     while len(losses) < updates:
         for batch in batches:
             batch = prepare_demo_batch(batch, z_dim, option_length)
+            if gripper is not None:  # after prev_action is set: the inputs keep the realised changes
+                batch.set(K.ACTION, gripper(batch.get(K.ACTION)))
             if window is not None:
                 batch = random_windows(batch, window, generator)
             if input_noise:

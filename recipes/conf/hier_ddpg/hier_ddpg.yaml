@@ -28,8 +28,9 @@ env:
   max_joint_velocity: 1.0    # rad/s at command 1
   control_freq: 20           # Hz; must match the demonstrations' frame rate
   gripper_step: 0.1          # gripper-value change per step that maps to command 1 (only its sign acts)
-  gripper_deadband: 0.03     # |gripper command| below this is sent as 0 (hold): robosuite moves the gripper at full
-                             # rate for any nonzero command (docs/hier_ddpg.md, "Why behaviour cloning failed")
+  gripper_deadband: 0.0      # |gripper command| below this is sent as 0 (hold; robosuite moves the gripper at full
+                             # rate for any nonzero command); 0.01-0.03 changed no success rate measured
+                             # (docs/hier_ddpg.md, "Why behaviour cloning failed")
 model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods)
   hidden_size: 128           # paper: 8-layer LSTMs, 128 units, z of 64
   num_layers: 8
