@@ -28,10 +28,12 @@ from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.envs import ACTION_DIM, TASKS, RobosuiteEnv, get_task
 from tvirl.modules import make_tvi_modules
 from tvirl.rl import (
+    ARM_DOF,
     PI_DELTA,
     DeterministicActor,
     EnvSignature,
     FlatActor,
+    GripperTargets,
     HierarchicalActor,
     JointSpaceMap,
     PreviousStateDifference,
@@ -165,9 +167,12 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
     if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:
         batcher = TrajectoryBatcher(dataset, "train", cfg.bc.batch_size, None, seed=cfg.seed, device=device)
         target, z_dim = (actor, None) if cfg.method == "flat_il" else (actor.low_level, model["z_dim"])
+        gripper = GripperTargets.from_data(stats, joint_map.gain, tuple(range(ARM_DOF, sig.action_dim)),
+                                           cfg.bc.gripper_targets) if cfg.bc.gripper_targets else None
         losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr, z_dim=z_dim,
                                  option_length=model["min_length"], scale=stats["action"][1], window=cfg.bc.window,
-                                 input_noise=input_noise_scales(stats, cfg.bc.input_noise), seed=cfg.seed)
+                                 input_noise=input_noise_scales(stats, cfg.bc.input_noise), seed=cfg.seed,
+                                 gripper=gripper)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,

@@ -143,9 +143,9 @@ def test_gripper_deadband_holds_small_gripper_commands_and_leaves_the_arm_alone(
     delta[:, :7] = 0.0005  # a tiny arm step stays a (tiny) command
     delta[:, 7] = torch.tensor([0.002, -0.0029, 0.004])  # gripper gain 10: commands 0.02, -0.029, 0.04
     out = DeltaToCommand(joint_map, "delta")(TensorDict({"delta": delta}, [3]))["action"]
-    assert torch.allclose(out[:, :7], torch.tanh(delta[:, :7] * 20.0))
+    assert torch.allclose(out[:, :7], delta[:, :7] * 20.0)
     assert out[0, 7] == 0 and out[1, 7] == 0  # below the deadband: hold (robosuite moves on any sign)
-    assert torch.isclose(out[2, 7], torch.tanh(torch.tensor(0.04)))
+    assert torch.isclose(out[2, 7], torch.tensor(0.04))
     assert torch.equal(joint_map.delta_to_command(delta), out)
 
 
@@ -189,3 +189,19 @@ def test_gripper_targets_are_the_direction_of_the_last_substantial_gripper_chang
     out = targets(action)
     assert out[0, :, 7].tolist() == [0.25, 0.25, -0.25, -0.25, -0.25, -0.25, 0.25, 0.25, 0.25, 0.25]  # 1 / gain
     assert torch.equal(out[..., :7], action[..., :7]) and action[0, 4, 7] == -0.004  # arm kept, input untouched
+
+
+def test_command_map_is_linear_to_the_knee_then_saturates_smoothly_and_inverts():
+    from tvirl.rl.normalization import KNEE, soft_clip
+
+    x = torch.tensor([-3.0, -0.95, -0.5, 0.0, 0.3, 0.9, 0.91, 1.2, 5.0], requires_grad=True)
+    y = soft_clip(x)
+    assert torch.equal(y[2:6], x[2:6].detach())  # identity on [-0.9, 0.9]
+    assert (y.abs() <= 1).all() and y[-1] > 0.999 and y[-2] < y[-1] and y[1] > -1
+    (grad,) = torch.autograd.grad(y.sum(), x)
+    assert (grad[1:-1] > 0).all() and abs(float(grad[6]) - 1.0) < 0.01  # slope 1 at the knee, > 0 beyond
+    joint_map = JointSpaceMap.identity(state_dim=8, control_freq=20, max_joint_velocity=1.0)
+    delta = torch.linspace(-0.06, 0.06, 8).expand(2, 8) * torch.tensor([[1.0], [0.4]])
+    command = joint_map.delta_to_command(delta)
+    assert torch.allclose(joint_map.command_to_delta(command), delta, atol=1e-4)
+    assert KNEE == 0.9

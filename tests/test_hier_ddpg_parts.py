@@ -45,7 +45,7 @@ def test_joint_map_composes_the_fitted_preprocessing_and_derives_joint_velocitie
     delta = torch.zeros(8)
     delta[:ARM_DOF] = v / 20.0 / m.obs_scale[:ARM_DOF]
     command = DeltaToCommand(m, "delta")(TensorDict({"delta": delta}, []))["action"]
-    assert torch.allclose(torch.atanh(command[:ARM_DOF]) * 2.0, v, atol=1e-5)  # small signal: command = v / v_max
+    assert torch.allclose(command[:ARM_DOF] * 2.0, v, atol=1e-6)  # linear below the knee: command = v / v_max
     assert torch.allclose(m.command_to_delta(command), delta, atol=1e-4)
     # gripper: a change of one gripper_step in the env's gripper value commands 1 before the tanh
     assert math.isclose(float(m.gain[-1] * 0.1 / m.obs_scale[-1]), 1.0, rel_tol=1e-5)

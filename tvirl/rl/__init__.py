@@ -9,6 +9,7 @@ from tvirl.rl.actors import (
     HierarchicalActor,
 )
 from tvirl.rl.bc import (
+    GripperTargets,
     add_input_noise,
     bc_loss,
     behaviour_clone,
@@ -20,7 +21,7 @@ from tvirl.rl.bc import (
 from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator, saturated_fraction
 from tvirl.rl.loss import SequenceDDPGLoss
-from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
+from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
 from tvirl.rl.transforms import PreviousStateDifference
 from tvirl.rl.tvi_init import (
     EnvSignature,
@@ -31,8 +32,8 @@ from tvirl.rl.tvi_init import (
 )
 
 __all__ = [
-    "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "FlatActor",
-    "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
+    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "FlatActor",
+    "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
     "SequenceDDPGLoss", "TVIInit",
     "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",
     "load_tvi_init", "make_critic", "prepare_demo_batch", "random_windows", "saturated_fraction",

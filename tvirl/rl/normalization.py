@@ -11,8 +11,10 @@ state-difference → command gains derived from ``control_freq`` and ``max_joint
 * gripper:      Δg = a_g · σ_g · (high − low) / 2 (change of the env's gripper value per step),
   command_g = Δg / ``gripper_step`` (robosuite's gripper driver only uses the command's sign).
 
-Every actor ends with :class:`DeltaToCommand` (``tanh(gain · a)``: linear for small steps,
-saturating smoothly at the env's bounds), so all methods act in the same units.
+Every actor ends with :class:`DeltaToCommand` (:func:`soft_clip` of ``gain · a``: exactly linear
+up to 0.9 of the bounds, then saturating smoothly; a plain tanh compressed every command — 0.8
+became 0.66 — and replaying PickPlaceCan demonstrations through it failed 8/8), so all methods
+act in the same units.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ ARM_DOF = 7
 
 @dataclass(frozen=True)
 class JointSpaceMap:
-    """``normalised = (raw - obs_loc) / obs_scale``; ``command = tanh(gain * delta)``, with
+    """``normalised = (raw - obs_loc) / obs_scale``; ``command = soft_clip(gain * delta)``, with
     gripper commands below ``gripper_deadband`` in magnitude sent as 0 (see :class:`DeltaToCommand`)."""
 
     obs_loc: torch.Tensor
@@ -109,9 +111,24 @@ class JointSpaceMap:
         return _Tanh(self.gain.to(delta), self.gripper_deadband)(delta)
 
     def command_to_delta(self, command: torch.Tensor) -> torch.Tensor:
-        """Inverse of :class:`DeltaToCommand` (for demonstrations and tests)."""
+        """Inverse of :class:`DeltaToCommand` without its deadband (for demonstrations and tests)."""
         command = command.clamp(-1 + 1e-6, 1 - 1e-6)
-        return torch.atanh(command) / self.gain.to(command)
+        width = 1.0 - KNEE
+        inner = ((command.abs() - KNEE) / width).clamp(0.0, 1 - 1e-6)
+        tail = torch.sign(command) * (KNEE + width * torch.atanh(inner))
+        return torch.where(command.abs() <= KNEE, command, tail) / self.gain.to(command)
+
+
+KNEE = 0.9
+
+
+def soft_clip(x: torch.Tensor, knee: float = KNEE) -> torch.Tensor:
+    """Identity on [-knee, knee], then a tanh that reaches ±1 smoothly (slope 1 at the knee):
+    commands equal the demonstrated velocity over the whole working range, and the gradient
+    never vanishes abruptly as with a clip."""
+    width = 1.0 - knee
+    tail = torch.sign(x) * (knee + width * torch.tanh((x.abs() - knee) / width))
+    return torch.where(x.abs() <= knee, x, tail)
 
 
 class _Tanh(nn.Module):
@@ -121,7 +138,7 @@ class _Tanh(nn.Module):
         self.gripper_deadband = float(gripper_deadband)
 
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
-        command = torch.tanh(delta * self.gain)
+        command = soft_clip(delta * self.gain)
         if self.gripper_deadband > 0 and command.shape[-1] > ARM_DOF:
             grip = command[..., ARM_DOF:]
             command = torch.cat([command[..., :ARM_DOF], grip * (grip.abs() >= self.gripper_deadband)], -1)
