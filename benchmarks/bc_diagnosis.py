@@ -14,7 +14,7 @@ config and env), then prints, per seed:
   against that demo at 25/50/75/100 % of its length, the first step it exceeds 0.1 rad, the
   phase reached (reach / grasp / lift / success) and the first gripper-closing step against
   the demo's; and the same for the **open-loop replay** of the policy's own teacher-forced
-  predictions on the demo (commands ``tanh(gain·Δ)``) — if replay succeeds where the closed
+  predictions on the demo (through the actor's command map) — if replay succeeds where the closed
   loop fails, errors compound online (covariate shift), else the predictions themselves are off;
   and the replay of the demo's own state differences through the same command map (``demo_replay``:
   what the interface allows);
@@ -22,9 +22,12 @@ config and env), then prints, per seed:
   recipe's Evaluator), the phases reached and the gripper timing (first close relative to
   the first step the grip site is within 2 cm of the object).
 
-``--old`` (or the single switches ``--raw-units``, ``--sorted-context``) rebuilds what
-``flat_il`` did before: raw inputs and loss, and the env's context in torchrl's sorted key
-order (object_state first) while the demos store robot_state first.
+``--old`` (or the single switches ``--raw-units``, ``--sorted-context``, ``--prev-action 1``,
+``--context all``, ``--gripper-targets 0``) rebuilds what ``flat_il`` did before: raw inputs and
+loss, the env's context in torchrl's sorted key order (object_state first) while the demos
+store robot_state first, a_{t-1} and the whole context as inputs, the gripper's state change as
+target, 8×128 and 2,000 updates; not the old tanh command map (``DeltaToCommand`` now uses
+``soft_clip``). Defaults of the other switches come from the recipe's config.
 """
 
 from __future__ import annotations

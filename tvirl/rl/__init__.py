@@ -32,8 +32,8 @@ from tvirl.rl.tvi_init import (
 )
 
 __all__ = [
-    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "FlatActor",
-    "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
+    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator",
+    "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
     "SequenceDDPGLoss", "TVIInit",
     "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",
     "load_tvi_init", "make_critic", "prepare_demo_batch", "random_windows", "saturated_fraction",
