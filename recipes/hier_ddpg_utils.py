@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -27,16 +28,20 @@ from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.envs import ACTION_DIM, TASKS, RobosuiteEnv, get_task
 from tvirl.modules import make_tvi_modules, model_config_from_hydra
 from tvirl.rl import (
+    ARM_DOF,
     PI_DELTA,
     DeterministicActor,
     EnvSignature,
     FlatActor,
+    GripperTargets,
     HierarchicalActor,
     JointSpaceMap,
     PreviousStateDifference,
     SequenceDDPGLoss,
     behaviour_clone,
     check_dataset,
+    demo_statistics,
+    input_noise_scales,
     load_tvi_init,
     make_critic,
 )
@@ -86,7 +91,7 @@ def env_signature(env: RobosuiteEnv, cfg: DictConfig) -> EnvSignature:
     context_dim = spec["robot_state"].shape[-1] + spec["object_state"].shape[-1]
     return EnvSignature(cfg.env.task, get_task(cfg.env.task).task_id, spec["observation"].shape[-1], ACTION_DIM,
                         context_dim, float(cfg.env.control_freq), float(cfg.env.max_joint_velocity),
-                        float(cfg.env.gripper_step))
+                        float(cfg.env.gripper_step), spec["robot_state"].shape[-1])
 
 
 def make_env(kwargs: dict, joint_map: JointSpaceMap, primer: TensorDictPrimer, seed: int | None = None,
@@ -96,7 +101,7 @@ def make_env(kwargs: dict, joint_map: JointSpaceMap, primer: TensorDictPrimer, s
     env = TransformedEnv(base if base is not None else RobosuiteEnv(**kwargs, seed=seed), Compose(
         InitTracker(),
         joint_map.observation_norm(),
-        CatTensors(["robot_state", "object_state"], "context", del_keys=False),
+        CatTensors(["robot_state", "object_state"], "context", del_keys=False, sort=False),  # the datasets' order
         PreviousStateDifference(),
         primer.clone(),
         RewardSum(),
@@ -142,6 +147,8 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
         dims = {"observation_dim": sig.state_dim, "action_dim": sig.action_dim, "context_dim": sig.context_dim,
                 "num_tasks": 0}
         model = model_config_from_hydra({"model": cfg.model}, dims)
+    joint_map = dataclasses.replace(joint_map, gripper_deadband=float(cfg.env.gripper_deadband))
+    stats = demo_statistics(dataset) if dataset is not None else {}
     info = {"model": model.to_dict(), "normalisation": "dataset" if (tvi or dataset) else "identity"}
     if cfg.method in HIERARCHICAL:
         if cfg.method == "tvi":
@@ -150,8 +157,11 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             _, pi, eta = make_tvi_modules(model, action_key=PI_DELTA)
         actor = HierarchicalActor(eta, pi, joint_map)
     else:
+        objects = range(sig.robot_state_dim, sig.context_dim) if cfg.flat_actor.context == "object" else None
         actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden_size=model.hidden_size,
-                          num_layers=model.num_layers, context_dim=model.context_dim)
+                          num_layers=model.num_layers, context_dim=model.context_dim,
+                          prev_action=cfg.flat_actor.prev_action, context_keep=objects)
+        actor.set_statistics(stats)  # the demonstrations' input/output scales (identity without data)
     actor = actor.to(device)
     if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:
         batcher = TrajectoryBatcher(dataset, "train", cfg.bc.batch_size, None, seed=cfg.seed, device=device)
@@ -159,8 +169,12 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             target, every = actor, 1
         else:  # π alone (z = 0), with an option starting every min length steps of η's bounds
             target, every = actor.low_level, actor.option_lengths.min
+        gripper = GripperTargets.from_data(stats, joint_map.gain, tuple(range(ARM_DOF, sig.action_dim)),
+                                           cfg.bc.gripper_targets) if cfg.bc.gripper_targets else None
         losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr,
-                                 option_length=every)
+                                 option_length=every, scale=stats["action"][1], window=cfg.bc.window,
+                                 input_noise=input_noise_scales(stats, cfg.bc.input_noise), seed=cfg.seed,
+                                 gripper=gripper)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,

@@ -14,6 +14,9 @@ zeros (behaviour cloning on demonstrations).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
@@ -24,7 +27,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tvirl.modules import HierarchicalPolicy, HighLevelPolicy, LowLevelPolicy
 from tvirl.modules import keys as K
 from tvirl.modules.recurrent import RecurrentCore
-from tvirl.rl.normalization import DeltaToCommand, JointSpaceMap
+from tvirl.rl.normalization import Affine, DeltaToCommand, JointSpaceMap
 
 FLAT_STATE = (("recurrent_state", "flat_h"), ("recurrent_state", "flat_c"))
 FLAT_DELTA = ("flat", "delta")
@@ -35,7 +38,15 @@ class FlatActor(TensorDictSequential):
     """A causal LSTM over ``concat(s_t, a_{t-1}[, context])`` and a linear state-difference head.
 
     The same core as π and η (:class:`~tvirl.modules.recurrent.RecurrentCore`), so flat and
-    hierarchical methods share sizes (a :class:`~tvirl.modules.TVIModelConfig`'s).
+    hierarchical methods share sizes (a :class:`~tvirl.modules.TVIModelConfig`'s). ``prev_action=False`` drops a_{t-1} from the inputs (a
+    behaviour-cloned policy that sees its last action learns to copy it: low teacher-forced
+    error, drift in closed loop); ``context_keep`` selects the context entries it reads (e.g. the
+    object state only: the robot state's joint velocities and accelerations are the same copy
+    channel). Each input is standardised and the head predicts a
+    standardised state difference (buffers, identity until :meth:`set_statistics` copies in
+    the demonstrations' per-dimension mean and std): the raw inputs span four orders of
+    magnitude (state differences ~0.05, cube position ~0.02 m, velocities ~1), and an
+    unscaled squared error weights the action dims by their variance.
     """
 
     def __init__(
@@ -47,24 +58,67 @@ class FlatActor(TensorDictSequential):
         hidden_size: int,
         num_layers: int,
         context_dim: int = 0,
+        context_keep: Sequence[int] | None = None,
+        prev_action: bool = True,
         observation_key: NestedKey = K.OBSERVATION,
         prev_action_key: NestedKey = K.PREV_ACTION,
         context_key: NestedKey = K.CONTEXT,
         action_key: NestedKey = K.ACTION,
     ) -> None:
-        in_keys = [observation_key, prev_action_key] + ([context_key] if context_dim else [])
-        core = RecurrentCore(in_keys, state_dim + action_dim + context_dim, ("flat", "features"), FLAT_STATE,
-                             hidden_size=hidden_size, num_layers=num_layers)
-        head = TensorDictModule(nn.Linear(hidden_size, action_dim), in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
-        super().__init__(core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
+        in_keys = [observation_key] + ([prev_action_key] if prev_action else [])
+        in_keys += [context_key] if context_dim else []
+        self.context_keep = None if context_keep is None else torch.as_tensor(list(context_keep), dtype=torch.long)
+        kept = context_dim if self.context_keep is None else len(self.context_keep)
+        dims = [state_dim] + ([action_dim] if prev_action else []) + ([kept] if context_dim else [])
+        self_names = ["observation"] + (["action"] if prev_action else []) + (["context"] if context_dim else [])
+        scaled = [("flat", f"input{i}") for i in range(len(in_keys))]
+        inputs = [TensorDictModule(Affine(d), in_keys=[k], out_keys=[o]) for k, d, o in zip(in_keys, dims, scaled)]
+        if context_dim and self.context_keep is not None:
+            inputs[-1] = TensorDictModule(nn.Sequential(_Select(self.context_keep), Affine(kept)),
+                                          in_keys=[context_key], out_keys=[scaled[-1]])
+        core = RecurrentCore(scaled, sum(dims), ("flat", "features"), FLAT_STATE, hidden_size=hidden_size,
+                             num_layers=num_layers)
+        head = TensorDictModule(nn.Sequential(nn.Linear(hidden_size, action_dim), Affine(action_dim, inverse=True)),
+                                in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
+        super().__init__(*inputs, core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))
         self.delta_key, self.action_dim, self.prev_action_key = FLAT_DELTA, action_dim, prev_action_key
+        self.input_keys, self._stat_names = in_keys, self_names
 
     @property
     def core(self) -> RecurrentCore:
-        return self.module[0]
+        return self.module[len(self.input_keys)]
+
+    def set_statistics(self, stats: dict) -> None:
+        """Standardise with ``stats``: ``{"observation" | "context" | "action": (mean, std)}``
+        (the demonstrations'; ``prev_action`` uses the action's); missing entries stay identity."""
+        for module, name in zip(self.module[: len(self.input_keys)], self._stat_names):
+            if name not in stats:
+                continue
+            mean, std = stats[name]
+            if isinstance(module.module, nn.Sequential):  # a selection of the context entries
+                keep = module.module[0].index
+                module.module[1].set(mean[keep], std[keep])
+            else:
+                module.module.set(mean, std)
+        if "action" in stats:
+            self.module[len(self.input_keys) + 1].module[1].set(*stats["action"])
+
+    @property
+    def delta_scale(self) -> torch.Tensor:
+        """The head's per-dimension output scale (the demonstrations' action std, or 1)."""
+        return self.module[len(self.input_keys) + 1].module[1].scale
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         return self.core.make_tensordict_primer()
+
+
+class _Select(nn.Module):
+    def __init__(self, index: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("index", index.clone())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.index_select(-1, self.index)
 
 
 class HierarchicalActor(HierarchicalPolicy):

@@ -11,8 +11,10 @@ state-difference → command gains derived from ``control_freq`` and ``max_joint
 * gripper:      Δg = a_g · σ_g · (high − low) / 2 (change of the env's gripper value per step),
   command_g = Δg / ``gripper_step`` (robosuite's gripper driver only uses the command's sign).
 
-Every actor ends with :class:`DeltaToCommand` (``tanh(gain · a)``: linear for small steps,
-saturating smoothly at the env's bounds), so all methods act in the same units.
+Every actor ends with :class:`DeltaToCommand` (:func:`soft_clip` of ``gain · a``: exactly linear
+up to 0.9 of the bounds, then saturating smoothly; a plain tanh compressed every command — 0.8
+became 0.66 — and replaying PickPlaceCan demonstrations through it failed 8/8), so all methods
+act in the same units.
 """
 
 from __future__ import annotations
@@ -32,11 +34,13 @@ ARM_DOF = 7
 
 @dataclass(frozen=True)
 class JointSpaceMap:
-    """``normalised = (raw - obs_loc) / obs_scale``; ``command = tanh(gain * delta)``."""
+    """``normalised = (raw - obs_loc) / obs_scale``; ``command = soft_clip(gain * delta)``, with
+    gripper commands below ``gripper_deadband`` in magnitude sent as 0 (see :class:`DeltaToCommand`)."""
 
     obs_loc: torch.Tensor
     obs_scale: torch.Tensor
     gain: torch.Tensor
+    gripper_deadband: float = 0.0
 
     @classmethod
     def from_preprocessing(
@@ -77,23 +81,75 @@ class JointSpaceMap:
         return ObservationNorm(loc=self.obs_loc.clone(), scale=self.obs_scale.clone(), in_keys=[key],
                                standard_normal=True)
 
+    def delta_to_command(self, delta: torch.Tensor) -> torch.Tensor:
+        """The env command of a normalised state difference (what :class:`DeltaToCommand` writes)."""
+        return _Tanh(self.gain.to(delta), self.gripper_deadband)(delta)
+
     def command_to_delta(self, command: torch.Tensor) -> torch.Tensor:
-        """Inverse of :class:`DeltaToCommand` (for demonstrations and tests)."""
+        """Inverse of :class:`DeltaToCommand` without its deadband (for demonstrations and tests)."""
         command = command.clamp(-1 + 1e-6, 1 - 1e-6)
-        return torch.atanh(command) / self.gain.to(command)
+        width = 1.0 - KNEE
+        inner = ((command.abs() - KNEE) / width).clamp(0.0, 1 - 1e-6)
+        tail = torch.sign(command) * (KNEE + width * torch.atanh(inner))
+        return torch.where(command.abs() <= KNEE, command, tail) / self.gain.to(command)
+
+
+KNEE = 0.9
+
+
+def soft_clip(x: torch.Tensor, knee: float = KNEE) -> torch.Tensor:
+    """Identity on [-knee, knee], then a tanh that reaches ±1 smoothly (slope 1 at the knee):
+    commands equal the demonstrated velocity over the whole working range, and the gradient
+    never vanishes abruptly as with a clip."""
+    width = 1.0 - knee
+    tail = torch.sign(x) * (knee + width * torch.tanh((x.abs() - knee) / width))
+    return torch.where(x.abs() <= knee, x, tail)
 
 
 class _Tanh(nn.Module):
-    def __init__(self, gain: torch.Tensor) -> None:
+    def __init__(self, gain: torch.Tensor, gripper_deadband: float = 0.0) -> None:
         super().__init__()
         self.register_buffer("gain", gain.clone())
+        self.gripper_deadband = float(gripper_deadband)
 
     def forward(self, delta: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(delta * self.gain)
+        command = soft_clip(delta * self.gain)
+        if self.gripper_deadband > 0 and command.shape[-1] > ARM_DOF:
+            grip = command[..., ARM_DOF:]
+            command = torch.cat([command[..., :ARM_DOF], grip * (grip.abs() >= self.gripper_deadband)], -1)
+        return command
 
 
 class DeltaToCommand(TensorDictModule):
-    """Writes the env command ``action_key`` from a normalised state difference ``delta_key``."""
+    """Writes the env command ``action_key`` from a normalised state difference ``delta_key``.
+
+    robosuite's gripper driver moves its target a fixed step per control step in the direction
+    of ``sign(command)`` and holds it only for an exact 0; a tanh is never 0, so a predicted
+    "no change" of the gripper with the slightest error would open or close it at full rate.
+    Gripper commands below ``joint_map.gripper_deadband`` (a change of the gripper value under
+    ``gripper_deadband · gripper_step`` per step) are therefore sent as 0: hold.
+    """
 
     def __init__(self, joint_map: JointSpaceMap, delta_key: NestedKey, action_key: NestedKey = "action") -> None:
-        super().__init__(_Tanh(joint_map.gain), in_keys=[delta_key], out_keys=[action_key])
+        super().__init__(_Tanh(joint_map.gain, joint_map.gripper_deadband), in_keys=[delta_key], out_keys=[action_key])
+
+
+class Affine(nn.Module):
+    """Per-dimension affine map held in buffers (identity until :meth:`set`):
+    ``(x - loc) / scale`` (standardise an input) or, with ``inverse=True``, ``loc + scale * x``
+    (map a standardised output back to data units)."""
+
+    def __init__(self, dim: int, inverse: bool = False) -> None:
+        super().__init__()
+        self.inverse = inverse
+        self.register_buffer("loc", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+
+    def set(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        """Copy in statistics; scales at or below 1e-6 (constant dims) become 1."""
+        scale = torch.as_tensor(scale, dtype=self.scale.dtype)
+        self.loc.copy_(torch.as_tensor(loc, dtype=self.loc.dtype))
+        self.scale.copy_(torch.where(scale > 1e-6, scale, torch.ones_like(scale)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.loc + self.scale * x if self.inverse else (x - self.loc) / self.scale
