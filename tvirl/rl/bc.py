@@ -55,9 +55,10 @@ def random_windows(batch: TensorDictBase, window: int, generator: torch.Generato
     lengths = mask.sum(-1)
     width = min(window, batch.shape[-1])
     highest = (lengths - width).clamp_min(0)
-    starts = (torch.rand(lengths.shape, generator=generator) * (highest + 1).float()).long().clamp_max(highest)
-    index = starts.unsqueeze(-1) + torch.arange(width)
-    rows = torch.arange(batch.shape[0]).unsqueeze(-1).expand_as(index)
+    draw = torch.rand(lengths.shape, generator=generator).to(lengths.device)
+    starts = (draw * (highest + 1).float()).long().clamp_max(highest)
+    index = starts.unsqueeze(-1) + torch.arange(width, device=lengths.device)
+    rows = torch.arange(batch.shape[0], device=lengths.device).unsqueeze(-1).expand_as(index)
     out = batch[rows, index]
     out.set(K.MASK, mask[rows, index])
     if "is_init" in out.keys():
