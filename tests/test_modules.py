@@ -244,7 +244,8 @@ def test_eta_task_and_context_inputs():
 
 
 def test_factory_sizes_and_key_overrides():
-    q, pi, eta = make_tvi_modules(TVIModelConfig(16, 16, estimator="reinforce"))
+    paper = TVIModelConfig(16, 16, estimator="reinforce", hidden_size=128, num_layers=8, z_dim=64)
+    q, pi, eta = make_tvi_modules(paper)
     assert len(q.encoder.forward_layers) == 8 and q.encoder.hidden_size == 128 and q.z_dim == 64
     assert pi.core.lstm.num_layers == 8 and pi.core.lstm.hidden_size == 128
     assert q.option_lengths == eta.option_lengths == OptionLengths(10, 26)
