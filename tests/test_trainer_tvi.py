@@ -90,14 +90,14 @@ def test_a_checkpoint_written_before_the_config_loads(data_root: Path, tmp_path:
 
 
 def test_schedule_hooks_get_the_joint_epoch(data_root: Path, tmp_path: Path) -> None:
-    trainer, (q, _, _) = tiny_trainer(tmp_path / "hooks")
+    trainer, (q, _, _) = tiny_trainer(tmp_path / "hooks", "preset=paper")  # the REINFORCE schedules
     seen = []
     trainer.schedules.append(seen.append)
     trainer.fit()
     assert seen == [0, 0, 1]  # pretraining, then joint epochs 0 and 1
     assert q.epsilon == pytest.approx(0.3 - 0.25 / 30)  # the recipe's epsilon hook: 0.3 -> 0.05 over 30
     assert trainer.joint_loss.option_weight == 0.01  # still in the 5-epoch warm-up
-    resumed, (q2, _, _) = tiny_trainer(tmp_path / "hooks")
+    resumed, (q2, _, _) = tiny_trainer(tmp_path / "hooks", "preset=paper")
     assert resumed.resume() and "losses" in load_checkpoint(tmp_path / "hooks")
     assert list(load_checkpoint(tmp_path / "hooks")["losses"]["joint"]) == ["baseline", "_previous"]
     torch.testing.assert_close(resumed.joint_loss.baseline.mean, trainer.joint_loss.baseline.mean)
