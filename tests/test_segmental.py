@@ -212,7 +212,7 @@ def test_fit_statistics_are_the_least_squares_fit_in_an_orthonormal_basis():
     dec = posterior.decoder
     windows = torch.randn(1, 4, dec.horizon, 2)
     lengths = torch.arange(3, 7)
-    stats = dec.segment_statistics(windows, lengths)
+    stats = dec.segment_statistics(windows, lengths, fit=True)
     for l, L in enumerate(lengths.tolist()):
         basis, actions = dec.basis[:L].double(), windows[0, 1, :L].double()
         q, _ = torch.linalg.qr(basis)
@@ -220,3 +220,12 @@ def test_fit_statistics_are_the_least_squares_fit_in_an_orthonormal_basis():
         coords = stats["fit"][0, 1, l].double()
         torch.testing.assert_close(coords.pow(2).sum(), fitted.pow(2).sum(), rtol=1e-3, atol=1e-5)
         torch.testing.assert_close((q.T @ actions).abs(), coords.abs(), rtol=1e-3, atol=1e-4)
+
+
+def test_fit_features_reach_the_span_encoder():
+    torch.manual_seed(0)
+    posterior, eta = tiny_model(fit_features=True)
+    batch = batch_of(torch.randn(2, 13, 2).cumsum(1) * 0.1, [12, 10])
+    out = SegmentalTVILoss(posterior, eta)(batch)
+    out["loss_segmental"].backward()
+    assert posterior.encoder.project_fit.weight.grad.abs().sum() > 0

@@ -33,7 +33,7 @@ from tvirl.modules.config import TVIModelConfig
 from tvirl.modules.options import hold
 from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.recurrent import BidirectionalEncoder
-from tvirl.modules.semi_markov import check_feasible, segment_lengths, segment_marginals, valid_segments, viterbi
+from tvirl.modules.semi_markov import check_feasible, segment_lengths, segment_marginals, viterbi
 
 
 def mlp(inputs: int, hidden: int, outputs: int, layers: int = 2) -> nn.Sequential:
@@ -106,12 +106,13 @@ class SegmentDecoder(nn.Module):
         """Mean actions ``[..., horizon, action_dim]`` of options with codes z from states ``start``."""
         return torch.einsum("kj,...jd->...kd", self.basis, self.basis_weights(z, start))
 
-    def segment_statistics(self, windows: torch.Tensor, lengths: torch.Tensor) -> dict[str, torch.Tensor]:
+    def segment_statistics(self, windows: torch.Tensor, lengths: torch.Tensor,
+                           fit: bool = False) -> dict[str, torch.Tensor]:
         """The data's sums over each candidate's steps (no gradient: they hold no parameters).
 
         ``windows [B, T, horizon, D]`` holds a_{i+k} (zero past a row's end), ``lengths
         [num_lengths]``. Returns ``energy`` Σ_k |a_k|² ``[B, T, nL]``, ``projected`` Σ_k Ψ_kj a_k
-        ``[B, T, nL, degree, D]``, ``gram`` Σ_k Ψ_kj Ψ_km ``[nL, degree, degree]`` and ``fit``, each
+        ``[B, T, nL, degree, D]``, ``gram`` Σ_k Ψ_kj Ψ_km ``[nL, degree, degree]`` and (``fit=True``) ``fit``, each
         candidate's actions in an orthonormal basis of its span ``[B, T, nL, degree, D]`` (C⁻¹ Σ_k Ψ a
         with gram = C Cᵀ: the least-squares fit's coordinates, well scaled even where the
         polynomials are nearly collinear over a short option).
@@ -121,6 +122,8 @@ class SegmentDecoder(nn.Module):
             energy = torch.einsum("lk,btkd->btl", upto, windows.pow(2))
             projected = torch.einsum("lk,kj,btkd->btljd", upto, self.basis, windows)
             gram = torch.einsum("lk,kj,km->ljm", upto, self.basis, self.basis)
+            if not fit:
+                return {"energy": energy, "projected": projected, "gram": gram}
             ridge = 1e-6 * gram.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(self.degree, device=gram.device)
             whiten = torch.linalg.inv(torch.linalg.cholesky(gram.double() + ridge)).to(gram.dtype)
             fit = torch.einsum("ljm,btlmd->btljd", whiten, projected)
@@ -287,16 +290,15 @@ class SegmentalPosterior(TensorDictModuleBase):
         B, T = mask.shape
         padded = torch.cat([action * mask.unsqueeze(-1), action.new_zeros(B, self.decoder.horizon, action.shape[-1])], 1)
         windows = padded.unfold(1, self.decoder.horizon, 1)[:, :T].transpose(-1, -2)  # [B, T, horizon, D]
-        stats = self.decoder.segment_statistics(windows, lengths)
-        loc, scale = self.encoder(tensordict, lengths, self.max_length, fit=stats["fit"])
+        stats = self.decoder.segment_statistics(windows, lengths, fit=self.encoder.project_fit is not None)
+        loc, scale = self.encoder(tensordict, lengths, self.max_length, fit=stats.get("fit"))
         z = loc + scale * torch.randn_like(loc) if sample else loc
         log_likelihood = self.decoder.segment_log_likelihood(z, observation, stats, lengths)
         kl = 0.5 * (loc.pow(2) + scale.pow(2) - 1.0).sum(-1) - scale.log().sum(-1)
         prior = self.log_duration_prior - self.option_cost
         score = log_likelihood - self.kl_weight * kl + prior
-        valid = valid_segments(rows, T, self.min_length, self.num_lengths)
         return {"score": score, "log_likelihood": log_likelihood, "kl": kl, "z": z, "loc": loc, "scale": scale,
-                "rows": rows, "valid": valid}
+                "rows": rows}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the MAP options and the posterior start marginals (no gradient)."""
