@@ -37,8 +37,8 @@ class SegmentalTVILoss(LossModule):
     """Maximises log Σ_ζ exp(ELBO) over segmentations, per step, on ``[B, T]`` batches.
 
     Outputs: ``loss_segmental`` (−log Z per valid step), ``loss_high_level`` (η's behaviour
-    cloning on the MAP options, when η is given), and detached diagnostics: the expected and
-    MAP number of steps per option, the posterior's entropy proxy ``map_log_prob`` (log of the
+    cloning on the MAP options, when η is given), and detached diagnostics: the MAP number of
+    steps per option, the posterior's entropy proxy ``map_log_prob`` (log of the
     MAP segmentation's posterior probability, per trajectory), π's log-likelihood and the KL per
     option of the MAP segmentation, and π's action scale.
     """
@@ -59,7 +59,6 @@ class SegmentalTVILoss(LossModule):
         "loss_segmental",
         "loss_high_level",
         "log_partition",
-        "mean_option_length",
         "map_option_length",
         "map_log_prob",
         "log_likelihood_per_step",
@@ -102,9 +101,6 @@ class SegmentalTVILoss(LossModule):
             raise FloatingPointError(f"SegmentalTVILoss: {first_bad_step(score, rows, self.posterior.min_length)}")
         n = mask.sum().clamp_min(1)
         loss_segmental = -log_z.sum() / n
-        (marginals,) = torch.autograd.grad(log_z.sum(), score, retain_graph=True) if score.requires_grad else (
-            torch.zeros_like(score),
-        )
         starts, length = viterbi(score, rows, self.posterior.min_length)
         map_score = self._path_sum(score.detach(), length)
         chosen = (length - self.posterior.min_length).clamp_min(0).unsqueeze(-1)
@@ -112,7 +108,6 @@ class SegmentalTVILoss(LossModule):
         out = {
             "loss_segmental": loss_segmental,
             "log_partition": (log_z.sum() / n).detach(),
-            "mean_option_length": (n / marginals.sum().clamp_min(1e-6)).detach(),
             "map_option_length": (n / num_map).detach().float(),
             "map_log_prob": (map_score - log_z.detach()).mean(),
             "log_likelihood_per_step": (self._path_sum(parts["log_likelihood"].detach(), length).sum() / n),
