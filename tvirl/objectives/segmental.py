@@ -115,7 +115,8 @@ class SegmentalTVILoss(LossModule):
             "action_scale": self.posterior.decoder.scale.detach(),
         }
         if self.high_level is not None:
-            z = parts["z"].detach().gather(2, chosen.unsqueeze(-1).expand(-1, -1, 1, parts["z"].shape[-1])).squeeze(2)
+            loc = parts["loc"].detach()  # each MAP option's mean code, as the evaluation and rollouts use
+            z = loc.gather(2, chosen.unsqueeze(-1).expand(-1, -1, 1, loc.shape[-1])).squeeze(2)
             out["loss_high_level"] = self._high_level_loss(tensordict, starts, hold(z, starts), mask)
         else:
             out["loss_high_level"] = loss_segmental.new_zeros(())
