@@ -9,7 +9,13 @@ import torch
 from omegaconf import OmegaConf
 
 from tvirl.checkpoint import convert_legacy_model, model_config
-from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules, model_config_from_hydra
+from tvirl.modules import (
+    OptionLengths,
+    TVIModelConfig,
+    make_tvi_modules,
+    model_config_from_hydra,
+    option_lengths_from_data,
+)
 
 META = {"observation_dim": 5, "action_dim": 3, "context_dim": 2, "num_tasks": 1,
         "train_statistics": {"action": {"std": [0.3, 0.4, 0.0]}}}
@@ -47,6 +53,8 @@ def test_defaults_are_the_recipes_exact_estimator():
     ({"low_level_scale": -1.0}, "low_level_scale must be a number > 0"),
     ({"min_scale": "1e-3"}, "min_scale must be a number > 0, got '1e-3'"),
     ({"low_level_phase": "yes"}, "low_level_phase must be a bool"),
+    ({"segment_model": "lstm"}, "segment_model must be one of"),
+    ({"num_primitives": 0}, "num_primitives must be an int >= 1"),
 ])
 def test_from_dict_rejects_bad_values_by_name(change, message):
     with pytest.raises((ValueError, TypeError), match=message):
@@ -71,6 +79,21 @@ def test_hydra_factory_nulls_mean_defaults_and_data_sets_the_option_length():
     cfg.model.layers = 2
     with pytest.raises(ValueError, match=r"unknown keys \['layers'\]"):
         model_config_from_hydra(cfg, META)
+
+
+@pytest.mark.parametrize("steps, trajectories, window, expected", [
+    (144039, 2000, 100, (5, 37)),   # the synthetic benchmark: 72 steps per demonstration
+    (6500, 100, 100, (5, 33)),      # scripted Lift demos, 65 steps
+    (32800, 200, 100, (7, 50)),     # PickPlaceCan, 164 steps, cut into 100-step windows
+    (10, 2, None, (2, 4)),          # tiny demonstrations: at least [2, 4]
+])
+def test_without_bounds_the_option_lengths_come_from_the_data(steps, trajectories, window, expected):
+    meta = {**META, "num_transitions": steps, "num_trajectories": trajectories}
+    assert option_lengths_from_data(meta, window) == OptionLengths(*expected)
+    cfg = OmegaConf.create({"model": {"option_length": None}, "data": {"max_length": window}})
+    assert model_config_from_hydra(cfg, meta).option_lengths == OptionLengths(*expected)
+    with pytest.raises(ValueError, match="set model.option_length"):
+        option_lengths_from_data({"num_trajectories": 3})
 
 
 def test_old_checkpoints_convert_and_unknown_ones_say_how():

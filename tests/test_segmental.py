@@ -27,7 +27,9 @@ def batch_of(states: torch.Tensor, lengths: list[int]) -> TensorDict:
 
 
 def segmental(lengths: tuple[int, int], **kw):
-    """(posterior, η) of a 2-D segmental model with the given option lengths."""
+    """(posterior, η) of a 2-D segmental model with the given option lengths (the amortised option
+    model unless ``segment_model`` says otherwise; tests/test_primitives.py tests the primitives)."""
+    kw.setdefault("segment_model", "amortised")
     return make_segmental_modules(TVIModelConfig(2, 2, option_lengths=OptionLengths(*lengths), **kw))
 
 
@@ -182,7 +184,8 @@ def test_too_short_a_trajectory_is_named():
         SegmentalTVILoss(posterior)(batch)
 
 
-def test_renamed_keys_train_one_step():
+@pytest.mark.parametrize("segment_model", ["primitives", "amortised"])
+def test_renamed_keys_train_one_step(segment_model):
     """Every key the segmental model reads or writes, renamed through make_tvi_modules."""
     from tvirl.modules import make_tvi_modules
 
@@ -190,7 +193,8 @@ def test_renamed_keys_train_one_step():
                 option_z_key=("o", "z"), prev_action_key="act_prev", prev_b_key=("o", "pb"),
                 prev_z_key=("o", "pz"), option_steps_key=("o", "age"))
     q, pi, eta = make_tvi_modules(TVIModelConfig(2, 2, action_rms=0.1, hidden_size=8, z_dim=2,
-                                                 option_lengths=OptionLengths(3, 6)), **keys)
+                                                 option_lengths=OptionLengths(3, 6), segment_model=segment_model),
+                                  **keys)
     states = torch.randn(2, 13, 2).cumsum(1) * 0.1
     batch = TensorDict({"obs": states[:, :-1], "act": states[:, 1:] - states[:, :-1],
                         "valid": torch.ones(2, 12, dtype=torch.bool)}, [2, 12])
@@ -204,7 +208,8 @@ def test_renamed_keys_train_one_step():
     assert any(not torch.equal(a, b) for a, b in zip(before, loss.parameters()))
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         written = q(batch.copy())
-    assert written.get(("o", "b")).shape == (2, 12) and written.get(("o", "z")).shape == (2, 12, 2)
+    code_dim = 2 if segment_model == "amortised" else pi.code_dim
+    assert written.get(("o", "b")).shape == (2, 12) and written.get(("o", "z")).shape == (2, 12, code_dim)
 
 
 def test_fit_statistics_are_the_least_squares_fit_in_an_orthonormal_basis():

@@ -23,8 +23,8 @@ from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.modules import (
     HighLevelPolicy,
     LowLevelPolicy,
+    OptionDecoder,
     SegmentalPosterior,
-    SegmentDecoder,
     TVIModelConfig,
     VariationalNetwork,
     make_tvi_modules,
@@ -126,7 +126,7 @@ class TVICheckpoint:
 
     config: TVIModelConfig
     q: VariationalNetwork | SegmentalPosterior
-    pi: LowLevelPolicy | SegmentDecoder
+    pi: LowLevelPolicy | OptionDecoder
     eta: HighLevelPolicy
     dataset: DatasetRef
     normalisation: list[dict] | None

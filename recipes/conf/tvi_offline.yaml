@@ -14,10 +14,15 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
   num_layers: null           # default 1 (paper: 8)
   z_dim: null                # default 16 (paper: 64)
   min_scale: null            # floor of the softplus scales of q and eta (and the reinforce pi) (default 1e-3)
-  option_length: null        # [min, max] option length in stored steps (default [10, 26]); a data config may set its own
+  option_length: null        # [min, max] option length in stored steps (default: from the data, at most half a
+                             # mean demonstration and 1/8 of that at least); a data config may set its own
   # exact estimator only (beta and the option cost are loss.kl_weight and loss.option_cost)
+  segment_model: null        # primitives (default): pi a mixture of linear-Gaussian movement primitives, every
+                             # option's evidence exact (no encoder); amortised: a span encoder q(z | option) + basis decoder
+  num_primitives: null       # primitives: the number of primitive types (default 8)
+  primitive_dim: null        # primitives: each type's parameter dims (default: the action dims)
   basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 6)
-  fit_features: null         # q also reads each candidate's least-squares fit in that basis (default false)
+  fit_features: null         # amortised: q also reads each candidate's least-squares fit in that basis (default false)
   learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
   high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)
   high_level_num_layers: null

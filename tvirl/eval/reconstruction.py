@@ -13,7 +13,7 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.data import contract as C
-from tvirl.modules import LowLevelPolicy, SegmentalPosterior, SegmentDecoder, VariationalNetwork
+from tvirl.modules import LowLevelPolicy, OptionDecoder, SegmentalPosterior, VariationalNetwork
 from tvirl.modules.low_level import open_loop_rollout
 from tvirl.modules.segmental import segment_rollout
 from tvirl.objectives.utils import masked_mean
@@ -28,13 +28,13 @@ def infer_options(variational: VariationalNetwork | SegmentalPosterior, batch: T
 
 
 def reconstruct_states(
-    low_level: LowLevelPolicy | SegmentDecoder, start: torch.Tensor, z: torch.Tensor,
+    low_level: LowLevelPolicy | OptionDecoder, start: torch.Tensor, z: torch.Tensor,
     option_b: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Open-loop states s_0..s_T [B, T+1, D] from start states [B, D] and options z [B, T, Dz]
     (with their starts ``option_b`` [B, T], which a π that reads the option phase, or draws
     each option from its start state, needs)."""
-    if isinstance(low_level, SegmentDecoder):
+    if not isinstance(low_level, LowLevelPolicy):
         if option_b is None:
             raise ValueError("reconstruct_states: a segment decoder needs option_b (the option starts)")
         return segment_rollout(low_level, start, option_b, z)

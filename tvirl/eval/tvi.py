@@ -20,12 +20,13 @@ from tvirl.eval.segmentation import (
     boundary_scores_many,
     cluster_scores,
     cluster_segments,
+    labels_from_boundaries,
 )
 from tvirl.modules import (
     HighLevelPolicy,
     LowLevelPolicy,
     SegmentalPosterior,
-    SegmentDecoder,
+    OptionDecoder,
     VariationalNetwork,
     high_level_rollout,
 )
@@ -33,7 +34,7 @@ from tvirl.modules import (
 
 def evaluate(
     variational: VariationalNetwork | SegmentalPosterior,
-    low_level: LowLevelPolicy | SegmentDecoder,
+    low_level: LowLevelPolicy | OptionDecoder,
     dataset: DemonstrationDataset,
     out_dir: str | Path,
     *,
@@ -59,7 +60,8 @@ def evaluate(
     integrate = actions_are_state_differences(dataset.metadata["preprocessing"])  # the open-loop rollout needs it
     has_skills = dataset.metadata["has_skills"]
     errors, lengths, pred_bounds, true_bounds, codes, true_ids, plots = [], [], [], [], [], [], []
-    rollout_high_level = high_level is not None and integrate and isinstance(low_level, SegmentDecoder)
+    types: list[np.ndarray] = []  # per option, where π has primitive types (the code's discrete part)
+    rollout_high_level = high_level is not None and integrate and not isinstance(low_level, LowLevelPolicy)
     eta_errors, eta_bounds, posterior_plots = [], [], []
     seen = 0
     for batch in batcher:
@@ -85,6 +87,8 @@ def evaluate(
             lengths.append(n)
             pred_bounds.append(boundaries_from_flags(flags))
             codes.append(z[row, :n][torch.as_tensor(flags, device=z.device)].cpu().numpy())
+            if ("option", "type") in options.keys(True):
+                types.append(options.get(("option", "type"))[row, :n][torch.as_tensor(flags, device=z.device)].cpu().numpy())
             if has_skills:
                 true_bounds.append(boundaries_from_flags(batch.get(C.SKILL_BOUNDARY)[row, :n].cpu().numpy()))
                 true_ids.append(batch.get(C.SKILL_ID)[row, :n].cpu().numpy())
@@ -124,7 +128,12 @@ def evaluate(
         if offsets.size:
             metrics["boundary_offset_quartiles"] = [float(q) for q in np.percentile(offsets, [25, 50, 75])]
         num_skills = int(len(np.unique(np.concatenate(true_ids))))
-        clusters = cluster_segments(pred_bounds, codes, lengths, min(num_skills, sum(len(c) for c in codes)), seed)
+        if types:  # scored on the type itself (as many clusters as π has types)
+            clusters = [labels_from_boundaries(b, n, t) for b, n, t in zip(pred_bounds, lengths, types)]
+            metrics["clustered_on"] = "primitive type"
+        else:  # k-means on the continuous codes, as many clusters as true skills
+            clusters = cluster_segments(pred_bounds, codes, lengths, min(num_skills, sum(len(c) for c in codes)), seed)
+            metrics["clustered_on"] = f"k-means({num_skills}) of the codes"
         metrics.update(cluster_scores(clusters, true_ids).as_dict())
         starts = [np.concatenate([[0], p]).astype(int) for p in pred_bounds]
         option_labels = np.concatenate([ids[s] for ids, s in zip(true_ids, starts)])

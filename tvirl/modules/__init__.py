@@ -7,7 +7,13 @@ import inspect
 from tensordict.utils import NestedKey
 
 from tvirl.modules import keys
-from tvirl.modules.config import ESTIMATORS, TVIModelConfig, model_config_from_hydra
+from tvirl.modules.config import (
+    ESTIMATORS,
+    SEGMENT_MODELS,
+    TVIModelConfig,
+    model_config_from_hydra,
+    option_lengths_from_data,
+)
 from tvirl.modules.distributions import ConstrainedBernoulli, DiagonalNormal, OptionNormal, OptionTermination
 from tvirl.modules.hierarchical import CarryOptionState, HierarchicalPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules.high_level import HighLevelPolicy
@@ -25,7 +31,9 @@ from tvirl.modules.options import (
     termination_force,
 )
 from tvirl.modules.recurrent import BidirectionalEncoder, RecurrentCore, SplitHead
+from tvirl.modules.primitives import PrimitiveMixture
 from tvirl.modules.segmental import (
+    OptionDecoder,
     SegmentalPosterior,
     SegmentDecoder,
     SpanEncoder,
@@ -38,10 +46,11 @@ from tvirl.modules.variational import VariationalNetwork
 
 def make_tvi_modules(
     config: TVIModelConfig, *, epsilon: float = 0.0, **key_overrides: NestedKey
-) -> tuple[VariationalNetwork | SegmentalPosterior, LowLevelPolicy | SegmentDecoder, HighLevelPolicy]:
+) -> tuple[VariationalNetwork | SegmentalPosterior, LowLevelPolicy | OptionDecoder, HighLevelPolicy]:
     """Build (q, π, η) from ``config``: q and η share ``config.option_lengths``.
 
-    ``estimator="exact"``: q is the :class:`SegmentalPosterior` and π its :class:`SegmentDecoder`
+    ``estimator="exact"``: q is the :class:`SegmentalPosterior` and π its option model (a
+    :class:`PrimitiveMixture` by default, or a :class:`SegmentDecoder`)
     (see :func:`make_segmental_modules`). ``"reinforce"``: the paper's networks, π's option
     phase (``config.low_level_phase``) divided by the upper length bound.
 
@@ -105,6 +114,7 @@ __all__ = [
     "ConstrainedBernoulli",
     "DiagonalNormal",
     "ESTIMATORS",
+    "SEGMENT_MODELS",
     "EpsilonSchedule",
     "HierarchicalPolicy",
     "HighLevelPolicy",
@@ -115,6 +125,8 @@ __all__ = [
     "OptionTermination",
     "PreviousStepInputs",
     "RecurrentCore",
+    "OptionDecoder",
+    "PrimitiveMixture",
     "SegmentDecoder",
     "SegmentalPosterior",
     "SpanEncoder",
@@ -129,6 +141,7 @@ __all__ = [
     "make_segmental_modules",
     "make_tvi_modules",
     "model_config_from_hydra",
+    "option_lengths_from_data",
     "open_loop_rollout",
     "option_index",
     "segment_rollout",

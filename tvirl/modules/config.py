@@ -11,6 +11,7 @@ up and rejects keys it does not know.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -20,6 +21,10 @@ from tvirl.modules.options import OptionLengths
 # (SegmentalTVILoss, the default); "reinforce" samples them and uses the score function (TVILoss,
 # the paper's).
 ESTIMATORS = ("exact", "reinforce")
+# The exact estimator's option model: "primitives" (π a mixture of linear-Gaussian movement
+# primitives, every option's evidence exact, the default) or "amortised" (π a basis decoder of a
+# code sampled from a span encoder q(z | option), each option scored by its ELBO).
+SEGMENT_MODELS = ("primitives", "amortised")
 
 
 @dataclass(frozen=True)
@@ -33,13 +38,17 @@ class TVIModelConfig:
         hidden_size, num_layers: every LSTM's width and depth (paper: 128, 8). z_dim: option dims
             (paper: 64). The defaults are the exact estimator's (64, 1, 16); ``preset=paper`` sets the paper's.
         min_scale: floor of the softplus scales of π, q and η.
-        option_lengths: bounds shared by q, η and π's phase (default [10, 26], what the recipes run).
+        option_lengths: bounds shared by q, η and π's phase (default [10, 26]; the recipes derive
+            theirs from the data, :func:`option_lengths_from_data`).
         low_level_prev_action / low_level_memoryless / low_level_phase / low_level_scale: the π
             variant (see :class:`~tvirl.modules.LowLevelPolicy`: a_{t-1} input, no history, option
             phase input, a fixed action scale instead of a learned one).
         estimator: gradient estimator for q's discrete terminations, one of :data:`ESTIMATORS`.
 
         The exact estimator's model (:func:`~tvirl.modules.make_segmental_modules`) also reads:
+        segment_model: one of :data:`SEGMENT_MODELS`.
+        num_primitives, primitive_dim: with ``primitives``, the number of primitive types K and
+            each type's parameter dims (None: action_dim).
         action_rms: the training actions' RMS std over dims (the data's units; required, set
             from the dataset's statistics): π's initial action scale and its floor.
         basis_degree: π's Legendre polynomials in the option's phase per action dim (6; 8 draws
@@ -70,6 +79,9 @@ class TVIModelConfig:
     low_level_phase: bool = False
     low_level_scale: float | None = None
     estimator: str = "exact"
+    segment_model: str = "primitives"
+    num_primitives: int = 8
+    primitive_dim: int | None = None
     action_rms: float | None = None
     basis_degree: int = 6
     fit_features: bool = False
@@ -96,6 +108,12 @@ class TVIModelConfig:
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"TVIModelConfig.estimator must be one of {list(ESTIMATORS)}, got {self.estimator!r}")
         _check_int("basis_degree", self.basis_degree, minimum=1)
+        if self.segment_model not in SEGMENT_MODELS:
+            raise ValueError(f"TVIModelConfig.segment_model must be one of {list(SEGMENT_MODELS)}, "
+                             f"got {self.segment_model!r}")
+        _check_int("num_primitives", self.num_primitives, minimum=1)
+        if self.primitive_dim is not None:
+            _check_int("primitive_dim", self.primitive_dim, minimum=1)
         for name in ("high_level_hidden_size", "high_level_num_layers"):
             if getattr(self, name) is not None:
                 _check_int(name, getattr(self, name), minimum=1)
@@ -146,13 +164,36 @@ def option_lengths(value: OptionLengths | Mapping | list | tuple) -> OptionLengt
     raise ValueError(f"option_lengths must be [min, max] or {{'min': ..., 'max': ...}}, got {value!r}")
 
 
+OPTION_LENGTH_RANGE = 8  # the data-derived bounds' longest option over their shortest
+
+
+def option_lengths_from_data(dataset_metadata: Mapping[str, Any], window: int | None = None) -> OptionLengths:
+    """Option-length bounds from the data alone, for data no one tuned them for.
+
+    An option lasts at most half a typical demonstration (the mean steps per trajectory, or the
+    training window when that is shorter), so that every demonstration holds two or more
+    options, and at least 1/:data:`OPTION_LENGTH_RANGE` of that (two steps at least). The
+    exact estimator's cost grows with the number of lengths, so the range is bounded.
+    """
+    try:
+        steps = float(dataset_metadata["num_transitions"]) / max(int(dataset_metadata["num_trajectories"]), 1)
+    except KeyError as missing:
+        raise ValueError(f"the dataset metadata has no {missing} (needed to derive the option lengths): "
+                         "set model.option_length=[min,max]") from None
+    if window:
+        steps = min(steps, float(window))
+    longest = max(4, math.ceil(steps / 2))
+    return OptionLengths(max(2, math.ceil(longest / OPTION_LENGTH_RANGE)), longest)
+
+
 def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[str, Any]) -> TVIModelConfig:
     """The model config of a recipe's Hydra config: dims from the dataset metadata
     (``observation_dim``, ``action_dim``, ``context_dim``, ``num_tasks`` — a single task gives
     no task input), the rest from ``cfg.model``, where ``null`` means the default above.
 
     ``cfg.model.option_length`` ([min, max]) is overridden by ``cfg.data.option_length`` when a
-    data config sets one (its skills' time scale). The exact estimator's ``action_rms`` comes
+    data config sets one (its skills' time scale); with neither, the bounds come from the data
+    (:func:`option_lengths_from_data`, with the data's ``max_length`` window). The exact estimator's ``action_rms`` comes
     from the dataset's training statistics, and its option score's β and cost from ``cfg.loss``
     (``kl_weight``, ``option_cost``), the same knobs the REINFORCE loss reads.
     """
@@ -163,6 +204,8 @@ def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[st
         lengths = data_lengths
     if lengths is not None:
         values["option_lengths"] = option_lengths(list(lengths))
+    else:
+        values["option_lengths"] = option_lengths_from_data(dataset_metadata, (cfg.get("data") or {}).get("max_length"))
     num_tasks = int(dataset_metadata.get("num_tasks", 0))
     dims = {
         "state_dim": int(dataset_metadata["observation_dim"]),

@@ -32,6 +32,7 @@ from tvirl.modules._common import external_in_keys
 from tvirl.modules.config import TVIModelConfig
 from tvirl.modules.options import hold
 from tvirl.modules.high_level import HighLevelPolicy
+from tvirl.modules.primitives import PrimitiveMixture
 from tvirl.modules.recurrent import BidirectionalEncoder
 from tvirl.modules.semi_markov import check_feasible, segment_lengths, segment_marginals, viterbi
 
@@ -214,18 +215,27 @@ class SpanEncoder(nn.Module):
         return loc, F.softplus(raw) + self.min_scale
 
 
+OptionDecoder = SegmentDecoder | PrimitiveMixture  # π of one option, played by OptionPlayer
+
+
 class SegmentalPosterior(TensorDictModuleBase):
-    """q and π of the segmental model, scored together: every candidate option's ELBO, and the
+    """q and π of the segmental model, scored together: every candidate option's score, and the
     exact posterior over segmentations they define.
 
+    Two option models: π a :class:`PrimitiveMixture` (the default), whose every candidate's
+    evidence is exact (types and parameters summed out, no encoder); or π a
+    :class:`SegmentDecoder` with an amortised span encoder q(z | option), each candidate scored
+    by its ELBO with z sampled from q.
+
     Writes (forward): ``option_b_key`` (the MAP option starts, Viterbi), ``option_z_key`` (each
-    MAP option's mean code, held within it), ``("option", "b_prob")`` (the posterior marginal of
-    an option starting at each step: q's Bernoulli b) and ``("option", "length")`` (the MAP
-    option's length at its start, 0 elsewhere).
+    MAP option's code, held within it), ``("option", "b_prob")`` (the posterior marginal of
+    an option starting at each step: q's Bernoulli b), ``("option", "length")`` (the MAP
+    option's length at its start, 0 elsewhere) and, with primitives, ``("option", "type")``
+    (the MAP option's primitive type, held within it).
 
     Args:
-        encoder: the span encoder q(z | τ, i, L).
-        decoder: π's segment decoder.
+        encoder: the span encoder q(z | τ, i, L) (``None`` with a :class:`PrimitiveMixture`).
+        decoder: π's option model.
         min_length, max_length: the option-length bounds.
         kl_weight: β on KL(q(z | segment) ‖ N(0, I)) (1: each option's code is paid in full,
             a description length).
@@ -235,8 +245,8 @@ class SegmentalPosterior(TensorDictModuleBase):
 
     def __init__(
         self,
-        encoder: SpanEncoder,
-        decoder: SegmentDecoder,
+        encoder: SpanEncoder | None,
+        decoder: OptionDecoder,
         *,
         min_length: int,
         max_length: int,
@@ -254,6 +264,12 @@ class SegmentalPosterior(TensorDictModuleBase):
             raise ValueError(f"option lengths must satisfy 1 <= min <= max, got {min_length}, {max_length}")
         if decoder.horizon < max_length:
             raise ValueError(f"the decoder's horizon {decoder.horizon} is shorter than max_length {max_length}")
+        if (encoder is None) != isinstance(decoder, PrimitiveMixture):
+            raise ValueError("SegmentalPosterior takes a PrimitiveMixture without an encoder, or a SegmentDecoder "
+                             f"with a SpanEncoder; got {type(encoder).__name__} and {type(decoder).__name__}")
+        if isinstance(decoder, PrimitiveMixture) and (decoder.min_length, decoder.horizon) != (min_length, max_length):
+            raise ValueError(f"the primitives' lengths {decoder.min_length}..{decoder.horizon} differ from the "
+                             f"posterior's {min_length}..{max_length}")
         self.encoder, self.decoder = encoder, decoder
         self.min_length, self.max_length = int(min_length), int(max_length)
         self.kl_weight, self.option_cost = float(kl_weight), float(option_cost)
@@ -267,6 +283,8 @@ class SegmentalPosterior(TensorDictModuleBase):
         self.option_b_key, self.option_z_key = option_b_key, option_z_key
         self.in_keys = [observation_key, action_key, mask_key]
         self.out_keys = [option_b_key, option_z_key, ("option", "b_prob"), ("option", "length")]
+        if encoder is None:
+            self.out_keys.append(("option", "type"))
 
     @property
     def num_lengths(self) -> int:
@@ -279,9 +297,11 @@ class SegmentalPosterior(TensorDictModuleBase):
         return torch.log_softmax(logits, 0)
 
     def segment_scores(self, tensordict: TensorDictBase, sample: bool = True) -> dict[str, torch.Tensor]:
-        """Every candidate's ELBO ``score [B, T, num_lengths]`` and its parts (``log_likelihood``,
-        ``kl``), the codes ``z`` (with q's ``loc`` and ``scale``) and the row lengths.
-        ``sample``: z by rsample, else its mean."""
+        """Every candidate's ``score [B, T, num_lengths]`` (its log evidence, or ELBO, plus the
+        duration prior and the option cost), its ``log_likelihood`` part, the codes ``loc``
+        ``[B, T, num_lengths, code]`` (each candidate's code for η and rollouts) and the row
+        lengths; with the amortised encoder also ``kl``, the sampled ``z`` and q's ``scale``
+        (``sample``: z by rsample, else its mean); with primitives ``type_log_posterior``."""
         mask = tensordict.get(self.mask_key)
         rows = mask.sum(-1)
         check_feasible(rows, self.min_length, self.num_lengths)
@@ -290,12 +310,16 @@ class SegmentalPosterior(TensorDictModuleBase):
         B, T = mask.shape
         padded = torch.cat([action * mask.unsqueeze(-1), action.new_zeros(B, self.decoder.horizon, action.shape[-1])], 1)
         windows = padded.unfold(1, self.decoder.horizon, 1)[:, :T].transpose(-1, -2)  # [B, T, horizon, D]
+        prior = self.log_duration_prior - self.option_cost
+        if self.encoder is None:
+            parts = self.decoder.segment_evidence(windows, observation)
+            return {"score": parts["evidence"] + prior, "log_likelihood": parts["evidence"], "loc": parts["code"],
+                    "z": parts["code"], "type_log_posterior": parts["type_log_posterior"], "rows": rows}
         stats = self.decoder.segment_statistics(windows, lengths, fit=self.encoder.project_fit is not None)
         loc, scale = self.encoder(tensordict, lengths, self.max_length, fit=stats.get("fit"))
         z = loc + scale * torch.randn_like(loc) if sample else loc
         log_likelihood = self.decoder.segment_log_likelihood(z, observation, stats, lengths)
         kl = 0.5 * (loc.pow(2) + scale.pow(2) - 1.0).sum(-1) - scale.log().sum(-1)
-        prior = self.log_duration_prior - self.option_cost
         score = log_likelihood - self.kl_weight * kl + prior
         return {"score": score, "log_likelihood": log_likelihood, "kl": kl, "z": z, "loc": loc, "scale": scale,
                 "rows": rows}
@@ -314,6 +338,9 @@ class SegmentalPosterior(TensorDictModuleBase):
             tensordict.set(self.option_z_key, hold(z_start, starts))
             tensordict.set(("option", "b_prob"), marginals.sum(-1))
             tensordict.set(("option", "length"), length)
+            if self.encoder is None:
+                kind = z_start[..., : self.decoder.num_primitives].argmax(-1)
+                tensordict.set(("option", "type"), hold(kind.unsqueeze(-1), starts).squeeze(-1))
         return tensordict
 
 
@@ -321,7 +348,7 @@ class OptionPlayer:
     """Plays options open loop: at an option start π draws the whole option from the current
     (predicted) state, then each step adds the option's next action (s_{t+1} = s_t + a_t)."""
 
-    def __init__(self, decoder: SegmentDecoder, start: torch.Tensor) -> None:
+    def __init__(self, decoder: OptionDecoder, start: torch.Tensor) -> None:
         self.decoder, self.state = decoder, start
         self.plan: torch.Tensor | None = None
         self.k = torch.zeros(start.shape[0], dtype=torch.long, device=start.device)
@@ -339,7 +366,7 @@ class OptionPlayer:
         return action
 
 
-def segment_rollout(decoder: SegmentDecoder, start: torch.Tensor, option_b: torch.Tensor,
+def segment_rollout(decoder: OptionDecoder, start: torch.Tensor, option_b: torch.Tensor,
                     option_z: torch.Tensor) -> torch.Tensor:
     """Open-loop states ``[B, T+1, D]`` from ``start [B, D]`` with given options (e.g. q's MAP
     starts and codes): each option is drawn from the *predicted* state at its start."""
@@ -351,8 +378,9 @@ def segment_rollout(decoder: SegmentDecoder, start: torch.Tensor, option_b: torc
 
 
 def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -> tuple[SegmentalPosterior, HighLevelPolicy]:
-    """Build the exact estimator's model from its config: the segmental posterior (q's span
-    encoder and π's segment decoder, scored together) and η (which also reads the option's age).
+    """Build the exact estimator's model from its config: the segmental posterior (π's option
+    model — primitives by default, or a span encoder with a segment decoder — scored together) and
+    η (which also reads the option's age and clones the MAP options' codes).
 
     ``config.action_rms`` (the training actions' RMS std over dims) sets π's initial action scale
     and its floor (10⁻³ of it), so the likelihood has the data's units. ``key_overrides``:
@@ -368,23 +396,33 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
     if unknown:
         raise TypeError(f"make_segmental_modules got unknown key arguments {sorted(unknown)}")
     q_keys = {k: v for k, v in key_overrides.items() if k in q_names}
-    encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size, num_layers=c.num_layers,
-                          min_scale=c.min_scale, fit_degree=c.basis_degree if c.fit_features else 0,
-                          **{k: v for k, v in q_keys.items() if k in ("observation_key", "action_key", "mask_key")})
-    decoder = SegmentDecoder(c.state_dim, c.action_dim, c.z_dim, lengths.max, hidden_size=c.hidden_size,
-                             degree=c.basis_degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms)
+    if c.segment_model == "primitives":
+        encoder = None
+        decoder = PrimitiveMixture(c.state_dim, c.action_dim, min_length=lengths.min, max_length=lengths.max,
+                                   num_primitives=c.num_primitives, parameter_dim=c.primitive_dim,
+                                   degree=c.basis_degree, hidden_size=c.hidden_size, init_scale=c.action_rms,
+                                   floor=1e-3 * c.action_rms)
+        code_dim = decoder.code_dim
+    else:
+        encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size,
+                              num_layers=c.num_layers, min_scale=c.min_scale,
+                              fit_degree=c.basis_degree if c.fit_features else 0,
+                              **{k: v for k, v in q_keys.items() if k in ("observation_key", "action_key", "mask_key")})
+        decoder = SegmentDecoder(c.state_dim, c.action_dim, c.z_dim, lengths.max, hidden_size=c.hidden_size,
+                                 degree=c.basis_degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms)
+        code_dim = c.z_dim
     posterior = SegmentalPosterior(encoder, decoder, min_length=lengths.min, max_length=lengths.max,
                                    kl_weight=c.kl_weight, option_cost=c.option_cost,
                                    learn_durations=c.learn_durations, **q_keys)
     eta = HighLevelPolicy(c.state_dim, c.action_dim, hidden_size=c.high_level_hidden_size or c.hidden_size,
-                          num_layers=c.high_level_num_layers or c.num_layers, z_dim=c.z_dim,
+                          num_layers=c.high_level_num_layers or c.num_layers, z_dim=code_dim,
                           option_lengths=lengths, min_scale=c.min_scale, context_dim=c.context_dim,
                           num_tasks=c.num_tasks, task_embedding_dim=c.task_embedding_dim, read_option_steps=True,
                           **{k: v for k, v in key_overrides.items() if k in eta_names})
     return posterior, eta
 
 
-def high_level_rollout(high_level: HighLevelPolicy, decoder: SegmentDecoder,
+def high_level_rollout(high_level: HighLevelPolicy, decoder: OptionDecoder,
                        batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
     """η chooses every option from s_0 and its own history; π draws each from its predicted start.
 

@@ -39,8 +39,9 @@ class SegmentalTVILoss(LossModule):
     Outputs: ``loss_segmental`` (−log Z per valid step), ``loss_high_level`` (η's behaviour
     cloning on the MAP options, when η is given), and detached diagnostics: the MAP number of
     steps per option, the posterior's entropy proxy ``map_log_prob`` (log of the
-    MAP segmentation's posterior probability, per trajectory), π's log-likelihood and the KL per
-    option of the MAP segmentation, and π's action scale.
+    MAP segmentation's posterior probability, per trajectory), π's log-likelihood (with
+    primitives: the options' exact evidence) and, with the amortised encoder, the KL per option of
+    the MAP segmentation, and π's action scale.
     """
 
     @dataclass
@@ -111,9 +112,10 @@ class SegmentalTVILoss(LossModule):
             "map_option_length": (n / num_map).detach().float(),
             "map_log_prob": (map_score - log_z.detach()).mean(),
             "log_likelihood_per_step": (self._path_sum(parts["log_likelihood"].detach(), length).sum() / n),
-            "kl_per_option": self._path_sum(parts["kl"].detach(), length).sum() / num_map,
             "action_scale": self.posterior.decoder.scale.detach(),
         }
+        if "kl" in parts:  # the amortised encoder's code cost (primitives integrate z out exactly)
+            out["kl_per_option"] = self._path_sum(parts["kl"].detach(), length).sum() / num_map
         if self.high_level is not None:
             loc = parts["loc"].detach()  # each MAP option's mean code, as the evaluation and rollouts use
             z = loc.gather(2, chosen.unsqueeze(-1).expand(-1, -1, 1, loc.shape[-1])).squeeze(2)

@@ -1,0 +1,132 @@
+"""π as a mixture of linear-Gaussian primitives: the closed-form evidence against the Gaussian it
+stands for, the posterior codes, playback, and exact inference on a toy case."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch.distributions import MultivariateNormal
+
+from tvirl.modules import OptionLengths, PrimitiveMixture, TVIModelConfig, make_tvi_modules
+from tvirl.modules.primitives import legendre_values, phase_basis
+from tvirl.objectives import SegmentalTVILoss
+
+
+def windows_of(action: torch.Tensor, horizon: int) -> torch.Tensor:
+    B, T, D = action.shape
+    padded = torch.cat([action, action.new_zeros(B, horizon, D)], 1)
+    return padded.unfold(1, horizon, 1)[:, :T].transpose(-1, -2)
+
+
+def make_mixture(seed: int = 0, **kwargs) -> PrimitiveMixture:
+    torch.manual_seed(seed)
+    args = dict(min_length=3, max_length=6, num_primitives=3, parameter_dim=2, degree=4, hidden_size=16,
+                init_scale=0.3)
+    args.update(kwargs)
+    return PrimitiveMixture(3, 3, **args).double()
+
+
+def test_each_length_s_basis_spans_the_option_s_whole_phase():
+    basis = phase_basis(3, 7, 4).double()
+    ends = legendre_values(torch.tensor([1.0, -1.0], dtype=torch.float64), 4)
+    for row, length in enumerate(range(3, 8)):
+        assert torch.allclose(basis[row, :length].sum(0), ends[0] - ends[1], atol=1e-6)  # reaches τ = 1 at L
+        assert not basis[row, length:].any()
+
+
+def test_the_closed_form_evidence_is_the_gaussian_with_z_and_the_type_summed_out():
+    mix = make_mixture()
+    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
+    start = torch.randn(2, 9, 3, dtype=torch.float64)
+    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
+    sigma2 = float(mix.scale.detach()) ** 2
+    log_type = torch.log_softmax(mix.type_logits, 0)
+    for b, i, length in ((0, 0, 3), (1, 2, 6), (0, 5, 4)):
+        psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))  # [(L·D), (deg·D)]
+        target = action[b, i : i + length].reshape(-1)
+        means = mix.mean(start[b, i]).view(3, 4, 3)
+        terms = []
+        for k in range(3):
+            A = mix.spans[k].reshape(4 * 3, 2)
+            cov = sigma2 * torch.eye(3 * length, dtype=torch.float64) + psi @ A @ A.T @ psi.T
+            terms.append(log_type[k] + MultivariateNormal(psi @ means[k].reshape(-1), cov).log_prob(target))
+        expected = torch.logsumexp(torch.stack(terms), 0)
+        assert torch.allclose(parts["evidence"][b, i, length - 3], expected, atol=1e-6)
+        posterior = torch.stack(terms) - expected
+        assert torch.allclose(parts["type_log_posterior"][b, i, length - 3], posterior, atol=1e-6)
+
+
+def test_the_code_holds_the_map_type_its_parameters_posterior_mean_and_the_length():
+    mix = make_mixture(1)
+    action = torch.randn(1, 8, 3, dtype=torch.float64) * 0.4
+    start = torch.randn(1, 8, 3, dtype=torch.float64)
+    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
+    b, i, length = 0, 1, 5
+    code = parts["code"][b, i, length - 3]
+    k = int(parts["type_log_posterior"][b, i, length - 3].argmax())
+    assert torch.equal(code[:3], torch.nn.functional.one_hot(torch.tensor(k), 3).double())
+    assert code[-1] == pytest.approx(length / 6)
+    psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
+    A = psi @ mix.spans[k].reshape(12, 2)
+    residual = action[b, i : i + length].reshape(-1) - psi @ mix.mean(start[b, i]).view(3, 12)[k]
+    sigma2 = float(mix.scale.detach()) ** 2
+    mean_z = torch.linalg.solve(sigma2 * torch.eye(2, dtype=torch.float64) + A.T @ A, A.T @ residual)
+    assert torch.allclose(code[3:5], mean_z, atol=1e-6)
+    # playback draws the type's mean path with those parameters, for L steps, then holds
+    plan = mix(code, start[b, i])
+    assert torch.allclose(plan[:length].reshape(-1), psi @ (mix.mean(start[b, i]).view(3, 12)[k] + mix.spans[k].reshape(12, 2) @ mean_z), atol=1e-6)
+    assert not plan[length:].any()
+
+
+def test_exact_inference_with_primitives_finds_a_toy_segmentation_and_its_types():
+    """Two primitive kinds (move dim 0 by a random amount with a min-jerk-like profile; hold),
+    alternating in options of 4–7 steps: trained by log Z, the MAP options are the true ones
+    and their types separate the kinds."""
+    torch.manual_seed(0)
+    B, D = 48, 2
+
+    def trajectory():
+        lengths = [5, 5, 5, 5]  # a random tiling of 20 steps by options of 4–7 steps
+        for _ in range(6):
+            i, j = torch.randint(4, (2,)).tolist()
+            if i != j and lengths[i] < 7 and lengths[j] > 4:
+                lengths[i], lengths[j] = lengths[i] + 1, lengths[j] - 1
+        states, bounds, kinds, s, kind = [torch.zeros(D)], [], [], torch.zeros(D), int(torch.randint(2, ()))
+        for L in lengths:
+            tau = torch.arange(1, L + 1) / L
+            profile = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+            step = torch.zeros(D)
+            step[0] = float(torch.randn(())) + (1.5 if torch.rand(()) < 0.5 else -1.5)
+            seg = s + (profile[:, None] * step if kind == 0 else torch.zeros(L, D))
+            bounds.append(len(states) - 1)
+            kinds += [kind] * L
+            states += list(seg)
+            s, kind = seg[-1], 1 - kind
+        return torch.stack(states), bounds, kinds
+
+    data = [trajectory() for _ in range(B)]
+    obs = torch.stack([d[0] for d in data])
+    td = TensorDict({"observation": obs[:, :-1], "action": obs[:, 1:] - obs[:, :-1],
+                     ("collector", "mask"): torch.ones(B, 20, dtype=torch.bool)}, [B, 20])
+    config = TVIModelConfig(D, D, option_lengths=OptionLengths(4, 7), num_primitives=2, basis_degree=5,
+                            hidden_size=16, action_rms=float(td.get("action").std()))
+    posterior, _, _ = make_tvi_modules(config)
+    loss = SegmentalTVILoss(posterior)
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    for _ in range(150):
+        out = loss(td)
+        optim.zero_grad()
+        out["loss_segmental"].backward()
+        optim.step()
+    found = posterior(td.copy())
+    starts = found.get(posterior.option_b_key)
+    hits = sum(set(starts[r].nonzero().flatten().tolist()) == set(d[1]) for r, d in enumerate(data))
+    assert hits >= 0.8 * B
+    types = found.get(("option", "type"))
+    kinds = torch.tensor([d[2] for d in data])
+    agree = (types == kinds).float().mean()
+    assert max(agree, 1 - agree) > 0.95  # the two types are the two kinds (up to their order)
+    assert float(posterior.decoder.scale) < 0.3 * config.action_rms  # sharper than the data's spread
