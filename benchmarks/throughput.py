@@ -1,5 +1,6 @@
 """Throughput of one update of each estimator (timesteps/s): the exact segmental estimator at the
-recipe's default sizes, and REINFORCE's joint update and SkillVAE pretraining update.
+recipe's default sizes (its default primitives and its amortised encoder), and REINFORCE's joint
+update and SkillVAE pretraining update.
 
 REINFORCE at the paper's sizes by default (8-layer, 128-unit LSTMs, z of 64), and also at the
 exact estimator's sizes (the same modules' widths) for a like-for-like ratio; state dim 16,
@@ -24,7 +25,7 @@ import time  # noqa: E402
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules  # noqa: E402
+from tvirl.modules import OptionLengths, TVIModelConfig, make_tvi_modules, option_lengths_from_data  # noqa: E402
 from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss  # noqa: E402
 
 
@@ -94,14 +95,19 @@ def main() -> None:
         f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')} cpu_load_1min={os.getloadavg()[0]:.1f}"
     )
     hidden, layers, z_dim = args.exact_sizes
+    lengths = option_lengths_from_data({"num_transitions": steps, "num_trajectories": args.batch})
     small = TVIModelConfig(args.state_dim, args.state_dim, hidden_size=hidden, num_layers=layers, z_dim=z_dim,
-                           action_rms=0.05)  # the recipe's option lengths
+                           action_rms=0.05, option_lengths=lengths)  # the lengths the recipe derives for this data
     posterior, _, eta_exact = make_tvi_modules(small)
+    amortised, _, eta_amortised = make_tvi_modules(dataclasses.replace(small, segment_model="amortised"))
     q_small, pi_small, eta_small = make_tvi_modules(dataclasses.replace(small, estimator="reinforce"))
     rates = {}
+    bounds = f"lengths ({small.option_lengths.min}, {small.option_lengths.max})"
     for name, loss in (
-        (f"exact_update [{layers}x{hidden}, z {z_dim}, lengths ({small.option_lengths.min}, {small.option_lengths.max})]",
+        (f"exact_update [primitives: {small.num_primitives} types, degree {small.degree}, {bounds}]",
          SegmentalTVILoss(posterior.to(device), eta_exact.to(device))),
+        (f"exact_amortised_update [{layers}x{hidden}, z {z_dim}, {bounds}]",
+         SegmentalTVILoss(amortised.to(device), eta_amortised.to(device))),
         (f"reinforce_joint_update [{layers}x{hidden}, z {z_dim}]",
          TVILoss(q_small.to(device), pi_small.to(device), eta_small.to(device))),
     ):
@@ -110,7 +116,10 @@ def main() -> None:
         rates[name.split(" ")[0]] = steps / median
         print(f"{name} [fp32]: {steps / median:,.0f} timesteps/s (median {median * 1e3:.0f} ms/update, "
               f"min {min(times) * 1e3:.0f} ms, max {max(times) * 1e3:.0f} ms)")
-    print(f"exact / reinforce at the same sizes: {rates['exact_update'] / rates['reinforce_joint_update']:.2f}x")
+    print(f"exact_amortised / reinforce at the same sizes: "
+          f"{rates['exact_amortised_update'] / rates['reinforce_joint_update']:.2f}x")
+    print(f"exact (primitives) / reinforce at the same sizes: "
+          f"{rates['exact_update'] / rates['reinforce_joint_update']:.2f}x")
     q.epsilon = 0.3
     precisions = ["fp32", "bf16"] if args.precision == "both" else [args.precision]
     for precision in precisions:

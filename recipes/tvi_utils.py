@@ -12,7 +12,14 @@ from torchrl.record.loggers import get_logger
 from tvirl.checkpoint import DatasetRef
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
-from tvirl.modules import EpsilonSchedule, WarmupSchedule, make_tvi_modules, model_config_from_hydra
+from tvirl.modules import (
+    EpsilonSchedule,
+    LinearSchedule,
+    PrimitiveMixture,
+    WarmupSchedule,
+    make_tvi_modules,
+    model_config_from_hydra,
+)
 from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss
 from tvirl.trainers import SetCoefficient, TVITrainer
 
@@ -56,6 +63,15 @@ def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
     return max(int(cfg.train.joint_epochs), math.ceil(int(cfg.train.get("min_updates") or 0) / max(per_epoch, 1)))
 
 
+def type_mixing_schedule(cfg: DictConfig, posterior, epochs: int) -> list:
+    """The primitives' type mixing ε: ``loss.type_mixing`` annealed linearly to 0 over the first
+    ``loss.type_mixing_until`` of the joint epochs (nothing for the amortised option model)."""
+    if not isinstance(posterior.decoder, PrimitiveMixture) or not cfg.loss.get("type_mixing"):
+        return []
+    span = max(1, round(float(cfg.loss.type_mixing_until) * epochs))
+    return [SetCoefficient(posterior.decoder, "type_mixing", LinearSchedule(float(cfg.loss.type_mixing), 0.0, span))]
+
+
 def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device):
     """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta))."""
     model = model_config_from_hydra(cfg, dataset.metadata)
@@ -75,7 +91,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         joint_epochs=joint_epochs(cfg, batcher),
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
-        schedules=[] if exact else [
+        schedules=type_mixing_schedule(cfg, q, joint_epochs(cfg, batcher)) if exact else [
             SetCoefficient(q, "epsilon", EpsilonSchedule(cfg.exploration.start, cfg.exploration.end,
                                                          cfg.exploration.epochs)),
             SetCoefficient(joint, "option_weight", WarmupSchedule(*cfg.loss.option_weight,

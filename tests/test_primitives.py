@@ -130,3 +130,28 @@ def test_exact_inference_with_primitives_finds_a_toy_segmentation_and_its_types(
     agree = (types == kinds).float().mean()
     assert max(agree, 1 - agree) > 0.95  # the two types are the two kinds (up to their order)
     assert float(posterior.decoder.scale) < 0.3 * config.action_rms  # sharper than the data's spread
+
+
+def test_type_mixing_shares_the_gradient_among_the_types_and_keeps_the_value():
+    mix = make_mixture(2)
+    action = torch.randn(1, 8, 3, dtype=torch.float64) * 0.4
+    start = torch.randn(1, 8, 3, dtype=torch.float64)
+    windows = windows_of(action, mix.horizon)
+
+    def type_logit_gradient(eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+        mix.zero_grad()
+        mix.type_mixing = eps
+        evidence = mix.segment_evidence(windows, start)["evidence"][0, 0, 0]
+        evidence.backward()
+        return evidence.detach(), mix.type_logits.grad.clone()
+
+    exact_value, exact_grad = type_logit_gradient(0.0)
+    mixed_value, mixed_grad = type_logit_gradient(0.5)
+    assert torch.allclose(exact_value, mixed_value)  # the score (and so the DP) is unchanged
+    # d/dlogits of Σ_k share_k · log_softmax_k = share − softmax(logits)
+    prior = torch.softmax(mix.type_logits.detach(), 0)
+    posterior = exact_grad + prior
+    torch.testing.assert_close(mixed_grad + prior, 0.5 * posterior + 0.5 / 3)
+    mix.eval()
+    _, eval_grad = type_logit_gradient(0.5)
+    torch.testing.assert_close(eval_grad, exact_grad)  # evaluation is never mixed

@@ -21,7 +21,8 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
                              # option's evidence exact (no encoder); amortised: a span encoder q(z | option) + basis decoder
   num_primitives: null       # primitives: the number of primitive types (default 8)
   primitive_dim: null        # primitives: each type's parameter dims (default: the action dims)
-  basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 6)
+  basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 10 for
+                             # primitives, 6 for the amortised decoder)
   fit_features: null         # amortised: q also reads each candidate's least-squares fit in that basis (default false)
   learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
   high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)
@@ -34,6 +35,10 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
 loss:
   kl_weight: 1.0             # beta on KL(q(z | option) || N(0, I)): 1 pays each option's code in full
   option_cost: 0.0           # extra nats per option (exact: in every option's score; reinforce: in the return)
+  # exact estimator with primitives only: every option's gradient is shared among the primitive types as
+  # (1 - eps) * posterior + eps / K (the value stays exact), eps annealed linearly to 0, so no type dies early
+  type_mixing: 0.5           # eps at the start (0: off)
+  type_mixing_until: 0.3     # ... reaching 0 after this fraction of the joint epochs
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5
@@ -55,7 +60,7 @@ exploration:                 # reinforce only: epsilon-greedy on b, epsilon-scal
   end: 0.05
   epochs: 30
 optim:
-  lr: 1.0e-3
+  lr: 3.0e-3
   grad_clip: 10.0
 logger:
   backend: csv               # csv | tensorboard | wandb

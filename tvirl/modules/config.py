@@ -51,7 +51,9 @@ class TVIModelConfig:
             each type's parameter dims (None: action_dim).
         action_rms: the training actions' RMS std over dims (the data's units; required, set
             from the dataset's statistics): π's initial action scale and its floor.
-        basis_degree: π's Legendre polynomials in the option's phase per action dim (6; 8 draws
+        basis_degree: π's Legendre polynomials in the option's phase per action dim (None: the
+            option model's own, :attr:`degree`: 10 for primitives, whose cost per option does not grow
+            with it; 6 for the amortised decoder, where 8 draws
             the synthetic oscillations too, ``benchmarks/basis_fit.py``, but found the Lift phases
             less well: a more flexible option can span two phases).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
@@ -83,7 +85,7 @@ class TVIModelConfig:
     num_primitives: int = 8
     primitive_dim: int | None = None
     action_rms: float | None = None
-    basis_degree: int = 6
+    basis_degree: int | None = None
     fit_features: bool = False
     kl_weight: float = 1.0
     option_cost: float = 0.0
@@ -107,7 +109,8 @@ class TVIModelConfig:
             _check_positive("low_level_scale", self.low_level_scale)
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"TVIModelConfig.estimator must be one of {list(ESTIMATORS)}, got {self.estimator!r}")
-        _check_int("basis_degree", self.basis_degree, minimum=1)
+        if self.basis_degree is not None:
+            _check_int("basis_degree", self.basis_degree, minimum=1)
         if self.segment_model not in SEGMENT_MODELS:
             raise ValueError(f"TVIModelConfig.segment_model must be one of {list(SEGMENT_MODELS)}, "
                              f"got {self.segment_model!r}")
@@ -127,6 +130,13 @@ class TVIModelConfig:
             _check_positive("action_rms", self.action_rms)
             if self.option_lengths.max is None:
                 raise ValueError("the exact estimator needs a maximum option length (option_lengths.max)")
+
+    @property
+    def degree(self) -> int:
+        """π's basis degree: ``basis_degree``, or the option model's default."""
+        if self.basis_degree is not None:
+            return self.basis_degree
+        return 10 if self.segment_model == "primitives" else 6
 
     def to_dict(self) -> dict[str, Any]:
         """Plain containers (option_lengths as ``{"min", "max"}``): checkpoint- and JSON-safe."""

@@ -17,6 +17,12 @@ parameters are all inferred exactly, and the gradient is the exact gradient of l
 The Occam factor of each option (the log-determinant) is its description length, set by the
 data's own scale σ and the primitives' spread: no hand-set cost per option is needed.
 
+Mixtures fit by gradient keep the types they start with: a type that explains little gets no
+gradient and never recovers, and one broad type takes every skill it can draw. ``type_mixing``
+(ε, annealed to 0 by the recipe) shares every option's gradient among the types as
+(1 − ε)·posterior + ε/K — the value, and so the posterior over boundaries, stays exact — so
+that every type keeps learning until the types have split the skills between them.
+
 A MAP option is summarised by its **code** ``[one-hot type (K) | z's posterior mean (Z) | L / L_max]``,
 which is what η clones and what :meth:`PrimitiveMixture.forward` plays back.
 """
@@ -91,6 +97,7 @@ class PrimitiveMixture(nn.Module):
         self.type_logits = nn.Parameter(torch.zeros(K))
         self.register_buffer("basis", phase_basis(min_length, max_length, degree))
         self.floor = float(floor)
+        self.type_mixing = 0.0  # ε: the share of every option's gradient spread evenly over the types
 
     @property
     def code_dim(self) -> int:
@@ -152,6 +159,9 @@ class PrimitiveMixture(nn.Module):
         joint = torch.log_softmax(self.type_logits, 0) + log_evidence
         evidence = torch.logsumexp(joint, -1)
         type_log_posterior = joint - evidence.unsqueeze(-1)
+        if self.training and self.type_mixing > 0:  # same value; gradient shared (1 − ε)·posterior + ε/K
+            share = type_log_posterior.detach().exp() * (1 - self.type_mixing) + self.type_mixing / K
+            evidence = evidence.detach() + (share * (joint - joint.detach())).sum(-1)
         with torch.no_grad():
             best = type_log_posterior.argmax(-1)
             parameters = torch.einsum("lkzy,btlky->btlkz", inverse, projection)

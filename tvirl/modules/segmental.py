@@ -400,16 +400,16 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
         encoder = None
         decoder = PrimitiveMixture(c.state_dim, c.action_dim, min_length=lengths.min, max_length=lengths.max,
                                    num_primitives=c.num_primitives, parameter_dim=c.primitive_dim,
-                                   degree=c.basis_degree, hidden_size=c.hidden_size, init_scale=c.action_rms,
+                                   degree=c.degree, hidden_size=c.hidden_size, init_scale=c.action_rms,
                                    floor=1e-3 * c.action_rms)
         code_dim = decoder.code_dim
     else:
         encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size,
                               num_layers=c.num_layers, min_scale=c.min_scale,
-                              fit_degree=c.basis_degree if c.fit_features else 0,
+                              fit_degree=c.degree if c.fit_features else 0,
                               **{k: v for k, v in q_keys.items() if k in ("observation_key", "action_key", "mask_key")})
         decoder = SegmentDecoder(c.state_dim, c.action_dim, c.z_dim, lengths.max, hidden_size=c.hidden_size,
-                                 degree=c.basis_degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms)
+                                 degree=c.degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms)
         code_dim = c.z_dim
     posterior = SegmentalPosterior(encoder, decoder, min_length=lengths.min, max_length=lengths.max,
                                    kl_weight=c.kl_weight, option_cost=c.option_cost,
