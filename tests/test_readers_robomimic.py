@@ -114,3 +114,27 @@ def test_robomimic_bad_inputs(tmp_path):
     (tmp_path / "junk.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)
     with pytest.raises(DataValidationError, match="junk.hdf5: cannot open as hdf5"):
         read_source("robomimic", path=str(tmp_path / "junk.hdf5"))
+
+
+def test_robomimic_unknown_environment_builds_a_dataset(tmp_path):
+    """A robomimic-layout file of an env outside robosuite's table (MimicGen, RoboCasa, a user's
+    own) builds a dataset; its task id is the first after the fixed ones, kept in the metadata,
+    and the same on a rebuild."""
+    from tvirl.data.storage import load_dataset
+
+    file = tmp_path / "coffee.hdf5"
+    write_robomimic(file)
+    with h5py.File(file, "a") as f:
+        f["data"].attrs["env_args"] = json.dumps({"env_name": "Coffee_D0", "type": 1, "env_kwargs": {}})
+    config = {"source": "robomimic", "path": str(file), "root": str(tmp_path / "cache"),
+              "params": {"context_keys": []}, "preprocessing": [{"name": "normalize"}]}
+    dataset = load_dataset(config)
+    assert dataset.metadata["source_info"]["task_ids"] == {"Coffee_D0": len(TASK_IDS)}
+    assert dataset.metadata["num_tasks"] == len(TASK_IDS) + 1
+    assert set(np.unique(np.asarray(dataset.data["task"]))) == {len(TASK_IDS)}
+    rebuilt = load_dataset({**config, "rebuild": True, "split": {"test_fraction": 0.5}})
+    assert set(np.unique(np.asarray(rebuilt.data["task"]))) == {len(TASK_IDS)}
+    with h5py.File(file, "a") as f:
+        f["data"].attrs["env_args"] = json.dumps({"type": 1})
+    with pytest.raises(DataValidationError, match="coffee.hdf5: no environment name in the file"):
+        read_source("robomimic", path=str(file))

@@ -187,8 +187,23 @@ def test_bad_inputs(tmp_path):
         del f["data/demo_2/states"]
     with pytest.raises(DataValidationError, match=r"data/demo_2: missing dataset 'states'"):
         read_source("roboturk", path=str(good))
-    with pytest.raises(DataValidationError, match="not in the task table"):
-        read_source("roboturk", path=str(write_v14(tmp_path / "x" / "demo.hdf5", env="Juggle")))
+    with pytest.raises(DataValidationError, match=r"x/demo.hdf5: no environment name in the file"):
+        read_source("roboturk", path=str(write_v14(tmp_path / "x" / "demo.hdf5", env="")))
+
+
+def test_unknown_environments_get_stable_ids(tmp_path):
+    """Envs outside robosuite's table (a user's own) get ids from len(TASK_IDS) on, in sorted
+    name order, kept in the metadata; one name has one id across the files of a folder."""
+    write_v14(tmp_path / "a" / "demo.hdf5", env="SawyerJuggle", demos=(1,))
+    write_v14(tmp_path / "b" / "demo.hdf5", env="SawyerLift", demos=(1,))
+    write_v14(tmp_path / "c" / "demo.hdf5", env="Bake", demos=(1, 2))
+    write_v14(tmp_path / "d" / "demo.hdf5", env="SawyerJuggle", demos=(1,))
+    out = read_source("roboturk", path=str(tmp_path))
+    base = len(TASK_IDS)
+    assert out.info["task_ids"] == {"Bake": base, "SawyerJuggle": base + 1, "Lift": TASK_IDS["Lift"]}
+    assert [t.task for t in out.trajectories] == [base + 1, TASK_IDS["Lift"], base, base, base + 1]
+    again = read_source("roboturk", path=str(tmp_path))  # a rebuild reads the same ids
+    assert [t.task for t in again.trajectories] == [t.task for t in out.trajectories]
 
 
 @pytest.mark.skipif(not SAWYER_V01.is_dir(), reason="shared robosuite v0.1 data absent")

@@ -97,3 +97,53 @@ def test_mocap_real_file_dataset(data_root):
     ds = load_dataset(config("mocap", SHARED_DATA / "cmu_subject01"))
     assert ds.metadata["observation_dim"] == 66 and ds.metadata["num_transitions"] == 9
     assert ds.metadata["source_info"]["frame_rate_hz"] == 120.0
+
+
+def test_one_long_mocap_take_is_clipped(tmp_path, data_root):
+    """One 2,751-frame take (a CMU trial's length) with the recipe's mocap config: the reader
+    cuts it into 10 clips, warns naming clip_frames and records it, so a held-out split exists."""
+    from test_readers_mocap import FRAMES, _amc
+
+    _write(tmp_path, amc=_amc([FRAMES[i % len(FRAMES)] for i in range(2751)]))
+    cfg = config("mocap", tmp_path / "07_01.amc")
+    cfg["params"]["all_joints"] = True
+    with pytest.warns(UserWarning, match=r"1 trial\(s\), fewer than min_trajectories=10; cut into clips of 275 frames"):
+        ds = load_dataset(cfg)
+    info = ds.metadata["source_info"]
+    assert info["clip_frames"] == 275 and info["clip_frames_auto"] is True
+    assert ds.metadata["num_trajectories"] == 10
+    assert len(ds.metadata["split"]["train"]) == 9 and len(ds.metadata["split"]["test"]) == 1
+    # an explicit clip length wins; min_trajectories=0 keeps the whole take
+    cfg["params"].update(clip_frames=1000, min_trajectories=10)
+    assert load_dataset({**cfg, "name": "fixed"}).metadata["num_trajectories"] == 2
+    cfg["params"].update(clip_frames=None, min_trajectories=0)
+    whole = load_dataset({**cfg, "name": "whole"})
+    assert whole.metadata["num_trajectories"] == 1 and whole.metadata["source_info"]["clip_frames_auto"] is False
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "cmu_subject01").is_dir(), reason="shared data absent")
+def test_real_mocap_take_auto_clip(data_root):
+    cfg = config("mocap", SHARED_DATA / "cmu_subject01" / "01_09_trimmed.amc", factor=2)
+    cfg["params"]["min_clip_frames"] = 20  # the shared trial is trimmed to 200 frames
+    with pytest.warns(UserWarning, match="clip_frames"):
+        ds = load_dataset(cfg)
+    assert ds.metadata["num_trajectories"] == 10 and ds.metadata["num_transitions"] == 10 * 9
+    assert ds.metadata["split"]["test"] and ds.metadata["source_info"]["clip_frames"] == 20
+
+
+def test_default_names_of_two_files_of_one_source(tmp_path, data_root):
+    """Two files of one format get two stored datasets (named from source, stem and path hash);
+    an explicit data.name still wins."""
+    a, b = tmp_path / "a" / "low_dim.hdf5", tmp_path / "b" / "low_dim.hdf5"
+    a.parent.mkdir(), b.parent.mkdir()
+    write_robomimic(a)
+    write_robomimic(b, lengths=(6, 6, 6, 6))
+    first = load_dataset(config("robomimic", a))
+    second = load_dataset(config("robomimic", b))
+    assert first.dataset_id != second.dataset_id
+    assert first.dataset_id.startswith("robomimic-low_dim-") and len(first.dataset_id.split("-")[-1]) == 8
+    assert first.metadata["num_transitions"] == 22 and second.metadata["num_transitions"] == 24
+    assert load_dataset(config("robomimic", a)).dataset_id == first.dataset_id  # reopened, same name
+    named = load_dataset({**config("robomimic", a), "name": "mine"})
+    assert named.dataset_id == "mine" and (data_root / "mine" / "metadata.json").is_file()
+    assert sorted(p.name for p in data_root.iterdir()) == sorted([first.dataset_id, second.dataset_id, "mine"])

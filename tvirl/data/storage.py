@@ -14,8 +14,10 @@ The dataset *is* a :class:`~torchrl.data.TensorDictReplayBuffer` over single tra
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Sequence
@@ -315,11 +317,26 @@ class DemonstrationDataset(BaseDatasetExperienceReplay):
         raise DatasetMismatchError(
             f"stored dataset {dataset.data_path} was built from a different request: "
             + "; ".join(differences)
-            + ". Pass rebuild=true to rebuild it, or choose another dataset name."
+            + ". Pass data.rebuild=true (tvirl-data build: rebuild=true) to rebuild it, or set data.name to keep both."
         )
 
 
 REQUEST_KEYS = ("source", "path", "params", "preprocessing", "split")
+
+
+def dataset_name(config: dict) -> str:
+    """The stored name of a ``data`` config: its ``name`` if set, else one made from the source
+    and the path, ``<source>-<file stem>-<8 hex digits of the resolved path's SHA-256>``, so that
+    two files of one format never share a cache folder (a source without a path: its name)."""
+    if config.get("name"):
+        return str(config["name"])
+    source = str(config["source"])
+    if not config.get("path"):
+        return source
+    resolved = Path(config["path"]).expanduser().resolve()
+    stem = re.sub(r"[^A-Za-z0-9_.]+", "_", resolved.stem if resolved.suffix else resolved.name).strip("_.")
+    digest = hashlib.sha256(str(resolved).encode()).hexdigest()[:8]
+    return f"{source}-{stem or 'data'}-{digest}"
 
 
 def load_dataset(config: dict) -> DemonstrationDataset:
@@ -332,7 +349,7 @@ def load_dataset(config: dict) -> DemonstrationDataset:
     request["params"] = request["params"] or {}
     request["preprocessing"] = list(request["preprocessing"] or [])
     request["split"] = request["split"] or {}
-    name = config.get("name") or config["source"]
+    name = dataset_name(config)
     return DemonstrationDataset.open_or_build(
         name, request, root=config.get("root"), rebuild=bool(config.get("rebuild", False))
     )

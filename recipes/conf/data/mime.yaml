@@ -1,7 +1,7 @@
 # MIME (Baxter): <task>/<demo>/joint_angles.txt + left_gripper.txt + right_gripper.txt.
 # State (16): 7 left-arm joints, 7 right-arm joints, left gripper, right gripper.
 source: mime               # reader name in tvirl.data.sources
-name: mime                 # stored under <root>/<name>
+name: null                 # stored under <root>/<name>; null: <source>-<file stem>-<path hash>
 root: null                 # default: $TVIRL_DATA_ROOT or ~/.cache/tvirl/datasets
 path: ???                  # the MIME root folder (or one task / demo folder)
 params:                    # passed to the reader

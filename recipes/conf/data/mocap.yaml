@@ -1,7 +1,7 @@
 # Motion capture: a folder of CMU .asf/.amc (or .bvh) files, an .asf (its .amc files), an .amc
 # or a .bvh. State: root-relative joint positions in metres (22 body joints = 66 dims by default).
 source: mocap              # reader name in tvirl.data.sources
-name: mocap                # stored under <root>/<name>
+name: null                 # stored under <root>/<name>; null: <source>-<file stem>-<path hash>
 root: null                 # default: $TVIRL_DATA_ROOT or ~/.cache/tvirl/datasets
 path: ???                  # folder or file
 params:                    # passed to the reader
@@ -13,6 +13,8 @@ params:                    # passed to the reader
   amc_frame_rate_hz: 120.0 # CMU's capture rate (AMC files do not store it)
   bvh_metres_per_unit: 0.01     # BVH offsets in centimetres
   clip_frames: null        # N: cut each trial into consecutive clips of N frames (remainder joins the last)
+  min_trajectories: 10     # clip_frames null and fewer trials than this: clips of (total frames / this) ...
+  min_clip_frames: 240     # ... frames, but at least this many (2 s at 120 Hz)
 preprocessing:             # applied in order; recorded in the dataset metadata
   - {name: downsample, factor: 20}   # 120 Hz -> 6 Hz, x20 as in the paper
   - {name: normalize}

@@ -1,7 +1,7 @@
 # robomimic hdf5 (e.g. low_dim.hdf5): state = the chosen obs keys; the file's mask/train and
 # mask/valid filters are the split when present (split below is used only without them).
 source: robomimic          # reader name in tvirl.data.sources
-name: robomimic            # stored under <root>/<name>
+name: null                 # stored under <root>/<name>; null: <source>-<file stem>-<path hash>
 root: null                 # default: $TVIRL_DATA_ROOT or ~/.cache/tvirl/datasets
 path: ???                  # the robomimic .hdf5 file
 params:                    # passed to the reader

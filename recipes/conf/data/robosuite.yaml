@@ -2,7 +2,7 @@
 # attr): state = obs/joint_pos (7) + obs/gripper (1), the gripper already in [-1, 1] as the
 # env reports it (no rescale_gripper, so skills learned offline see the online state layout).
 source: robosuite          # reader name in tvirl.data.sources
-name: robosuite            # stored under <root>/<name>
+name: null                 # stored under <root>/<name>; null: <source>-<file stem>-<path hash>
 root: null                 # default: $TVIRL_DATA_ROOT or ~/.cache/tvirl/datasets
 path: ???                  # the recorded .hdf5 file
 params:                    # passed to the reader

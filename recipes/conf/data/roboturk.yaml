@@ -3,7 +3,7 @@
 # State: the arm joints + one gripper value (right - left finger, already mapped to [-1, 1] by
 # the reader from the model's finger joint ranges, so no rescale_gripper here).
 source: roboturk           # reader name in tvirl.data.sources
-name: roboturk             # stored under <root>/<name>
+name: null                 # stored under <root>/<name>; null: <source>-<file stem>-<path hash>
 root: null                 # default: $TVIRL_DATA_ROOT or ~/.cache/tvirl/datasets
 path: ???                  # demo.hdf5 or a folder of task files
 params:                    # passed to the reader

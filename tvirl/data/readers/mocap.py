@@ -7,10 +7,15 @@ of :data:`CMU_BODY_JOINTS` (66 dims, matching the paper's 66-dim state), ``all_j
 takes all 30 bones; for BVH every joint except the root (End Sites with ``all_joints``).
 Each AMC or BVH file is one trajectory, or, with ``clip_frames=N``, consecutive clips of N
 frames (the remainder joins the last clip), for long trials or a held-out split of one file.
+Without ``clip_frames``, files that yield fewer than ``min_trajectories`` trials (one long take)
+are cut automatically, with a warning, into clips of ``total frames // min_trajectories``
+frames but never shorter than ``min_clip_frames`` (2 s at 120 Hz by default, 12 states after the
+recipes' x20 downsampling); ``info["clip_frames"]`` and ``info["clip_frames_auto"]`` record it.
 """
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -124,8 +129,15 @@ def read_mocap(
     amc_frame_rate_hz: float = CMU_FRAME_RATE_HZ,
     bvh_metres_per_unit: float = 0.01,
     clip_frames: int | None = None,
+    min_trajectories: int = 10,
+    min_clip_frames: int = 240,
 ) -> SourceData:
-    """Read CMU ASF/AMC or BVH motion into root-relative joint-position trajectories."""
+    """Read CMU ASF/AMC or BVH motion into root-relative joint-position trajectories.
+
+    ``clip_frames=N`` cuts every trial into clips of N frames; left ``None``, trials are cut
+    only when there are fewer than ``min_trajectories`` of them (0: never), into clips of at
+    least ``min_clip_frames`` frames, so that one long take still gives a train and a held-out split.
+    """
     if Path(path).suffix.lower() == ".asf":
         asf = asf or str(path)  # the given skeleton drives the motion files next to it
     skeletons: dict[Path, Skeleton] = {}
@@ -173,6 +185,18 @@ def read_mocap(
     trajs = read_items(_files(Path(path), asf), read_one, strict, skipped, desc="motion files")
     if not trajs:
         raise DataValidationError(f"{path}: no readable motion files (skipped: {skipped})")
+    auto = clip_frames is None and 0 < len(trajs) < min_trajectories
+    if auto:
+        frames = max(sum(t.num_states for t in trajs) // min_trajectories, min_clip_frames, 2)
+        auto = sum(t.num_states // frames for t in trajs) > len(trajs)  # clipping adds trajectories
+        if auto:
+            clip_frames = frames
+            warnings.warn(
+                f"{path}: {len(trajs)} trial(s), fewer than min_trajectories={min_trajectories}; cut into "
+                f"clips of {frames} frames (set data.params.clip_frames=N to choose the clip length, or "
+                "data.params.min_trajectories=0 to keep whole trials)",
+                stacklevel=2,
+            )
     if clip_frames is not None:
         trajs = [clip for t in trajs for clip in _clips(t, int(clip_frames))]
     rates = sorted({t.extras["frame_rate_hz"] for t in trajs})
@@ -187,6 +211,7 @@ def read_mocap(
         "relative_to": "root position and rotation" if remove_root_rotation else "root position",
         "frame_rate_hz": rates[0] if len(rates) == 1 else rates,
         "clip_frames": clip_frames,
+        "clip_frames_auto": bool(auto),  # True: chosen by the reader (fewer trials than min_trajectories)
         "actions": "none recorded (use state differences)",
         "context": "unavailable: motion capture has no robot or object state",
     }

@@ -28,7 +28,7 @@ import numpy as np
 from tvirl.data.contract import DataValidationError, SourceData, Trajectory
 from tvirl.data.readers.common import read_items
 from tvirl.data.readers.hdf5io import attr_str, demo_names, open_hdf5, read_array
-from tvirl.data.readers.tasks import task_id
+from tvirl.data.readers.tasks import task_name, task_table
 from tvirl.data.sources import register_source
 
 ROBOMIMIC_OBS_KEYS = ("robot0_joint_pos", "robot0_gripper_qpos")
@@ -67,6 +67,10 @@ class _Reader:
             raise DataValidationError(f"{file}: data attr 'env_args' is not JSON: {err}") from err
         self.env = self.env_args.get("env_name") or attr_str(f["data"], "env", "")
 
+    def task_ids(self) -> dict[str, int]:
+        """The file's env name -> task id (see :func:`~tvirl.data.readers.tasks.task_table`)."""
+        return task_table([self.env], str(self.file))
+
     def read(self, demo: str) -> Trajectory:
         where = f"{self.file}: data/{demo}"
         g = self.f["data"][demo]
@@ -103,7 +107,7 @@ class _Reader:
             skill = read_array(g, "skill_id", where).astype(np.int64).reshape(-1)
             if skill.shape[0] == n and has_next:
                 skill = np.concatenate([skill, skill[-1:]])  # the appended state keeps its phase
-        task = int(g.attrs["task"]) if "task" in g.attrs else task_id(self.env, str(self.file))
+        task = int(g.attrs["task"]) if "task" in g.attrs else self.task_ids()[task_name(self.env)]
         reward = per_step.get("rewards")
         return Trajectory(
             observation=obs.astype(np.float32),
@@ -158,6 +162,7 @@ def read_robomimic_layout(
             "env": reader.env,
             "env_version": reader.env_args.get("env_version"),
             "env_type": reader.env_args.get("type"),
+            "task_ids": {task_name(reader.env): int(trajs[0].task)} if reader.env else {},
             "date": attr_str(f["data"], "date"),
             "obs_keys": list(obs_keys),
             "observation_names": _observation_names(f, read[0], list(obs_keys)),

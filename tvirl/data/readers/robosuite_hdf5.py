@@ -29,7 +29,7 @@ from tvirl.data.readers.hdf5io import attr_str, demo_names, open_hdf5, read_arra
 from tvirl.data.readers.mjcf import MjcfLayout, parse_mjcf
 from tvirl.data.readers.replay import body_poses, kinematic_model
 from tvirl.data.readers.robot_layout import RobotLayout, robot_layout
-from tvirl.data.readers.tasks import task_id
+from tvirl.data.readers.tasks import task_name, task_table
 from tvirl.data.sources import register_source
 
 
@@ -62,10 +62,10 @@ def _model_xml(group: h5py.Group, file: Path, where: str) -> str:
 class _FileReader:
     """Reads the demos of one file; keeps the model layout found for the first demo."""
 
-    def __init__(self, file: Path, f: h5py.File, options: dict) -> None:
+    def __init__(self, file: Path, f: h5py.File, options: dict, tasks: dict[str, int]) -> None:
         self.file, self.f, self.options = file, f, options
         self.env = attr_str(f["data"], "env", "")
-        self.task = task_id(self.env, str(file))
+        self.task = tasks[task_name(self.env)]
         self.robot: RobotLayout | None = None
         self.context_names: list[str] = []
         self.context_note = "not requested"
@@ -166,9 +166,17 @@ def read_roboturk(
     files_info = []
     names: list[str] | None = None
     notes = set()
-    for file in _task_files(Path(path)):
+    files = _task_files(Path(path))
+    envs = {}
+    for file in files:  # every file's env first: one task table for the whole dataset
         with open_hdf5(file) as f:
-            reader = _FileReader(file, f, options)
+            demo_names(f, str(file))  # a file without data/demo_<k> groups: its own error first
+            envs[file] = attr_str(f["data"], "env", "")
+        task_table([envs[file]], str(file))  # a file without an env name: an error naming it
+    tasks = task_table(envs.values(), str(path))
+    for file in files:
+        with open_hdf5(file) as f:
+            reader = _FileReader(file, f, options, tasks)
             demos = demo_names(f, str(file))
             got = read_items(
                 demos, reader.read, strict, skipped, lambda d, file=file: f"{file}: data/{d}", desc=file.name
@@ -203,6 +211,7 @@ def read_roboturk(
         "files": files_info,
         "env": sorted({fi["env"] for fi in files_info}),
         "tasks": sorted({fi["task"] for fi in files_info}),
+        "task_ids": tasks,  # env name -> task id (robosuite's fixed ids; others from len(TASK_IDS) on)
         "observation_names": names,
         "actions": "joint_velocities + gripper_actuations"
         if trajs[0].action is not None

@@ -6,9 +6,17 @@ share an id. Ids 0-7 are the RoboTurk pilot tasks the paper learns from (the ``b
 pick-and-place and ``pegs-*`` nut-assembly folders); the others are robosuite's remaining
 benchmark tasks (robomimic uses Lift, PickPlaceCan, NutAssemblySquare, ToolHang and
 TwoArmTransport).
+
+Any other environment (MimicGen's tasks, RoboCasa, a user's own env) gets an id of its own,
+from ``len(TASK_IDS)`` on, numbered in sorted order of the unknown names a dataset holds; the
+readers keep the name -> id table in the dataset metadata (``source_info["task_ids"]``). The
+same files give the same ids on every rebuild, and one name has one id across the files of a
+multi-file dataset.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 from tvirl.data.contract import DataValidationError
 
@@ -45,12 +53,16 @@ def task_name(env_name: str) -> str:
     return env_name
 
 
-def task_id(env_name: str, where: str) -> int:
-    """The fixed task id of a robosuite env name; an unknown name is an error naming the file."""
-    name = task_name(env_name)
-    if name not in TASK_IDS:
+def task_table(env_names: Iterable[str], where: str) -> dict[str, int]:
+    """Task ids of a dataset's env names, keyed by :func:`task_name`: the fixed id of each
+    robosuite task, then ``len(TASK_IDS), len(TASK_IDS) + 1, ...`` for the other names in
+    sorted order. An empty name (a file that records no environment) is an error naming ``where``."""
+    names = sorted({task_name(env) for env in env_names})
+    if "" in names:
         raise DataValidationError(
-            f"{where}: environment '{env_name}' is not in the task table; expected one of "
-            f"{sorted(TASK_IDS)} (optionally prefixed by a robot name such as 'Sawyer')"
+            f"{where}: no environment name in the file (robomimic: data attr 'env_args' with 'env_name'; "
+            "robosuite v0.1: data attr 'env')"
         )
-    return TASK_IDS[name]
+    unknown = [n for n in names if n not in TASK_IDS]
+    return {**{n: TASK_IDS[n] for n in names if n in TASK_IDS},
+            **{n: len(TASK_IDS) + i for i, n in enumerate(unknown)}}
