@@ -30,6 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tvi_utils import make_dataset, make_device, make_trainer  # noqa: E402
 
 from tvirl.checkpoint import load_tvi  # noqa: E402
+from tvirl.data.summary import brief_summary  # noqa: E402
+from tvirl.eval.report import metric_table, written_files  # noqa: E402
 from tvirl.eval.tvi import evaluate  # noqa: E402
 from tvirl.trainers import NonFiniteLossError  # noqa: E402
 
@@ -47,11 +49,15 @@ def main(cfg: DictConfig) -> None:
         dataset = tvi.dataset.open(root=cfg.data.root)
     else:
         dataset = make_dataset(cfg)
-    print(f"data: {dataset.dataset_id} ({dataset.metadata['num_trajectories']} trajectories, "
-          f"{dataset.metadata['num_transitions']} transitions) at {dataset.data_path}; device: {device}")
+    root = f" --root {dataset.root}" if cfg.data.root else ""
+    print(f"run directory: {run_dir.resolve()} (checkpoint.pt, metrics.json, plots, logs/); device: {device}\n"
+          f"training on:\n{brief_summary(dataset)}\n"
+          f"(per-dimension statistics: tvirl-data{root} summary {dataset.dataset_id}; one trajectory as a plot: "
+          f"tvirl-data{root} plot {dataset.dataset_id} --episode 0 --out trajectory.png)")
     if not dataset.split_ids("test"):
-        sys.exit(f"dataset {dataset.dataset_id} has no held-out trajectories to evaluate on; "
-                 "raise data.split.test_fraction or add trajectories")
+        sys.exit(f"dataset {dataset.dataset_id} has no held-out trajectories to evaluate on "
+                 f"({dataset.metadata['num_trajectories']} in all); raise data.split.test_fraction or add "
+                 "trajectories (motion capture: cut long trials with data.params.clip_frames=N)")
     if not cfg.checkpoint:
         trainer, (q, pi, eta) = make_trainer(cfg, dataset, run_dir, device)
         if cfg.resume:
@@ -73,8 +79,8 @@ def main(cfg: DictConfig) -> None:
     if not cfg.checkpoint:
         metrics.update(trained)
         (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, sort_keys=True))
-    print(json.dumps(metrics, indent=1))
-    print(f"results in {run_dir}")
+    print(f"held-out metrics ({metrics['split']} split; docs/evaluation.md defines each):\n{metric_table(metrics)}")
+    print("written:\n" + "\n".join(f"  {p}" for p in written_files(run_dir)))
 
 
 if __name__ == "__main__":

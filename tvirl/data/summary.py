@@ -10,15 +10,11 @@ from tvirl.data import contract as C
 from tvirl.data.storage import DemonstrationDataset
 
 
-def summary(dataset: DemonstrationDataset) -> str:
-    """Trajectories, length distribution, dims, train statistics, skills and provenance."""
+def brief_summary(dataset: DemonstrationDataset) -> str:
+    """The first lines of :func:`summary`: name, source, split sizes, lengths, dims, preprocessing."""
     meta = dataset.metadata
     _, lengths = dataset.episode_bounds
     q = np.percentile(lengths.numpy(), [0, 25, 50, 75, 100])
-    names = meta["source_info"].get("observation_names") or [
-        f"s{i}" for i in range(meta["observation_dim"])
-    ]
-    stats = meta["train_statistics"]
     lines = [
         f"dataset  {meta['name']}  ({dataset.data_path})",
         f"source   {meta['request']['source']}" + (f"  path={meta['request']['path']}" if meta["request"].get("path") else ""),
@@ -27,6 +23,22 @@ def summary(dataset: DemonstrationDataset) -> str:
         "length   min {:.0f}  q25 {:.0f}  median {:.0f}  q75 {:.0f}  max {:.0f}  (transitions)".format(*q),
         f"dims     observation {meta['observation_dim']}, action {meta['action_dim']}, context {meta['context_dim']}",
         "preprocessing " + (" -> ".join(p["name"] for p in meta["preprocessing"]) or "none"),
+    ]
+    if meta["source_info"].get("clip_frames_auto"):
+        lines.append(f"clipped  every trial cut into clips of {meta['source_info']['clip_frames']} frames "
+                     "(fewer trials than data.params.min_trajectories)")
+    return "\n".join(lines)
+
+
+def summary(dataset: DemonstrationDataset) -> str:
+    """Trajectories, length distribution, dims, train statistics, skills and provenance."""
+    meta = dataset.metadata
+    names = meta["source_info"].get("observation_names") or [
+        f"s{i}" for i in range(meta["observation_dim"])
+    ]
+    stats = meta["train_statistics"]
+    lines = [
+        brief_summary(dataset),
         "train statistics (after preprocessing):",
         f"  {'dim':<14}{'obs mean':>10}{'obs std':>10}{'act mean':>10}{'act std':>10}",
     ]

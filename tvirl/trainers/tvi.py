@@ -197,7 +197,10 @@ class TVITrainer:
                 if self.logger is not None and self.update % self.log_every == 0:
                     for key, value in values.items():
                         self.logger.log_scalar(f"{phase}/{key}", value, step=self.update)
-                bar.set_postfix({k: f"{v:.3g}" for k, v in values.items() if k.startswith("loss_")})
+                postfix = {k: f"{v:.3g}" for k, v in values.items() if k.startswith("loss_")}
+                if self.max_minutes is not None:  # the time left in the budget
+                    postfix["left"] = f"{max(self.max_minutes - (time.monotonic() - start) / 60, 0):.1f}min"
+                bar.set_postfix(postfix)
                 bar.update()
             bar.close()
             last = {f"{phase}/{k}": v / max(batches, 1) for k, v in sums.items()}
