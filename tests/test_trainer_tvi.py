@@ -128,7 +128,8 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
     """The default recipe and every preset run train=smoke end to end, resume and re-evaluate."""
     run_dir = tmp_path / "run"
     cmd = [sys.executable, str(RECIPES / "tvi_offline.py"), "train=smoke", f"run_dir={run_dir}",
-           "data.params.num_trajectories=200", "data.name=smoke", *([f"preset={preset}"] if preset else [])]
+           "data.params.num_trajectories=200", "data.name=smoke", *([f"preset={preset}"] if preset else []),
+           "train.max_minutes=10"]
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -141,6 +142,14 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
     assert by_tolerance["2"] == metrics["boundary_f1"] and by_tolerance["8"] >= by_tolerance["1"]
     for png in ("option_embedding.png", "reconstructions.png"):
         assert (run_dir / png).read_bytes()[:4] == b"\x89PNG"
+    # the first-run output: where it writes, the data, the tools to look closer, the table, the files
+    out = done.stdout
+    assert f"run directory: {run_dir.resolve()}" in out and "trajectories 200  (train 180, test 20)" in out
+    assert "tvirl-data summary smoke" in out and "tvirl-data plot smoke --episode 0" in out
+    table = out.split("held-out metrics (test split")[1]
+    assert f"boundary_f1 {metrics['boundary_f1']:.4g}".replace(" ", "") in table.replace(" ", "")
+    assert all(f"  {run_dir / name}" in out for name in ("reconstructions.png", "metrics.json", "checkpoint.pt"))
+    assert "left=" in done.stderr and "loss_" in done.stderr  # the progress bar: loss terms, time left in the budget
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert again.returncode != 0 and "pass resume=true" in again.stderr
     resumed = subprocess.run(cmd + ["resume=true"], capture_output=True, text=True, env=env, timeout=600)

@@ -4,7 +4,7 @@ The loop owns what a long run needs: calling the recipe's schedule hooks every e
 clipping, logging, atomic checkpoints every few epochs, resuming from the last one (same epoch,
 update count and data order), a wall-clock budget, and a stop with a clear message when a loss
 becomes NaN/inf (the last good checkpoint is kept untouched). It treats the losses as generic
-``LossModule``\ s: what a schedule changes inside them is the hook's business.
+``LossModule`` objects: what a schedule changes inside them is the hook's business.
 """
 
 from __future__ import annotations
