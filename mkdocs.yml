@@ -56,6 +56,9 @@ markdown_extensions:
       permalink: true
   - pymdownx.superfences
   - pymdownx.highlight
+  - pymdownx.snippets:
+      base_path: [.]
+      check_paths: true   # an included file that moved fails the build
   - pymdownx.arithmatex:
       generic: true
 extra_javascript:

@@ -1,7 +1,8 @@
 """The documentation site: every Python example in docs/ runs, and ``mkdocs build --strict`` passes.
 
 The examples of a page run in order in one namespace (a later block may use an earlier block's
-names), in a temporary folder with a temporary data root. A block may opt out only with an
+names), in a temporary folder that stands for a checkout's root (``recipes/`` links to the
+repository's) with a temporary data root. A block may opt out only with an
 HTML comment on the line before its fence that says why (``<!-- docs-test: skip (a signature
 listing) -->``); such blocks are counted and listed, never silently dropped.
 """
@@ -50,6 +51,7 @@ def test_every_page_with_examples_is_collected() -> None:
 
 @pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(DOCS)) for p in PAGES])
 def test_page_examples_run(page: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "recipes").symlink_to(ROOT / "recipes")  # examples run from a checkout's root
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("TVIRL_DATA_ROOT", str(tmp_path / "datasets"))
     monkeypatch.setenv("MPLBACKEND", "Agg")
