@@ -178,3 +178,18 @@ def test_exact_dp_without_a_finite_path_stops_and_keeps_the_checkpoint(data_root
     with pytest.raises(NonFiniteLossError, match=r"option DP of row 0 .* breaks at step .*epoch 1, update 2.*checkpoint.pt"):
         trainer.fit()
     assert trainer.checkpoint_path.read_bytes() == saved
+
+
+SHARED_CMU = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu_subject01"
+
+
+@pytest.mark.skipif(not SHARED_CMU.is_dir(), reason="shared CMU data absent")
+def test_recipe_without_held_out_data_names_clip_frames(data_root: Path, tmp_path: Path) -> None:
+    """The shared 200-frame take is too short to clip automatically: the recipe stops before
+    training, naming the setting that helps."""
+    cmd = [sys.executable, str(RECIPES / "tvi_offline.py"), "data=mocap", f"data.path={SHARED_CMU}",
+           f"run_dir={tmp_path / 'run'}", "train=smoke"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode != 0 and "(1 in all)" in done.stderr
+    assert "data.params.clip_frames=N" in done.stderr and "data.split.test_fraction" in done.stderr
+    assert "mocap-cmu_subject01-" in done.stdout and not (tmp_path / "run" / "checkpoint.pt").exists()
