@@ -4,6 +4,11 @@ repo_name: tvirl
 docs_dir: docs
 site_dir: site
 strict: true
+validation:                # with strict, each of these fails the build
+  omitted_files: warn      # a page under docs/ missing from nav
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn            # a link to a heading that does not exist
 theme:
   name: material
   features:
