@@ -71,7 +71,7 @@ def test_site_builds_with_no_warnings(tmp_path: Path) -> None:
     done = subprocess.run([*cmd, "build", "--strict", "-f", str(ROOT / "mkdocs.yml"), "-d", str(tmp_path / "site")],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-4000:]
-    assert "WARNING  -" not in done.stderr, done.stderr[-4000:]
+    assert not re.search(r"^WARNING\s+-", done.stderr, re.M), done.stderr[-4000:]
     for page in ("quickstart", "use_the_loss", "api/objectives"):
         assert (tmp_path / "site" / page / "index.html").is_file()
     assert "SegmentalTVILoss" in (tmp_path / "site" / "api" / "objectives" / "index.html").read_text()
