@@ -50,8 +50,9 @@ def main(cfg: DictConfig) -> None:
     else:
         dataset = make_dataset(cfg)
     root = f" --root {dataset.root}" if cfg.data.root else ""
-    print(f"run directory: {run_dir.resolve()} (checkpoint.pt, metrics.json, plots, logs/); device: {device}\n"
-          f"training on:\n{brief_summary(dataset)}\n"
+    files, doing = (("metrics.json, plots", "evaluating on") if cfg.checkpoint
+                    else ("checkpoint.pt, metrics.json, plots, logs/", "training on"))
+    print(f"run directory: {run_dir.resolve()} ({files}); device: {device}\n{doing}:\n{brief_summary(dataset)}\n"
           f"(per-dimension statistics: tvirl-data{root} summary {dataset.dataset_id}; one trajectory as a plot: "
           f"tvirl-data{root} plot {dataset.dataset_id} --episode 0 --out trajectory.png)")
     if not dataset.split_ids("test"):
