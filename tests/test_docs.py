@@ -4,7 +4,9 @@ The examples of a page run in order in one namespace (a later block may use an e
 names), in a temporary folder that stands for a checkout's root (``recipes/`` links to the
 repository's) with a temporary data root. A block may opt out only with an
 HTML comment on the line before its fence that says why (``<!-- docs-test: skip (a signature
-listing) -->``); such blocks are counted and listed, never silently dropped.
+listing) -->``). Shell commands (```bash blocks) are not run here: the recipes' tests run them at
+smoke sizes (tests/test_trainer_tvi.py, the quick start's own Python example runs the recipe), and
+the ``tvirl-data`` commands are tested in tests/test_data_synthetic.py.
 """
 
 from __future__ import annotations
