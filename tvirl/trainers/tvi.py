@@ -4,7 +4,7 @@ The loop owns what a long run needs: calling the recipe's schedule hooks every e
 clipping, logging, atomic checkpoints every few epochs, resuming from the last one (same epoch,
 update count and data order), a wall-clock budget, and a stop with a clear message when a loss
 becomes NaN/inf (the last good checkpoint is kept untouched). It treats the losses as generic
-``LossModule``\ s: what a schedule changes inside them is the hook's business.
+``LossModule`` objects: what a schedule changes inside them is the hook's business.
 """
 
 from __future__ import annotations
@@ -197,7 +197,10 @@ class TVITrainer:
                 if self.logger is not None and self.update % self.log_every == 0:
                     for key, value in values.items():
                         self.logger.log_scalar(f"{phase}/{key}", value, step=self.update)
-                bar.set_postfix({k: f"{v:.3g}" for k, v in values.items() if k.startswith("loss_")})
+                postfix = {k: f"{v:.3g}" for k, v in values.items() if k.startswith("loss_")}
+                if self.max_minutes is not None:  # the time left in the budget
+                    postfix["left"] = f"{max(self.max_minutes - (time.monotonic() - start) / 60, 0):.1f}min"
+                bar.set_postfix(postfix)
                 bar.update()
             bar.close()
             last = {f"{phase}/{k}": v / max(batches, 1) for k, v in sums.items()}
