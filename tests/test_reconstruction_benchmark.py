@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-
-
-
+from tvirl.modules import TVIModelConfig
 
 TINY = [
     "data.name=synthetic_bench_test", "data.params.num_trajectories=20", "data.params.skills_per_trajectory=[2,3]",
@@ -65,7 +63,9 @@ def test_summary_values(results) -> None:
     assert s["flat_dmp[ls]"]["code_size"]["mean"] == 8 * 17
     assert s["flat_vae"]["code_size"]["mean"] == 2
     tvi = s["tvi"]
-    assert tvi["code_size"]["mean"] == pytest.approx(3 * tvi["segments_per_trajectory"]["mean"] - 1)
+    # the default option model's code per option: one-hot type (K), parameters (action dims), length fraction
+    width = TVIModelConfig.num_primitives + 8 + 1
+    assert tvi["code_size"]["mean"] == pytest.approx((width + 1) * tvi["segments_per_trajectory"]["mean"] - 1)
 
 
 def test_outputs_written(results) -> None:

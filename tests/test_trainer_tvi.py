@@ -137,7 +137,8 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
     assert metrics["split"] == "test" and metrics["num_trajectories"] == 20
     for key in ("reconstruction_mse", "boundary_f1", "nmi", "ari", "mean_option_length"):
         assert key in metrics and metrics[key] == metrics[key]  # present and not NaN
-    assert 10 <= metrics["mean_option_length"] <= 26  # the option-length bounds hold
+    bounds = load_checkpoint(run_dir)["config"]["model"]["option_lengths"]  # derived from the data (or a preset)
+    assert bounds["min"] <= metrics["mean_option_length"] <= bounds["max"]  # the option-length bounds hold
     by_tolerance = metrics["boundary_f1_by_tolerance"]
     assert by_tolerance["2"] == metrics["boundary_f1"] and by_tolerance["8"] >= by_tolerance["1"]
     for png in ("option_embedding.png", "reconstructions.png"):
