@@ -63,8 +63,10 @@ def test_summary_values(results) -> None:
     assert s["flat_dmp[ls]"]["code_size"]["mean"] == 8 * 17
     assert s["flat_vae"]["code_size"]["mean"] == 2
     tvi = s["tvi"]
-    # the default option model's code per option: one-hot type (K), parameters (action dims), length fraction
-    width = TVIModelConfig.num_primitives + 8 + 1
+    # the default option model's code per option: primitives: one-hot type (K), parameters (action
+    # dims), length fraction; amortised: z (model.z_dim=2)
+    primitives = TVIModelConfig.segment_model == "primitives"
+    width = TVIModelConfig.num_primitives + 8 + 1 if primitives else 2
     assert tvi["code_size"]["mean"] == pytest.approx((width + 1) * tvi["segments_per_trajectory"]["mean"] - 1)
 
 
