@@ -56,7 +56,7 @@ from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
 from tvirl.data.storage import load_dataset  # noqa: E402
 from tvirl.envs import RobosuiteEnv  # noqa: E402
 from tvirl.rl import FLAT_DELTA, FlatActor, behaviour_clone, check_dataset, prepare_demo_batch  # noqa: E402
-from tvirl.rl.bc import GripperTargets, demo_statistics, input_noise_scales  # noqa: E402
+from tvirl.rl.bc import ExpertTargets, GripperTargets, demo_statistics, input_noise_scales  # noqa: E402
 from tvirl.rl.normalization import ARM_DOF  # noqa: E402
 
 GRIP_SITE = "gripper0_right_grip_site"
@@ -66,6 +66,8 @@ REACH_M, LIFT_M, DIVERGED_RAD = 0.02, 0.04, 0.1
 
 def recipe_config(task: str, max_steps: int):
     cfg = OmegaConf.load(ROOT / "recipes" / "conf" / "hier_ddpg" / "hier_ddpg.yaml")
+    # the recipe composes conf/data/robosuite.yaml under `data` through its defaults list
+    cfg.data = OmegaConf.merge(OmegaConf.load(ROOT / "recipes" / "conf" / "data" / "robosuite.yaml"), cfg.data)
     cfg.env.task, cfg.env.max_steps = task, max_steps
     return cfg
 
@@ -151,7 +153,7 @@ def first_close(gripper_commands: np.ndarray, skip: int = 5, run: int = 3) -> in
 def teacher_forced(actor, batch) -> torch.Tensor:
     """The actor's state differences along demonstrations (recurrent mode from a zero state)."""
     with torch.no_grad(), set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
-        return actor(prepare_demo_batch(batch.clone())).get(FLAT_DELTA)
+        return actor(prepare_demo_batch(batch.clone(), actor)).get(FLAT_DELTA)
 
 
 def heldout_errors(actor, dataset, joint_map) -> dict:
@@ -236,19 +238,20 @@ def train(dataset, sig, joint_map, args, seed: int) -> tuple[FlatActor, dict]:
                       context_dim=sig.context_dim, prev_action=args.prev_action,
                       context_keep=range(sig.robot_state_dim, sig.context_dim) if args.context == "object" else None)
     scale, noise = None, None
-    stats = demo_statistics(dataset)
+    targets = ExpertTargets(joint_map.gain) if args.labels == "expert" else None
+    stats = demo_statistics(dataset, targets=targets)
     if not args.raw_units:
         actor.set_statistics(stats)
         scale = stats["action"][1]
     if args.input_noise:
         noise = input_noise_scales(stats, args.input_noise)
     gripper = None
-    if args.gripper_targets:
+    if args.gripper_targets and targets is None:
         gripper = GripperTargets.from_data(stats, joint_map.gain, (ARM_DOF,), args.gripper_targets)
     batcher = TrajectoryBatcher(dataset, "train", args.batch_size, None, seed=seed)
     start = time.time()
     losses = behaviour_clone(actor, FLAT_DELTA, batcher, updates=args.updates, lr=args.lr, scale=scale,
-                             window=args.window, input_noise=noise, gripper=gripper, seed=seed)
+                             window=args.window, input_noise=noise, gripper=gripper, targets=targets, seed=seed)
     return actor, {"updates": len(losses), "loss_first_last": [losses[0], float(np.mean(losses[-50:]))],
                    "seconds": time.time() - start}
 
@@ -274,6 +277,9 @@ def main() -> None:
     parser.add_argument("--gripper-targets", type=float, default=None,
                         help="gripper direction targets with this threshold, in gripper-change stds; 0: off "
                              "(default: the recipe's bc.gripper_targets)")
+    parser.add_argument("--labels", choices=("realised", "expert"), default=None,
+                        help="BC targets: the realised state differences, or the expert's commands as state "
+                             "differences (needs expert_actions in the file; default: the recipe's bc.labels)")
     parser.add_argument("--raw-units", action="store_true", help="no input/target standardisation (before the fix)")
     parser.add_argument("--sorted-context", action="store_true", help="env context in sorted key order (the old bug)")
     parser.add_argument("--gripper-deadband", type=float, default=None, help="default: the recipe's env value")
@@ -300,6 +306,8 @@ def main() -> None:
         args.gripper_targets = 0.0 if args.old else cfg.bc.get("gripper_targets", 0.0)
     if args.input_noise is None:
         args.input_noise = 0.0 if args.old else cfg.bc.get("input_noise", 0.0)
+    if args.labels is None:
+        args.labels = "realised" if args.old else cfg.bc.get("labels", "realised")
     if args.context is None:
         args.context = "all" if args.old else cfg.flat_actor.get("context", "all")
     if args.window is None and not args.old:

@@ -2,6 +2,7 @@
 
     python recipes/collect_demos.py task=Lift num_demos=5 out=demos/lift.hdf5
     python recipes/collect_demos.py task=PickPlaceCan num_demos=200 num_workers=2 out=can.hdf5
+    python recipes/collect_demos.py task=Lift num_demos=200 noise=0.2 out=lift_dart.hdf5   # DART-style
     python recipes/tvi_offline.py data=robosuite data.path=demos/lift.hdf5 train=smoke
 
 Each kept episode carries its per-step skill (phase) ids; see docs/envs.md.
@@ -32,6 +33,7 @@ def main(cfg: DictConfig) -> None:
             overwrite=cfg.overwrite,
             env_kwargs=OmegaConf.to_container(cfg.env, resolve=True),
             progress=cfg.progress,
+            noise=cfg.noise,
         )
     except (ValueError, FileExistsError, IsADirectoryError) as err:
         sys.exit(f"error: {err}")

@@ -32,6 +32,7 @@ from tvirl.rl import (
     PI_DELTA,
     DeterministicActor,
     EnvSignature,
+    ExpertTargets,
     FlatActor,
     GripperTargets,
     HierarchicalActor,
@@ -48,6 +49,7 @@ from tvirl.rl import (
 
 METHODS = ("tvi", "flat_rl", "flat_il", "hrl", "hrl_init")
 HIERARCHICAL = ("tvi", "hrl", "hrl_init")
+BC_LABELS = ("realised", "expert")  # bc.labels: the realised state differences or the expert's commands
 
 
 def make_device(name: str) -> torch.device:
@@ -148,7 +150,10 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                 "num_tasks": 0}
         model = model_config_from_hydra({"model": cfg.model}, dims)
     joint_map = dataclasses.replace(joint_map, gripper_deadband=float(cfg.env.gripper_deadband))
-    stats = demo_statistics(dataset) if dataset is not None else {}
+    if cfg.bc.labels not in BC_LABELS:
+        raise ValueError(f"bc.labels={cfg.bc.labels!r}; expected one of {BC_LABELS}")
+    targets = ExpertTargets(joint_map.gain) if cfg.bc.labels == "expert" and dataset is not None else None
+    stats = demo_statistics(dataset, targets=targets) if dataset is not None else {}
     info = {"model": model.to_dict(), "normalisation": "dataset" if (tvi or dataset) else "identity"}
     if cfg.method in HIERARCHICAL:
         if cfg.method == "tvi":
@@ -170,11 +175,11 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
         else:  # π alone (z = 0), with an option starting every min length steps of η's bounds
             target, every = actor.low_level, actor.option_lengths.min
         gripper = GripperTargets.from_data(stats, joint_map.gain, tuple(range(ARM_DOF, sig.action_dim)),
-                                           cfg.bc.gripper_targets) if cfg.bc.gripper_targets else None
+                                           cfg.bc.gripper_targets) if cfg.bc.gripper_targets and not targets else None
         losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr,
                                  option_length=every, scale=stats["action"][1], window=cfg.bc.window,
                                  input_noise=input_noise_scales(stats, cfg.bc.input_noise), seed=cfg.seed,
-                                 gripper=gripper)
+                                 gripper=gripper, targets=targets)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,

@@ -131,3 +131,32 @@ def test_collect_demos_recipe(tmp_path):
     with h5py.File(out, "r") as f:
         assert f["data/demo_0"].attrs["seed"] == 5
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lift.hdf5"]  # no temp or hydra files
+
+
+def test_noise_injected_collection_keeps_the_experts_clean_commands(tmp_path, episodes):
+    """DART-style collection: the executed arm commands are the expert's plus N(0, noise²), the
+    gripper's untouched; the file and the stored dataset keep the clean commands as the label."""
+    from tvirl.data.storage import DemonstrationDataset
+
+    clean = episodes[0]
+    np.testing.assert_array_equal(clean.expert_actions, clean.actions)  # no noise: label = executed
+    env = RobosuiteEnv("Lift", max_steps=200)
+    noisy = run_episode(env, WaypointExpert(env), 3, noise=0.2)
+    again = run_episode(env, WaypointExpert(env), 3, noise=0.2)
+    env.close()
+    np.testing.assert_array_equal(noisy.actions, again.actions)  # the noise is seeded by the episode
+    diff = noisy.actions - noisy.expert_actions
+    inner = np.abs(noisy.expert_actions[:, :7]) < 0.5  # away from the clip at ±1
+    assert 0.17 < diff[:, :7][inner].std() < 0.23
+    np.testing.assert_array_equal(diff[:, 7], 0.0)
+    assert not np.allclose(noisy.obs["joint_pos"][:20], clean.obs["joint_pos"][:20], atol=1e-3)
+    path = tmp_path / "dart.hdf5"
+    _write(path, [noisy], command_noise=0.2)
+    with h5py.File(path, "r") as f:
+        assert f["data"].attrs["command_noise"] == 0.2
+        np.testing.assert_array_equal(f["data/demo_0/expert_actions"][:], noisy.expert_actions)
+    request = {"source": "robosuite", "path": str(path), "params": {},
+               "preprocessing": [{"name": "normalize"}, {"name": "state_difference_actions"}], "split": {}}
+    data = DemonstrationDataset.build("dart", request, root=tmp_path / "root").data
+    np.testing.assert_allclose(data["expert", "action"].numpy(), noisy.expert_actions)
+    assert not np.allclose(data["action"].numpy()[:, :7], noisy.expert_actions[:, :7])  # state differences

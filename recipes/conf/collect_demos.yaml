@@ -12,6 +12,8 @@ seed: 0                    # episode i uses seed + i; failures are skipped, not 
 num_workers: 1             # processes, one env each
 max_attempts: null         # default 2 * num_demos + 10
 progress: true
+noise: 0.0                 # >0: DART-style collection, N(0, noise^2) added to each executed arm command;
+                           # the expert's clean commands are stored as expert_actions (the BC label)
 env:                       # RobosuiteEnv options
   max_steps: 500           # a timeout truncates (and the episode counts as failed)
   reward_shaping: true

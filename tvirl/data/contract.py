@@ -24,6 +24,7 @@ TASK = "task"
 CONTEXT = "context"
 SKILL_ID = ("skill", "id")
 SKILL_BOUNDARY = ("skill", "boundary")
+EXPERT_ACTION = ("expert", "action")  # the demonstrator's intended command (a BC label, not an input)
 MASK = ("collector", "mask")
 
 
@@ -39,8 +40,12 @@ class Trajectory:
     the states: the transition s_t -> s_{t+1}) or ``None``, in which case a preprocessing
     transform (:class:`tvirl.data.transforms.StateDifferenceActions`) must derive it.
     ``reward`` is per transition like ``action`` (T-1 rows); ``context`` and ``skill_id``
-    are per state (T rows, aligned with ``observation``). ``source`` names the file/demo
-    for error messages.
+    are per state (T rows, aligned with ``observation``). ``expert_action`` (optional, per
+    transition) is the command the demonstrator *intended* at each step, in its source's units,
+    which differs from the executed ``action`` when noise was injected into the execution
+    (DART-style collection) and survives a preprocessing that replaces ``action`` by state
+    differences (it is a label for behaviour cloning, never a model input). ``source`` names the
+    file/demo for error messages.
     """
 
     observation: np.ndarray
@@ -48,6 +53,7 @@ class Trajectory:
     reward: np.ndarray | None = None
     context: np.ndarray | None = None
     skill_id: np.ndarray | None = None
+    expert_action: np.ndarray | None = None
     task: int = 0
     source: str = "<memory>"
     extras: dict = field(default_factory=dict)
@@ -98,6 +104,7 @@ def validate_trajectory(traj: Trajectory, require_action: bool = True) -> None:
         _check_finite(traj, "action", traj.action)
     for name, rows, what in (
         ("reward", n - 1, "one per transition, like 'action'"),
+        ("expert_action", n - 1, "one per transition, like 'action'"),
         ("context", n, "one per state, like 'observation'"),
         ("skill_id", n, "one per state, like 'observation'"),
     ):

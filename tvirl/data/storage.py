@@ -73,9 +73,10 @@ def _differences(stored: object, wanted: object, prefix: str = "") -> list[str]:
 
 def trajectories_to_tensordict(trajectories: Sequence[Trajectory]) -> TensorDict:
     """Flatten trajectories into torchrl's TED layout, one row per transition."""
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "act", "rew", "ep", "task", "ctx", "next_ctx", "sid", "bnd")}
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "act", "rew", "ep", "task", "ctx", "next_ctx", "sid", "bnd", "exp")}
     has_ctx = all(t.context is not None for t in trajectories)
     has_skill = all(t.skill_id is not None for t in trajectories)
+    has_expert = all(t.expert_action is not None for t in trajectories)
     for ep, traj in enumerate(trajectories):
         n = traj.num_states - 1
         rows["obs"].append(traj.observation[:-1])
@@ -92,6 +93,8 @@ def trajectories_to_tensordict(trajectories: Sequence[Trajectory]) -> TensorDict
             boundary = np.concatenate([[False], ids[1:] != ids[:-1]])
             rows["sid"].append(ids[:-1])
             rows["bnd"].append(boundary[:-1])
+        if has_expert:
+            rows["exp"].append(traj.expert_action)
 
     def cat(key: str, dtype: torch.dtype) -> torch.Tensor:
         return torch.as_tensor(np.concatenate(rows[key]), dtype=dtype)
@@ -122,6 +125,8 @@ def trajectories_to_tensordict(trajectories: Sequence[Trajectory]) -> TensorDict
         data[C.NEXT][C.CONTEXT] = cat("next_ctx", torch.float32)
     if has_skill:
         data["skill"] = {"id": cat("sid", torch.int64), "boundary": cat("bnd", torch.bool)}
+    if has_expert:
+        data["expert"] = {"action": cat("exp", torch.float32)}
     return TensorDict(data, batch_size=[num])
 
 

@@ -119,6 +119,8 @@ class Downsample(Preprocess):
             changes["action"] = self._reduce(traj.action, transitions, self.actions)
         if traj.reward is not None:
             changes["reward"] = self._reduce(traj.reward, transitions, "sum")
+        if traj.expert_action is not None:
+            changes["expert_action"] = self._reduce(traj.expert_action, transitions, "mean")
         return traj.replace(**changes)
 
     def config(self) -> dict:

@@ -22,34 +22,35 @@ from tvirl.envs.robosuite_env import RobosuiteEnv
 from tvirl.envs.rollout import Episode, run_episode
 from tvirl.envs.tasks import check_robot, get_task
 
-_WORKER: tuple[RobosuiteEnv, WaypointExpert] | None = None
+_WORKER: tuple[RobosuiteEnv, WaypointExpert, float] | None = None
 
 
-def _init_worker(task: str, env_kwargs: dict) -> None:
+def _init_worker(task: str, env_kwargs: dict, noise: float = 0.0) -> None:
     global _WORKER
     torch.set_num_threads(1)
     env = RobosuiteEnv(task, **env_kwargs)
-    _WORKER = (env, WaypointExpert(env))
+    _WORKER = (env, WaypointExpert(env), noise)
 
 
 def _run(seed: int) -> Episode:
-    env, expert = _WORKER
-    return run_episode(env, expert, seed)
+    env, expert, noise = _WORKER
+    return run_episode(env, expert, seed, noise=noise)
 
 
 def iter_episodes(
     task: str, seeds: list[int], num_workers: int = 1, env_kwargs: dict | None = None,
-    start_method: str = "spawn",
+    start_method: str = "spawn", noise: float = 0.0,
 ) -> Iterator[Episode]:
-    """Yield one expert episode per seed, in seed order, run by ``num_workers`` processes."""
+    """Yield one expert episode per seed, in seed order, run by ``num_workers`` processes
+    (``noise``: std of the execution noise on the arm commands, see :func:`run_episode`)."""
     env_kwargs = dict(env_kwargs or {})
     if num_workers <= 1:
-        _init_worker(task, env_kwargs)
+        _init_worker(task, env_kwargs, noise)
         for seed in seeds:
             yield _run(seed)
         return
     ctx = mp.get_context(start_method)
-    pool = ctx.Pool(num_workers, initializer=_init_worker, initargs=(task, env_kwargs))
+    pool = ctx.Pool(num_workers, initializer=_init_worker, initargs=(task, env_kwargs, noise))
     try:
         yield from pool.imap(_run, seeds, chunksize=1)
     finally:
@@ -92,9 +93,12 @@ def collect_demos(
     overwrite: bool = False,
     env_kwargs: dict | None = None,
     progress: bool = True,
+    noise: float = 0.0,
 ) -> CollectionSummary:
     """Run the scripted expert until ``num_demos`` successes; write them to ``out`` (hdf5).
 
+    ``noise`` > 0 perturbs every executed arm command by N(0, noise²) and records the expert's
+    clean commands as ``expert_actions`` (DART-style collection, :func:`~tvirl.envs.rollout.run_episode`).
     Failed episodes are counted and dropped. At most ``max_attempts`` episodes are run
     (default ``2 * num_demos + 10``); if they yield fewer successes, the file holds those and a
     warning says so. ``out`` is written atomically and refused if it exists unless ``overwrite``.
@@ -103,6 +107,8 @@ def collect_demos(
     check_robot(robot)
     if num_demos < 1:
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
+    if noise < 0:
+        raise ValueError(f"noise must be >= 0 (a std of the arm command), got {noise}")
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
     env_kwargs = {"robot": robot, **(env_kwargs or {})}
@@ -111,9 +117,9 @@ def collect_demos(
     args = env_args(task, env_kwargs)
     kept, attempts, steps = [], 0, 0
     start = time.perf_counter()
-    with DemoRecorder(out, args, overwrite=overwrite) as rec:
+    with DemoRecorder(out, args, overwrite=overwrite, command_noise=noise) as rec:
         bar = tqdm(total=num_demos, desc=f"{task} demos", disable=not progress, unit="demo")
-        for episode in iter_episodes(task, seeds, num_workers, env_kwargs):
+        for episode in iter_episodes(task, seeds, num_workers, env_kwargs, noise=noise):
             attempts += 1
             steps += episode.num_steps
             if episode.success:

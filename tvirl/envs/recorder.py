@@ -7,8 +7,10 @@ Layout (robomimic's, plus tvirl extensions the ``robosuite`` reader understands)
   skill names, index = id);
 - ``data/demo_<k>`` attrs ``num_samples``, ``task``, ``seed``; datasets ``obs/<key>`` and
   ``next_obs/<key>`` (T rows: s_0..s_{T-1} and s_1..s_T), ``actions`` (T, 8), ``rewards`` (T,),
-  ``dones`` (T,), ``states`` (T, nq+nv+1: MuJoCo states for replay) and ``skill_id`` (T,) int64,
-  the ground-truth phase of each step (evaluation only).
+  ``dones`` (T,), ``states`` (T, nq+nv+1: MuJoCo states for replay), ``skill_id`` (T,) int64,
+  the ground-truth phase of each step (evaluation only), and ``expert_actions`` (T, 8), the
+  expert's commands before any execution noise (equal to ``actions`` without noise; the BC
+  label of a DART-style collection); ``data`` attr ``command_noise`` (the noise std, 0 for none).
 
 The file is written under a temporary name in the same folder and moved into place with
 ``os.replace`` when the recorder closes without error, so an interrupted collection never
@@ -62,7 +64,9 @@ class DemoRecorder:
     ...     rec.add(episode)
     """
 
-    def __init__(self, path: str | os.PathLike, env_args: dict, overwrite: bool = False) -> None:
+    def __init__(
+        self, path: str | os.PathLike, env_args: dict, overwrite: bool = False, command_noise: float = 0.0
+    ) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             raise FileExistsError(
@@ -71,6 +75,7 @@ class DemoRecorder:
         if self.path.is_dir():
             raise IsADirectoryError(f"{self.path} is a folder; expected an .hdf5 file path")
         self.env_args = env_args
+        self.command_noise = float(command_noise)
         self.num_demos = 0
         self.total = 0
         self._task: int | None = None
@@ -107,6 +112,8 @@ class DemoRecorder:
         dones = np.zeros(t, dtype=np.int64)
         dones[-1] = 1
         g.create_dataset("actions", data=episode.actions)
+        if episode.expert_actions is not None:
+            g.create_dataset("expert_actions", data=episode.expert_actions)
         g.create_dataset("rewards", data=episode.rewards)
         g.create_dataset("dones", data=dones)
         g.create_dataset("states", data=episode.states)
@@ -126,6 +133,7 @@ class DemoRecorder:
                 data = f["data"]
                 data.attrs["total"] = self.total
                 data.attrs["env_args"] = json.dumps(self.env_args)
+                data.attrs["command_noise"] = self.command_noise
                 data.attrs["task"] = -1 if self._task is None else self._task
                 data.attrs["skills"] = json.dumps(list(SKILLS))
             f.close()

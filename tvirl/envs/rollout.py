@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 from torchrl.envs.utils import step_mdp
 
 from tvirl.data.contract import Trajectory
@@ -28,6 +29,7 @@ class Episode:
     rewards: np.ndarray
     skill_id: np.ndarray
     states: np.ndarray  # flattened MuJoCo states s_0..s_{T-1} (robomimic "states")
+    expert_actions: np.ndarray | None = None  # the expert's commands before execution noise
     info: dict = field(default_factory=dict)
 
     @property
@@ -49,21 +51,34 @@ def _obs_row(env: RobosuiteEnv, td) -> dict[str, np.ndarray]:
 
 
 def run_episode(
-    env: RobosuiteEnv, expert: WaypointExpert, seed: int, max_steps: int | None = None
+    env: RobosuiteEnv, expert: WaypointExpert, seed: int, max_steps: int | None = None,
+    noise: float = 0.0,
 ) -> Episode:
     """Reset with ``seed``, act with ``expert`` until its plan ends (plus 1 step), return it all.
 
     The episode ends when the plan is finished, the env is done (timeout) or ``max_steps``.
-    ``success`` is the env's success flag at the last state.
+    ``success`` is the env's success flag at the last state. ``noise`` > 0: DART-style
+    collection (Laskey et al., 2017): every arm command is perturbed by N(0, noise²) (then
+    clipped to [-1, 1]) before it is executed, so the states visited include the expert's own
+    recoveries from small errors; ``actions`` holds what was executed, ``expert_actions`` the
+    expert's clean command at each visited state (the label for behaviour cloning). The noise is
+    drawn from a generator seeded with ``seed``, so an episode is reproducible.
     """
     limit = max_steps or env.max_steps or 1000
     env.set_seed(seed)
     td = env.reset()
-    rows, actions, rewards, skills, states = [_obs_row(env, td)], [], [], [], []
+    rng = np.random.default_rng(seed)
+    rows, actions, rewards, skills, states, clean = [_obs_row(env, td)], [], [], [], [], []
     success = False
     for _ in range(limit):
         states.append(env.suite_env.sim.get_state().flatten())
         td = expert(td)
+        command = td["action"].numpy().copy()
+        clean.append(command)
+        if noise > 0:
+            perturbed = command.copy()
+            perturbed[:ARM_DOF] = np.clip(command[:ARM_DOF] + noise * rng.standard_normal(ARM_DOF), -1.0, 1.0)
+            td["action"] = torch.as_tensor(perturbed, dtype=torch.float32)
         td = env.step(td)
         actions.append(td["action"].numpy())
         skills.append(int(td["skill", "id"]))
@@ -85,6 +100,7 @@ def run_episode(
         rewards=np.asarray(rewards, dtype=np.float32),
         skill_id=np.asarray(skills, dtype=np.int64),
         states=np.stack(states),
+        expert_actions=np.stack(clean).astype(np.float32),
     )
 
 
@@ -102,6 +118,7 @@ def to_trajectory(episode: Episode, source: str = "<expert>") -> Trajectory:
         reward=np.append(episode.rewards, episode.rewards[-1]).astype(np.float32),
         context=np.concatenate([obs["robot_state"], obs["object_state"]], axis=1),
         skill_id=np.append(episode.skill_id, episode.skill_id[-1]),
+        expert_action=episode.expert_actions,
         task=episode.task_id,
         source=f"{source}: {episode.task} seed {episode.seed}",
         extras={"seed": episode.seed},

@@ -9,6 +9,7 @@ from tvirl.rl.actors import (
     HierarchicalActor,
 )
 from tvirl.rl.bc import (
+    ExpertTargets,
     GripperTargets,
     add_input_noise,
     bc_loss,
@@ -32,7 +33,7 @@ from tvirl.rl.tvi_init import (
 )
 
 __all__ = [
-    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator",
+    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "ExpertTargets",
     "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
     "SequenceDDPGLoss", "TVIInit",
     "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",

@@ -14,14 +14,18 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
+from tvirl.data.contract import EXPERT_ACTION
 from tvirl.modules import LowLevelPolicy, PreviousStepInputs, shift_in_time
 from tvirl.modules import keys as K
 from tvirl.objectives.utils import masked_mean
 
 
-def demo_statistics(dataset, split: str = "train") -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def demo_statistics(
+    dataset, split: str = "train", targets: ExpertTargets | None = None
+) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Per-dimension (mean, std) of ``observation``, ``action`` and (if stored) ``context`` over
-    every step of the dataset's ``split`` (a :class:`~tvirl.data.storage.DemonstrationDataset`)."""
+    every step of the dataset's ``split`` (a :class:`~tvirl.data.storage.DemonstrationDataset`);
+    with ``targets``, ``action`` holds the statistics of those BC targets instead."""
     data = dataset.data
     ids = torch.as_tensor(dataset.split_ids(split), dtype=torch.long)
     rows = torch.isin(data.get("episode"), ids)
@@ -30,7 +34,35 @@ def demo_statistics(dataset, split: str = "train") -> dict[str, tuple[torch.Tens
         if key in data.keys():
             values = data.get(key)[rows].double()
             stats[key] = (values.mean(0).float(), values.std(0).float())
+    if targets is not None:
+        values = targets(data[rows]).double()
+        stats["action"] = (values.mean(0).float(), values.std(0).float())
     return stats
+
+
+@dataclass(frozen=True)
+class ExpertTargets:
+    """BC target = the demonstrator's intended command (``("expert", "action")``, env units),
+    as the state difference that commands it: ``command / gain`` per dimension (the inverse of
+    :class:`~tvirl.rl.normalization.DeltaToCommand` in its linear range).
+
+    The realised state difference is what the expert's command *did*; with execution noise
+    (DART-style collection, ``recipes/collect_demos.py noise=...``) it includes the noise, while
+    the expert's command at the perturbed state is the correction a cloned policy must learn.
+    For the gripper it is ±1, i.e. the same direction target as :class:`GripperTargets`.
+    """
+
+    gain: torch.Tensor
+
+    def __call__(self, batch: TensorDictBase) -> torch.Tensor:
+        if EXPERT_ACTION not in batch.keys(True):
+            raise KeyError(
+                f"the demonstrations have no {EXPERT_ACTION} (the expert's commands); record them with "
+                "recipes/collect_demos.py (files written since DART collection was added), or use "
+                "bc.labels=realised"
+            )
+        command = batch.get(EXPERT_ACTION)
+        return command / self.gain.to(command)
 
 
 def prepare_demo_batch(batch: TensorDictBase, actor: torch.nn.Module, option_length: int = 1) -> TensorDictBase:
@@ -150,6 +182,7 @@ def behaviour_clone(
     window: int | None = None,
     input_noise: dict | None = None,
     gripper: GripperTargets | None = None,
+    targets: ExpertTargets | None = None,
     seed: int = 0,
 ) -> list[float]:
     """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
@@ -158,7 +191,12 @@ def behaviour_clone(
     per trajectory (:func:`random_windows`; ``None``: whole trajectories); ``input_noise``:
     ``{key: std}`` Gaussian noise added to those inputs at every update (:func:`add_input_noise`,
     e.g. a fraction of each input's std); ``gripper``: gripper direction targets
-    (:class:`GripperTargets`). ``option_length``: π alone (see :func:`prepare_demo_batch`)."""
+    (:class:`GripperTargets`); ``targets``: the expert's commands as targets
+    (:class:`ExpertTargets`, not with ``gripper``). ``option_length``: π alone (see
+    :func:`prepare_demo_batch`)."""
+    if gripper is not None and targets is not None:
+        raise ValueError("behaviour_clone: give gripper direction targets or expert targets, not both "
+                         "(the expert's gripper command is already a direction)")
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
     generator = torch.Generator().manual_seed(seed)
@@ -166,7 +204,9 @@ def behaviour_clone(
     while len(losses) < updates:
         for batch in batches:
             batch = prepare_demo_batch(batch, actor, option_length)
-            if gripper is not None:  # after prev_action is set: the inputs keep the realised changes
+            if targets is not None:  # after prev_action is set: the inputs keep the realised changes
+                batch.set(K.ACTION, targets(batch))
+            if gripper is not None:
                 batch.set(K.ACTION, gripper(batch.get(K.ACTION)))
             if window is not None:
                 batch = random_windows(batch, window, generator)

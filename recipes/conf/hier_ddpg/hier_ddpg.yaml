@@ -70,6 +70,8 @@ bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   window: null               # null: whole demonstrations from a zero state; k: random k-step windows (BC-RNN)
   input_noise: 0.0           # Gaussian noise on the BC inputs, in units of each input's std
   gripper_targets: 0.1       # gripper BC target = direction of its last change above 0.1 std (0: the raw change)
+  labels: realised           # realised: the demos' state differences; expert: the expert's commands as state
+                             # differences (files of recipes/collect_demos.py; with noise=... DART-style)
 eval:
   episodes: 10               # paper: 100
   every_frames: 10000

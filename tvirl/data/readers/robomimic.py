@@ -14,7 +14,9 @@ the storage layer uses instead of a random split.
 tvirl's scripted-expert recorder writes the same layout (source ``robosuite``) with state
 keys ``obs/joint_pos`` (T, 7) and ``obs/gripper`` (T, 1), optional per-step ground-truth
 phases ``skill_id`` (T,) (their names in the ``data`` attr ``skills``, JSON), a demo attr
-``task``, and context keys ``obs/robot_state``, ``obs/object_state``.
+``task``, context keys ``obs/robot_state``, ``obs/object_state``, and optional
+``expert_actions`` (T, Da): the expert's intended commands where noise was added to the
+executed ``actions`` (DART-style collection), read as ``Trajectory.expert_action``.
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ class _Reader:
             obs = np.concatenate([obs, nxt[-1:]], axis=0)
         steps = n if has_next else n - 1  # number of transitions
         per_step = {}
-        for key in ("actions", "rewards"):
+        for key in ("actions", "rewards", "expert_actions"):
             if key in g and (key != "actions" or self.opts["use_actions"]):
                 arr = read_array(g, key, where)
                 if arr.shape[0] != n:
@@ -109,6 +111,7 @@ class _Reader:
             observation=obs.astype(np.float32),
             action=None if "actions" not in per_step else per_step["actions"].astype(np.float32),
             reward=None if reward is None else reward[:, 0].astype(np.float32),
+            expert_action=per_step["expert_actions"].astype(np.float32) if "expert_actions" in per_step else None,
             context=None if context is None else context.astype(np.float32),
             skill_id=skill,
             task=task,
