@@ -156,9 +156,12 @@ def teacher_forced(actor, batch) -> torch.Tensor:
         return actor(prepare_demo_batch(batch.clone(), actor)).get(FLAT_DELTA)
 
 
-def heldout_errors(actor, dataset, joint_map) -> dict:
+def heldout_errors(actor, dataset, joint_map, targets=None) -> dict:
+    """Teacher-forced errors on the held-out demos against the BC labels (``targets``: the
+    expert's commands, else the realised state differences)."""
     batch = next(iter(TrajectoryBatcher(dataset, "test", 10_000, None, shuffle=False)))
-    pred, true, mask = teacher_forced(actor, batch), batch.get("action"), batch.get(("collector", "mask"))
+    true = batch.get("action") if targets is None else targets(batch)
+    pred, mask = teacher_forced(actor, batch), batch.get(("collector", "mask"))
     skill = batch.get(("skill", "id"))
     var = true[mask].var(0)
     err = ((pred - true)[mask] ** 2).mean(0) / var
@@ -235,7 +238,7 @@ def evaluate(actor, env, episodes: int, seed: int, max_steps: int) -> dict:
 def train(dataset, sig, joint_map, args, seed: int) -> tuple[FlatActor, dict]:
     torch.manual_seed(seed)
     actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden_size=args.hidden, num_layers=args.layers,
-                      context_dim=sig.context_dim, prev_action=args.prev_action,
+                      context_dim=sig.context_dim, prev_action=args.prev_action, memoryless=bool(args.memoryless),
                       context_keep=range(sig.robot_state_dim, sig.context_dim) if args.context == "object" else None)
     scale, noise = None, None
     targets = ExpertTargets(joint_map.gain) if args.labels == "expert" else None
@@ -277,6 +280,8 @@ def main() -> None:
     parser.add_argument("--gripper-targets", type=float, default=None,
                         help="gripper direction targets with this threshold, in gripper-change stds; 0: off "
                              "(default: the recipe's bc.gripper_targets)")
+    parser.add_argument("--memoryless", type=int, choices=(0, 1), default=None,
+                        help="1: no recurrent state (default: the recipe's flat_actor.memoryless)")
     parser.add_argument("--labels", choices=("realised", "expert"), default=None,
                         help="BC targets: the realised state differences, or the expert's commands as state "
                              "differences (needs expert_actions in the file; default: the recipe's bc.labels)")
@@ -306,6 +311,8 @@ def main() -> None:
         args.gripper_targets = 0.0 if args.old else cfg.bc.get("gripper_targets", 0.0)
     if args.input_noise is None:
         args.input_noise = 0.0 if args.old else cfg.bc.get("input_noise", 0.0)
+    if args.memoryless is None:
+        args.memoryless = 0 if args.old else int(cfg.flat_actor.get("memoryless", False))
     if args.labels is None:
         args.labels = "realised" if args.old else cfg.bc.get("labels", "realised")
     if args.context is None:
@@ -325,7 +332,8 @@ def main() -> None:
         env = make_env(env_kwargs(cfg), joint_map, actor.make_tensordict_primer(), base=base)
         if args.sorted_context:
             env.transform[2].in_keys = sorted(env.transform[2].in_keys)  # torchrl's default order
-        out = {"seed": seed, "bc": info, "heldout": heldout_errors(actor, dataset, joint_map),
+        out = {"seed": seed, "bc": info, "heldout": heldout_errors(actor, dataset, joint_map,
+                                                                    ExpertTargets(joint_map.gain) if args.labels == "expert" else None),
                "demo_rollouts": demo_rollouts(actor, env, dataset, seeds, joint_map, args.demo_episodes, 30),
                "eval": evaluate(actor, env, args.episodes, args.eval_seed, args.max_steps)}
         print(json.dumps(out), flush=True)

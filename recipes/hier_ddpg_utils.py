@@ -42,6 +42,7 @@ from tvirl.rl import (
     behaviour_clone,
     check_dataset,
     demo_statistics,
+    has_expert_actions,
     input_noise_scales,
     load_tvi_init,
     make_critic,
@@ -49,7 +50,7 @@ from tvirl.rl import (
 
 METHODS = ("tvi", "flat_rl", "flat_il", "hrl", "hrl_init")
 HIERARCHICAL = ("tvi", "hrl", "hrl_init")
-BC_LABELS = ("realised", "expert")  # bc.labels: the realised state differences or the expert's commands
+BC_LABELS = ("auto", "realised", "expert")  # bc.labels: auto = expert where the demos hold the expert's commands
 
 
 def make_device(name: str) -> torch.device:
@@ -152,7 +153,9 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
     joint_map = dataclasses.replace(joint_map, gripper_deadband=float(cfg.env.gripper_deadband))
     if cfg.bc.labels not in BC_LABELS:
         raise ValueError(f"bc.labels={cfg.bc.labels!r}; expected one of {BC_LABELS}")
-    targets = ExpertTargets(joint_map.gain) if cfg.bc.labels == "expert" and dataset is not None else None
+    targets = None
+    if dataset is not None and (cfg.bc.labels == "expert" or (cfg.bc.labels == "auto" and has_expert_actions(dataset))):
+        targets = ExpertTargets(joint_map.gain)
     stats = demo_statistics(dataset, targets=targets) if dataset is not None else {}
     info = {"model": model.to_dict(), "normalisation": "dataset" if (tvi or dataset) else "identity"}
     if cfg.method in HIERARCHICAL:
@@ -165,7 +168,8 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
         objects = range(sig.robot_state_dim, sig.context_dim) if cfg.flat_actor.context == "object" else None
         actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden_size=model.hidden_size,
                           num_layers=model.num_layers, context_dim=model.context_dim,
-                          prev_action=cfg.flat_actor.prev_action, context_keep=objects)
+                          prev_action=cfg.flat_actor.prev_action, context_keep=objects,
+                          memoryless=cfg.flat_actor.memoryless)
         actor.set_statistics(stats)  # the demonstrations' input/output scales (identity without data)
     actor = actor.to(device)
     if cfg.method in ("flat_il", "hrl_init") and not cfg.resume:

@@ -205,3 +205,62 @@ def test_command_map_is_linear_to_the_knee_then_saturates_smoothly_and_inverts()
     command = joint_map.delta_to_command(delta)
     assert torch.allclose(joint_map.command_to_delta(command), delta, atol=1e-4)
     assert KNEE == 0.9
+
+
+def test_expert_targets_clone_the_experts_command_not_the_realised_noisy_change():
+    """DART-style demos: the executed (realised) change is the expert's command plus noise; with
+    ExpertTargets the cloned actor's command matches the expert's clean command (a function of the
+    state), with the realised targets it cannot (the noise is not predictable)."""
+    from tvirl.rl import ExpertTargets
+
+    gain = JointSpaceMap.identity(state_dim=3, control_freq=20, max_joint_velocity=1.0).gain  # the actor's
+
+    def demos(seed):
+        batch = toy_demos(48, 12, seed)
+        command = 0.5 * (0.5 * batch["observation"][..., :3]).tanh()  # the expert: a function of the state
+        noise = 0.3 * torch.randn(command.shape, generator=torch.Generator().manual_seed(seed + 1))
+        batch["expert", "action"] = command
+        batch["action"] = (command + noise) / gain  # the realised change: the noisy command's
+        return batch
+
+    train, test = demos(0), demos(1)
+    errors = {}
+    for name, targets in (("expert", ExpertTargets(gain)), ("realised", None)):
+        actor = flat_actor()
+        data = _Demos(train.reshape(-1), list(range(48)))
+        stats = demo_statistics(data, targets=targets)
+        actor.set_statistics(stats)
+        behaviour_clone(actor, FLAT_DELTA, [train[i : i + 16] for i in range(0, 48, 16)], updates=300, lr=3e-3,
+                        scale=stats["action"][1], targets=targets)
+        with torch.no_grad():
+            from torchrl.modules import set_recurrent_mode
+
+            with set_recurrent_mode(True):
+                out = actor(prepare_demo_batch(test.clone(), actor))["action"]
+        errors[name] = float((out - test["expert", "action"]).abs().mean())
+    assert errors["expert"] < 0.06 and errors["expert"] < 0.4 * errors["realised"], errors  # 0.037, 0.140 measured
+    stats = demo_statistics(_Demos(train.reshape(-1), list(range(48))), targets=ExpertTargets(2 * gain))
+    assert torch.allclose(stats["action"][0], (train["expert", "action"] / (2 * gain)).reshape(-1, 3).mean(0), atol=1e-6)
+    import pytest
+
+    with pytest.raises(KeyError, match="expert"):
+        ExpertTargets(gain)(toy_demos(2, 3))
+    with pytest.raises(ValueError, match="not both"):
+        behaviour_clone(flat_actor(), FLAT_DELTA, [train], updates=1, lr=1e-3, targets=ExpertTargets(gain),
+                        gripper=object())
+
+
+def test_memoryless_flat_actor_ignores_its_history():
+    """flat_actor.memoryless: the output at t depends on the inputs at t only."""
+    torch.manual_seed(0)
+    joint_map = JointSpaceMap.identity(state_dim=3, control_freq=20, max_joint_velocity=1.0)
+    actor = FlatActor(3, 3, joint_map, hidden_size=16, num_layers=2, context_dim=2, prev_action=False,
+                      memoryless=True)
+    batch = prepare_demo_batch(toy_demos(2, 6), actor)
+    changed = batch.clone()
+    changed["observation"][:, :3] += 1.0  # different history, same last three steps
+    from torchrl.modules import set_recurrent_mode
+
+    with torch.no_grad(), set_recurrent_mode(True):
+        a, b = actor(batch.clone())[FLAT_DELTA], actor(changed)[FLAT_DELTA]
+    assert torch.allclose(a[:, 3:], b[:, 3:], atol=1e-6) and not torch.allclose(a[:, :3], b[:, :3])

@@ -15,6 +15,7 @@ from tvirl.rl.bc import (
     bc_loss,
     behaviour_clone,
     demo_statistics,
+    has_expert_actions,
     input_noise_scales,
     prepare_demo_batch,
     random_windows,
@@ -36,6 +37,6 @@ __all__ = [
     "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "ExpertTargets",
     "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
     "SequenceDDPGLoss", "TVIInit",
-    "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",
+    "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "has_expert_actions", "input_noise_scales",
     "load_tvi_init", "make_critic", "prepare_demo_batch", "random_windows", "saturated_fraction",
 ]

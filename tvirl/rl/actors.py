@@ -42,7 +42,8 @@ class FlatActor(TensorDictSequential):
     behaviour-cloned policy that sees its last action learns to copy it: low teacher-forced
     error, drift in closed loop); ``context_keep`` selects the context entries it reads (e.g. the
     object state only: the robot state's joint velocities and accelerations are the same copy
-    channel). Each input is standardised and the head predicts a
+    channel); ``memoryless=True`` runs the same network from a zero state at every step (a
+    feed-forward policy of (s_t, context_t), like the Markov expert it clones). Each input is standardised and the head predicts a
     standardised state difference (buffers, identity until :meth:`set_statistics` copies in
     the demonstrations' per-dimension mean and std): the raw inputs span four orders of
     magnitude (state differences ~0.05, cube position ~0.02 m, velocities ~1), and an
@@ -60,6 +61,7 @@ class FlatActor(TensorDictSequential):
         context_dim: int = 0,
         context_keep: Sequence[int] | None = None,
         prev_action: bool = True,
+        memoryless: bool = False,
         observation_key: NestedKey = K.OBSERVATION,
         prev_action_key: NestedKey = K.PREV_ACTION,
         context_key: NestedKey = K.CONTEXT,
@@ -77,7 +79,7 @@ class FlatActor(TensorDictSequential):
             inputs[-1] = TensorDictModule(nn.Sequential(_Select(self.context_keep), Affine(kept)),
                                           in_keys=[context_key], out_keys=[scaled[-1]])
         core = RecurrentCore(scaled, sum(dims), ("flat", "features"), FLAT_STATE, hidden_size=hidden_size,
-                             num_layers=num_layers)
+                             num_layers=num_layers, memoryless=memoryless)
         head = TensorDictModule(nn.Sequential(nn.Linear(hidden_size, action_dim), Affine(action_dim, inverse=True)),
                                 in_keys=[("flat", "features")], out_keys=[FLAT_DELTA])
         super().__init__(*inputs, core, head, DeltaToCommand(joint_map, FLAT_DELTA, action_key))

@@ -40,6 +40,11 @@ def demo_statistics(
     return stats
 
 
+def has_expert_actions(dataset) -> bool:
+    """Whether a stored dataset keeps the demonstrator's commands (:data:`EXPERT_ACTION`)."""
+    return EXPERT_ACTION in dataset.data.keys(True)
+
+
 @dataclass(frozen=True)
 class ExpertTargets:
     """BC target = the demonstrator's intended command (``("expert", "action")``, env units),

@@ -32,6 +32,7 @@ flat_actor:                  # the flat methods' actor (flat_rl, flat_il)
   prev_action: false         # read a_{t-1}? (a cloned policy copies it and drifts in closed loop)
   context: object            # object: read only the object state of the context; all: + robot state
                              # (its joint velocities/accelerations are copied the same way)
+  memoryless: false          # true: no recurrent state (a feed-forward policy of the current inputs)
 critic:
   hidden_size: 256
   num_layers: 2
@@ -70,8 +71,9 @@ bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   window: null               # null: whole demonstrations from a zero state; k: random k-step windows (BC-RNN)
   input_noise: 0.0           # Gaussian noise on the BC inputs, in units of each input's std
   gripper_targets: 0.1       # gripper BC target = direction of its last change above 0.1 std (0: the raw change)
-  labels: realised           # realised: the demos' state differences; expert: the expert's commands as state
-                             # differences (files of recipes/collect_demos.py; with noise=... DART-style)
+  labels: auto               # expert: the expert's commands as state differences (files of recipes/collect_demos.py,
+                             # DART-style with noise=...); realised: the demos' state differences; auto: expert
+                             # where the demos hold the expert's commands, else realised
 eval:
   episodes: 10               # paper: 100
   every_frames: 10000
