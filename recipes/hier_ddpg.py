@@ -33,6 +33,7 @@ from hier_ddpg_utils import (
     make_collector,
     make_device,
     make_exploration,
+    make_demo_buffer,
     make_loss,
     make_models,
     make_optimizers,
@@ -42,6 +43,7 @@ from hier_ddpg_utils import (
 from tvirl.checkpoint import load_checkpoint, save_checkpoint
 from tvirl.envs import RobosuiteEnv
 from tvirl.rl import Evaluator
+from tvirl.rl.ddpgfd import AnnealedWeight, bc_command_loss, critic_return_loss, mix_batches
 from tvirl.rl.curves import plot_learning_curves
 
 
@@ -78,6 +80,8 @@ def run(cfg: DictConfig) -> None:
     buffer = make_replay_buffer(cfg, device)
     evaluator = Evaluator(eval_env, cfg.eval.episodes, cfg.env.max_steps, cfg.eval.seed, critic=models.critic,
                           gamma=cfg.loss.gamma)
+    demo_buffer = make_demo_buffer(cfg, models, eval_env, device)
+    bc_weight = AnnealedWeight(cfg.ddpgfd.bc_weight, cfg.ddpgfd.bc_anneal_updates)
     frames, history, updates_done = 0, [], 0
     if cfg.resume:
         state = load_checkpoint(state_path, device)
@@ -118,6 +122,8 @@ def run(cfg: DictConfig) -> None:
         print(json.dumps(history[-1]))
 
     if frames == 0:
+        if demo_buffer is not None and cfg.ddpgfd.critic_pretrain_updates:
+            pretrain_critic(cfg, loss, demo_buffer, critic_optim, device)
         record({})
     next_eval = (frames // cfg.eval.every_frames + 1) * cfg.eval.every_frames
     next_save = (frames // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
@@ -133,7 +139,15 @@ def run(cfg: DictConfig) -> None:
         if frames >= cfg.collector.warmup_frames:
             for _ in range(max(1, int(data.numel() * cfg.optim.updates_per_frame))):
                 train_actor = updates_done >= cfg.optim.actor_warmup_updates
-                losses = update(cfg, loss, buffer.sample().to(device), actor_optim, critic_optim, train_actor)
+                batch, bc = buffer.sample().to(device), None
+                if demo_buffer is not None:
+                    demo = demo_buffer.sample().to(device)
+                    batch = mix_batches(batch, demo)
+                    weight = bc_weight(updates_done - cfg.optim.actor_warmup_updates)
+                    if train_actor and weight > 0:
+                        slices = demo.reshape(-1, cfg.replay_buffer.sequence_length)
+                        bc = weight * bc_command_loss(models.actor, slices, cfg.replay_buffer.burn_in)
+                losses = update(cfg, loss, batch, actor_optim, critic_optim, train_actor, bc)
                 target_updater.step()
                 updates_done += 1
             train.update({k: float(v) for k, v in losses.items()})
@@ -151,21 +165,47 @@ def run(cfg: DictConfig) -> None:
     print(f"results in {run_dir}")
 
 
-def update(cfg, loss, batch, actor_optim, critic_optim, train_actor: bool = True) -> dict:
+def update(cfg, loss, batch, actor_optim, critic_optim, train_actor: bool = True, bc=None) -> dict:
     """One DDPG step: both losses are backpropagated before either optimiser steps (the actor
     loss reads a detached copy of the critic, the critic's target the target networks). With
-    ``train_actor=False`` (critic warm-up) only the critic learns."""
+    ``train_actor=False`` (critic warm-up) only the critic learns; ``bc``: a weighted BC term
+    added to the actor loss (DDPGfD, ``ddpgfd.bc_weight``)."""
     values = loss(batch)
     actor_optim.zero_grad()
     critic_optim.zero_grad()
-    total = values["loss_value"] + (values["loss_actor"] if train_actor else 0.0)
+    actor_loss = values["loss_actor"] + (bc if bc is not None else 0.0)
+    total = values["loss_value"] + (actor_loss if train_actor else 0.0)
     total.backward()
     for optim in (critic_optim, actor_optim) if train_actor else (critic_optim,):
         params = [p for group in optim.param_groups for p in group["params"]]
         torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
         optim.step()
-    return {"train/loss_value": values["loss_value"].detach(), "train/loss_actor": values["loss_actor"].detach(),
-            "train/pred_value": values["pred_value"].detach().mean()}
+    out = {"train/loss_value": values["loss_value"].detach(), "train/loss_actor": values["loss_actor"].detach(),
+           "train/pred_value": values["pred_value"].detach().mean()}
+    if bc is not None:
+        out["train/loss_bc"] = bc.detach()
+    return out
+
+
+def pretrain_critic(cfg, loss, demo_buffer, critic_optim, device) -> None:
+    """DDPGfD's critic pretraining: ``ddpgfd.critic_pretrain_updates`` critic-only steps regressing
+    Q(s_t, a_t) on the demonstrations' discounted return-to-go, before the actor moves; the target
+    critic then starts from the pretrained one."""
+    critic, first, last = loss.value_network, None, None
+    for _ in range(cfg.ddpgfd.critic_pretrain_updates):
+        value = critic_return_loss(critic, demo_buffer.sample().to(device))
+        critic_optim.zero_grad()
+        value.backward()
+        torch.nn.utils.clip_grad_norm_([p for g in critic_optim.param_groups for p in g["params"]], cfg.optim.grad_clip)
+        critic_optim.step()
+        first = float(value.detach()) if first is None else first
+        last = float(value.detach())
+    target = loss.target_value_network_params
+    with torch.no_grad():
+        for key, value in loss.value_network_params.items(True, True):
+            target.get(key).data.copy_(value.data)
+    print(f"critic pretraining on demonstration returns: {cfg.ddpgfd.critic_pretrain_updates} updates, "
+          f"loss {first:.4f} -> {last:.4f}")
 
 
 def write_results(cfg: DictConfig, info: dict, history: list[dict], path: Path, run_dir: Path) -> None:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
+from pathlib import Path
 
+import h5py
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
@@ -23,6 +25,7 @@ from torchrl.modules import OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import SoftUpdate
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
+from tvirl.data.readers.hdf5io import demo_names
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.envs import ACTION_DIM, TASKS, RobosuiteEnv, get_task
@@ -47,6 +50,7 @@ from tvirl.rl import (
     load_tvi_init,
     make_critic,
 )
+from tvirl.rl.ddpgfd import replay_demonstrations
 
 METHODS = ("tvi", "flat_rl", "flat_il", "hrl", "hrl_init")
 HIERARCHICAL = ("tvi", "hrl", "hrl_init")
@@ -77,6 +81,10 @@ def check_config(cfg: DictConfig) -> None:
     if rb.sequence_length > cfg.env.max_steps:
         raise ValueError(f"replay_buffer.sequence_length {rb.sequence_length} is longer than an episode "
                          f"(env.max_steps {cfg.env.max_steps})")
+    fd = cfg.ddpgfd
+    if fd.demos < 0 or not 0 < fd.demo_fraction <= 1 or fd.bc_weight < 0 or fd.critic_pretrain_updates < 0:
+        raise ValueError(f"need ddpgfd.demos >= 0, 0 < ddpgfd.demo_fraction <= 1, ddpgfd.bc_weight >= 0 and "
+                         f"ddpgfd.critic_pretrain_updates >= 0, got {dict(fd)}")
     if cfg.collector.frames_per_batch < 1 or cfg.collector.total_frames < cfg.collector.frames_per_batch:
         raise ValueError("collector.total_frames must be >= collector.frames_per_batch >= 1")
 
@@ -259,3 +267,46 @@ def make_collector(cfg: DictConfig, env_fn, policy, frames: int):
         return MultiSyncCollector([env_fn] * cfg.collector.num_workers, policy, weight_sync_schemes=schemes,
                                   **common)
     return Collector(env_fn, policy, **common)
+
+
+# ------------------------------------------------------------------------ DDPGfD
+def demo_commands(dataset: DemonstrationDataset, count: int) -> list[tuple[int, torch.Tensor, torch.Tensor]]:
+    """``(seed, executed commands, expert commands)`` of the first ``count`` train-split demos of the
+    recorder file the dataset was built from (its episode i is the file's i-th demo)."""
+    path = dataset.metadata.get("request", {}).get("path")
+    if not path or not Path(path).is_file():
+        raise FileNotFoundError(f"ddpgfd.demos needs the demonstrations' recorder file (recipes/collect_demos.py); "
+                                f"the dataset {dataset.metadata.get('name')} was built from {path!r}")
+    ids = dataset.split_ids("train")[:count]
+    out = []
+    with h5py.File(path, "r") as f:
+        names = demo_names(f, path)
+        for i in ids:
+            g = f["data"][names[i]]
+            if "seed" not in g.attrs:
+                raise ValueError(f"{path}: data/{names[i]} has no 'seed' attribute; ddpgfd.demos replays demos "
+                                 "from their seeds (files of recipes/collect_demos.py)")
+            executed = torch.as_tensor(g["actions"][:])
+            expert = torch.as_tensor(g["expert_actions"][:]) if "expert_actions" in g else executed
+            out.append((int(g.attrs["seed"]), executed, expert))
+    return out
+
+
+def make_demo_buffer(cfg: DictConfig, models: Models, env, device: torch.device) -> TensorDictReplayBuffer | None:
+    """DDPGfD's demonstrations in the replay: ``ddpgfd.demos`` train-split demos replayed through
+    the run's env with the initial actor in the loop (:func:`tvirl.rl.ddpgfd.replay_demonstrations`),
+    in a buffer of their own that every update samples ``ddpgfd.demo_fraction`` of its batch from
+    (kept for the whole run); ``None`` when ``ddpgfd.demos`` is 0 (the paper's plain DDPG)."""
+    fd, rb = cfg.ddpgfd, cfg.replay_buffer
+    if not fd.demos:
+        return None
+    if models.dataset is None:
+        raise ValueError("ddpgfd.demos > 0 needs demonstrations: data.path=<recorder file> or a checkpoint")
+    demos = replay_demonstrations(env, models.actor, demo_commands(models.dataset, fd.demos), cfg.loss.gamma,
+                                  first_traj_id=-(10**6))
+    size = max(rb.sequence_length, int(round(rb.batch_size * fd.demo_fraction / rb.sequence_length)) * rb.sequence_length)
+    sampler = SliceSampler(slice_len=rb.sequence_length, traj_key=("collector", "traj_ids"), strict_length=True)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(demos.shape[0], device=device), sampler=sampler,
+                                    batch_size=size)
+    buffer.extend(demos.to(device))
+    return buffer

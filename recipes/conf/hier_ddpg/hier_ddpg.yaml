@@ -64,6 +64,12 @@ exploration:                 # Ornstein-Uhlenbeck on the env command (DDPG paper
   eps_init: 1.0              # noise scale, annealed linearly to eps_end over annealing_frames
   eps_end: 1.0
   annealing_frames: 1000000
+ddpgfd:                      # DDPG from demonstrations (Vecerik et al. 2017), the same for every method; the
+  demos: 0                   # defaults (all off) are the paper's plain DDPG. demos: train-split demos of the
+  demo_fraction: 0.25        # recorder file replayed into a demo buffer kept all run; demo_fraction: share of
+  critic_pretrain_updates: 0 # each update's batch drawn from it; critic_pretrain_updates: critic-only steps on
+  bc_weight: 0.0             # the demos' discounted returns before collection; bc_weight: weight of a BC term
+  bc_anneal_updates: 10000   # (command MSE on the demo slices) at the first actor update, linearly to 0 here
 bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   updates: 2000
   batch_size: 16

@@ -1,0 +1,122 @@
+"""DDPG from demonstrations (DDPGfD, Vecerik et al. 2017), the pieces that keep an imitation
+start while DDPG fine-tunes it, usable with every actor of :mod:`tvirl.rl.actors`:
+
+* :func:`replay_demonstrations` turns recorded demonstrations into replay transitions in the
+  collector's own layout, by replaying their commands in the (deterministic) env with the actor in
+  the loop: every key the loss reads is there, recurrent states included (the actor's own state
+  along the demonstration), with the demonstrator's clean command at ``("expert", "action")``
+  and the discounted return-to-go at :data:`DEMO_RETURN`;
+* :func:`mix_batches`: each update's batch = agent slices + a fixed share of demonstration slices
+  (the demonstrations stay in the replay for the whole run);
+* :func:`critic_return_loss`: pretrain the critic on the demonstrations' returns before the actor
+  moves, so the first actor gradients come from a critic that knows the demonstrated value;
+* :func:`bc_command_loss` and :class:`AnnealedWeight`: a BC term on the demonstration slices
+  (the actor's env command against the expert's), with a weight that decays to 0.
+
+All of them are off in the paper's plain DDPG (``ddpgfd`` settings of the hier_ddpg recipe).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.modules import set_recurrent_mode
+
+from tvirl.data.contract import EXPERT_ACTION
+
+DEMO_RETURN = ("demo", "return")
+TRAJ_IDS = ("collector", "traj_ids")
+
+
+def discounted_returns(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
+    """G_t = Σ_k γ^k r_{t+k} along the last dim (no bootstrap after the last step)."""
+    out = torch.zeros_like(rewards)
+    running = torch.zeros_like(rewards[..., 0])
+    for t in range(rewards.shape[-1] - 1, -1, -1):
+        running = rewards[..., t] + gamma * running
+        out[..., t] = running
+    return out
+
+
+def replay_demonstrations(
+    env, actor: Callable[[TensorDictBase], TensorDictBase], demos: Sequence[tuple[int, torch.Tensor, torch.Tensor]],
+    gamma: float, first_traj_id: int = 0,
+) -> TensorDictBase:
+    """``[N]`` transitions of the demonstrations ``(seed, executed commands [T, A], expert commands
+    [T, A])``, each replayed from its seed: the actor acts (its recurrent state and outputs are
+    recorded as a collector would), then its ``"action"`` is replaced by the recorded command.
+    Trajectory ids start at ``first_traj_id``; ``DEMO_RETURN`` is the discounted return-to-go of
+    the env's reward over the replayed steps."""
+    episodes = []
+    for k, (seed, commands, expert) in enumerate(demos):
+        env.set_seed(int(seed))
+        td = env.reset()
+        steps = []
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for t in range(commands.shape[0]):
+                td = actor(td)
+                td.set("action", commands[t].to(td.get("action")))
+                td.set(EXPERT_ACTION, expert[t].to(td.get("action")))
+                td = env.step(td)
+                steps.append(td.clone())
+                td = step_mdp(td, exclude_action=True)
+        episode = torch.stack(steps)
+        episode.set(TRAJ_IDS, torch.full(episode.shape, first_traj_id + k, dtype=torch.int64))
+        rewards = episode.get(("next", "reward")).squeeze(-1)
+        episode.set(DEMO_RETURN, discounted_returns(rewards, gamma).unsqueeze(-1))
+        episodes.append(episode)
+    return torch.cat(episodes)
+
+
+def mix_batches(agent: TensorDictBase, demo: TensorDictBase) -> TensorDictBase:
+    """``cat(agent, demo)`` on the agent batch's keys (demonstration slices after the agent's,
+    each kept whole); keys only the agent batch has (e.g. exploration-noise state) are zeros in
+    the demonstration part. Adds ``("demo", "is_demo")`` to tell them apart."""
+    part = agent[:1].expand(demo.shape[0]).clone().zero_()  # the agent batch's structure
+    present = set(demo.keys(True, True))
+    for key in agent.keys(True, True):
+        if key in present:
+            part.set(key, demo.get(key).to(agent.device, agent.get(key).dtype))
+    out = torch.cat([agent, part])
+    flag = torch.zeros(out.shape, dtype=torch.bool, device=out.device)
+    flag[agent.shape[0]:] = True
+    out.set(("demo", "is_demo"), flag)
+    return out
+
+
+def critic_return_loss(critic: Callable[[TensorDictBase], TensorDictBase], batch: TensorDictBase,
+                       value_key="state_action_value") -> torch.Tensor:
+    """Mean squared error of Q(s_t, a_t) against the demonstrations' return-to-go G_t."""
+    value = critic(batch.clone(False)).get(value_key)
+    return (value - batch.get(DEMO_RETURN).to(value)).pow(2).mean()
+
+
+def bc_command_loss(actor: Callable[[TensorDictBase], TensorDictBase], slices: TensorDictBase,
+                    burn_in: int = 0) -> torch.Tensor:
+    """Mean squared error between the actor's env command and the expert's on ``[N, L]``
+    demonstration slices, run in recurrent mode from each slice's stored state, the first
+    ``burn_in`` steps left out (as the DDPG actor loss does). In command units, so the same for
+    flat and hierarchical actors."""
+    with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = actor(slices.clone(False))
+    error = (out.get("action") - slices.get(EXPERT_ACTION)).pow(2).mean(-1)
+    return error[:, burn_in:].mean()
+
+
+@dataclass(frozen=True)
+class AnnealedWeight:
+    """The BC weight: ``start`` at update 0, linearly down to 0 at update ``updates`` and 0 after
+    (``start`` 0 or ``updates`` 0: no BC term)."""
+
+    start: float
+    updates: int
+
+    def __call__(self, update: int) -> float:
+        if self.start == 0 or self.updates <= 0:
+            return 0.0
+        return self.start * max(0.0, 1.0 - update / self.updates)
+
