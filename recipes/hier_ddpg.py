@@ -148,6 +148,8 @@ def run(cfg: DictConfig) -> None:
                         slices = demo.reshape(-1, cfg.replay_buffer.sequence_length)
                         bc = weight * bc_command_loss(models.actor, slices, cfg.replay_buffer.burn_in)
                 losses = update(cfg, loss, batch, actor_optim, critic_optim, train_actor, bc)
+                if demo_buffer is not None:
+                    losses["train/bc_weight"] = weight if train_actor else 0.0
                 target_updater.step()
                 updates_done += 1
             train.update({k: float(v) for k, v in losses.items()})

@@ -209,3 +209,19 @@ def test_ddpg_diagnosis_rebuilds_the_runs_initial_and_final_actors(tvi_run: Path
     critic = report["final_critic_on_initial_actor"]
     assert critic["grad_norm_arm"] > 0 and -1.0 <= critic["cosine_grad_command"] <= 1.0
     assert critic["return_to_go_mean"] > 0  # shaped rewards are positive
+
+
+@pytest.mark.parametrize("method", ["tvi", "flat_il"])
+def test_ddpgfd_smoke_run_mixes_demos_pretrains_the_critic_and_adds_an_annealed_bc_term(
+        tvi_run: Path, tmp_path: Path, method: str, capsys):
+    run_dir = tmp_path / f"fd_{method}"
+    run(ddpg_config(run_dir, f"method={method}", f"checkpoint={tvi_run}", "ddpgfd.demos=2",
+                    "ddpgfd.critic_pretrain_updates=5", "ddpgfd.bc_weight=1.0", "ddpgfd.bc_anneal_updates=30",
+                    "replay_buffer.sequence_length=4", "replay_buffer.burn_in=1"))
+    assert "critic pretraining on demonstration returns: 5 updates" in capsys.readouterr().out
+    history = json.loads((run_dir / "metrics.json").read_text())["history"]
+    assert history[-1]["train/updates"] == 20
+    # the BC term reached the actor loss, its weight annealed: 1 - 14 / 30 at the last (20th) update
+    assert history[-1]["train/loss_bc"] >= 0.0 and abs(history[-1]["train/bc_weight"] - (1 - 14 / 30)) < 1e-6
+    with pytest.raises(ValueError, match="demo_fraction"):
+        check_config(ddpg_config(run_dir, "method=flat_rl", "ddpgfd.demo_fraction=0"))

@@ -49,8 +49,9 @@ def replay_demonstrations(
     """``[N]`` transitions of the demonstrations ``(seed, executed commands [T, A], expert commands
     [T, A])``, each replayed from its seed: the actor acts (its recurrent state and outputs are
     recorded as a collector would), then its ``"action"`` is replaced by the recorded command.
-    Trajectory ids start at ``first_traj_id``; ``DEMO_RETURN`` is the discounted return-to-go of
-    the env's reward over the replayed steps."""
+    A demonstration longer than the env's episode is cut where the env says done. Trajectory ids
+    start at ``first_traj_id``; ``DEMO_RETURN`` is the discounted return-to-go of the env's
+    reward over the replayed steps."""
     episodes = []
     for k, (seed, commands, expert) in enumerate(demos):
         env.set_seed(int(seed))
@@ -63,6 +64,8 @@ def replay_demonstrations(
                 td.set(EXPERT_ACTION, expert[t].to(td.get("action")))
                 td = env.step(td)
                 steps.append(td.clone())
+                if td.get(("next", "done")).any():  # the env's episode ends here (e.g. its max_steps)
+                    break
                 td = step_mdp(td, exclude_action=True)
         episode = torch.stack(steps)
         episode.set(TRAJ_IDS, torch.full(episode.shape, first_traj_id + k, dtype=torch.int64))
@@ -74,13 +77,14 @@ def replay_demonstrations(
 
 def mix_batches(agent: TensorDictBase, demo: TensorDictBase) -> TensorDictBase:
     """``cat(agent, demo)`` on the agent batch's keys (demonstration slices after the agent's,
-    each kept whole); keys only the agent batch has (e.g. exploration-noise state) are zeros in
-    the demonstration part. Adds ``("demo", "is_demo")`` to tell them apart."""
+    each kept whole); keys only the agent batch has (e.g. exploration-noise state), or that have
+    another shape there (the buffers' own ``index``), are zeros in the demonstration part. Adds ``("demo", "is_demo")`` to tell them apart."""
     part = agent[:1].expand(demo.shape[0]).clone().zero_()  # the agent batch's structure
     present = set(demo.keys(True, True))
     for key in agent.keys(True, True):
-        if key in present:
-            part.set(key, demo.get(key).to(agent.device, agent.get(key).dtype))
+        value = agent.get(key)
+        if key in present and demo.get(key).shape[demo.ndim:] == value.shape[agent.ndim:]:
+            part.set(key, demo.get(key).to(agent.device, value.dtype))
     out = torch.cat([agent, part])
     flag = torch.zeros(out.shape, dtype=torch.bool, device=out.device)
     flag[agent.shape[0]:] = True
