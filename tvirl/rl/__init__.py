@@ -9,11 +9,13 @@ from tvirl.rl.actors import (
     HierarchicalActor,
 )
 from tvirl.rl.bc import (
+    ExpertTargets,
     GripperTargets,
     add_input_noise,
     bc_loss,
     behaviour_clone,
     demo_statistics,
+    has_expert_actions,
     input_noise_scales,
     prepare_demo_batch,
     random_windows,
@@ -32,9 +34,9 @@ from tvirl.rl.tvi_init import (
 )
 
 __all__ = [
-    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator",
+    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "ExpertTargets",
     "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
     "SequenceDDPGLoss", "TVIInit",
-    "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",
+    "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "has_expert_actions", "input_noise_scales",
     "load_tvi_init", "make_critic", "prepare_demo_batch", "random_windows", "saturated_fraction",
 ]

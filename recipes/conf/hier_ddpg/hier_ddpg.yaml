@@ -32,6 +32,7 @@ flat_actor:                  # the flat methods' actor (flat_rl, flat_il)
   prev_action: false         # read a_{t-1}? (a cloned policy copies it and drifts in closed loop)
   context: object            # object: read only the object state of the context; all: + robot state
                              # (its joint velocities/accelerations are copied the same way)
+  memoryless: false          # true: no recurrent state (a feed-forward policy of the current inputs)
 critic:
   hidden_size: 256
   num_layers: 2
@@ -63,6 +64,12 @@ exploration:                 # Ornstein-Uhlenbeck on the env command (DDPG paper
   eps_init: 1.0              # noise scale, annealed linearly to eps_end over annealing_frames
   eps_end: 1.0
   annealing_frames: 1000000
+ddpgfd:                      # DDPG from demonstrations (Vecerik et al. 2017), the same for every method; the
+  demos: 0                   # defaults (all off) are the paper's plain DDPG. demos: train-split demos of the
+  demo_fraction: 0.25        # recorder file replayed into a demo buffer kept all run; demo_fraction: share of
+  critic_pretrain_updates: 0 # each update's batch drawn from it; critic_pretrain_updates: critic-only steps on
+  bc_weight: 0.0             # the demos' discounted returns before collection; bc_weight: weight of a BC term
+  bc_anneal_updates: 10000   # (command MSE on the demo slices) at the first actor update, linearly to 0 here
 bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   updates: 2000
   batch_size: 16
@@ -70,6 +77,9 @@ bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   window: null               # null: whole demonstrations from a zero state; k: random k-step windows (BC-RNN)
   input_noise: 0.0           # Gaussian noise on the BC inputs, in units of each input's std
   gripper_targets: 0.1       # gripper BC target = direction of its last change above 0.1 std (0: the raw change)
+  labels: auto               # expert: the expert's commands as state differences (files of recipes/collect_demos.py,
+                             # DART-style with noise=...); realised: the demos' state differences; auto: expert
+                             # where the demos hold the expert's commands, else realised
 eval:
   episodes: 10               # paper: 100
   every_frames: 10000
