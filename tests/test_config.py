@@ -87,11 +87,13 @@ def test_hydra_factory_nulls_mean_defaults_and_data_sets_the_option_length():
     (32800, 200, 100, (7, 50)),     # PickPlaceCan, 164 steps, cut into 100-step windows
     (10, 2, None, (2, 4)),          # tiny demonstrations: at least [2, 4]
 ])
-def test_without_bounds_the_option_lengths_come_from_the_data(steps, trajectories, window, expected):
+def test_auto_option_lengths_come_from_the_data(steps, trajectories, window, expected):
     meta = {**META, "num_transitions": steps, "num_trajectories": trajectories}
     assert option_lengths_from_data(meta, window) == OptionLengths(*expected)
-    cfg = OmegaConf.create({"model": {"option_length": None}, "data": {"max_length": window}})
+    cfg = OmegaConf.create({"model": {"option_length": "auto"}, "data": {"max_length": window}})
     assert model_config_from_hydra(cfg, meta).option_lengths == OptionLengths(*expected)
+    cfg.model.option_length = None  # null: the config's default
+    assert model_config_from_hydra(cfg, meta).option_lengths == TVIModelConfig(1, 1, action_rms=1.0).option_lengths
     with pytest.raises(ValueError, match="set model.option_length"):
         option_lengths_from_data({"num_trajectories": 3})
 

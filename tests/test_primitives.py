@@ -111,7 +111,8 @@ def test_exact_inference_with_primitives_finds_a_toy_segmentation_and_its_types(
     obs = torch.stack([d[0] for d in data])
     td = TensorDict({"observation": obs[:, :-1], "action": obs[:, 1:] - obs[:, :-1],
                      ("collector", "mask"): torch.ones(B, 20, dtype=torch.bool)}, [B, 20])
-    config = TVIModelConfig(D, D, option_lengths=OptionLengths(4, 7), num_primitives=2, basis_degree=5,
+    config = TVIModelConfig(D, D, option_lengths=OptionLengths(4, 7), segment_model="primitives", num_primitives=2,
+                            basis_degree=5,
                             hidden_size=16, action_rms=float(td.get("action").std()))
     posterior, _, _ = make_tvi_modules(config)
     loss = SegmentalTVILoss(posterior)

@@ -4,7 +4,7 @@
 defaults:
   - _self_                   # first, so that the groups below can override it
   - data: synthetic
-  - preset: null             # conf/preset/<name>.yaml: paper | csl
+  - preset: null             # conf/preset/<name>.yaml: primitives | paper | csl
   - train: default           # last: train=smoke shrinks whatever the preset chose
 
 model:                       # tvirl.modules.TVIModelConfig; null = its default (the one place defaults live)
@@ -14,11 +14,11 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
   num_layers: null           # default 1 (paper: 8)
   z_dim: null                # default 16 (paper: 64)
   min_scale: null            # floor of the softplus scales of q and eta (and the reinforce pi) (default 1e-3)
-  option_length: null        # [min, max] option length in stored steps (default: from the data, at most half a
-                             # mean demonstration and 1/8 of that at least); a data config may set its own
+  option_length: null        # [min, max] option length in stored steps (default [10, 26]); auto: from the data (at
+                             # most half a mean demonstration, 1/8 of that at least); a data config may set its own
   # exact estimator only (beta and the option cost are loss.kl_weight and loss.option_cost)
-  segment_model: null        # primitives (default): pi a mixture of linear-Gaussian movement primitives, every
-                             # option's evidence exact (no encoder); amortised: a span encoder q(z | option) + basis decoder
+  segment_model: null        # amortised (default): a span encoder q(z | option) + basis decoder; primitives
+                             # (preset=primitives): pi a mixture of linear-Gaussian movement primitives, every option's evidence exact
   num_primitives: null       # primitives: the number of primitive types (default 8)
   primitive_dim: null        # primitives: each type's parameter dims (default: the action dims)
   basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 10 for
@@ -60,7 +60,7 @@ exploration:                 # reinforce only: epsilon-greedy on b, epsilon-scal
   end: 0.05
   epochs: 30
 optim:
-  lr: 3.0e-3
+  lr: 1.0e-3
   grad_clip: 10.0
 logger:
   backend: csv               # csv | tensorboard | wandb

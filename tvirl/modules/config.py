@@ -21,9 +21,9 @@ from tvirl.modules.options import OptionLengths
 # (SegmentalTVILoss, the default); "reinforce" samples them and uses the score function (TVILoss,
 # the paper's).
 ESTIMATORS = ("exact", "reinforce")
-# The exact estimator's option model: "primitives" (π a mixture of linear-Gaussian movement
-# primitives, every option's evidence exact, the default) or "amortised" (π a basis decoder of a
-# code sampled from a span encoder q(z | option), each option scored by its ELBO).
+# The exact estimator's option model: "amortised" (π a basis decoder of a code sampled from a span
+# encoder q(z | option), each option scored by its ELBO; the default) or "primitives" (π a mixture
+# of linear-Gaussian movement primitives, every option's evidence exact; ``preset=primitives``).
 SEGMENT_MODELS = ("primitives", "amortised")
 
 
@@ -38,8 +38,8 @@ class TVIModelConfig:
         hidden_size, num_layers: every LSTM's width and depth (paper: 128, 8). z_dim: option dims
             (paper: 64). The defaults are the exact estimator's (64, 1, 16); ``preset=paper`` sets the paper's.
         min_scale: floor of the softplus scales of π, q and η.
-        option_lengths: bounds shared by q, η and π's phase (default [10, 26]; the recipes derive
-            theirs from the data, :func:`option_lengths_from_data`).
+        option_lengths: bounds shared by q, η and π's phase (default [10, 26]; ``model.option_length=auto``
+            derives them from the data, :func:`option_lengths_from_data`).
         low_level_prev_action / low_level_memoryless / low_level_phase / low_level_scale: the π
             variant (see :class:`~tvirl.modules.LowLevelPolicy`: a_{t-1} input, no history, option
             phase input, a fixed action scale instead of a learned one).
@@ -81,7 +81,7 @@ class TVIModelConfig:
     low_level_phase: bool = False
     low_level_scale: float | None = None
     estimator: str = "exact"
-    segment_model: str = "primitives"
+    segment_model: str = "amortised"
     num_primitives: int = 8
     primitive_dim: int | None = None
     action_rms: float | None = None
@@ -201,9 +201,9 @@ def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[st
     (``observation_dim``, ``action_dim``, ``context_dim``, ``num_tasks`` — a single task gives
     no task input), the rest from ``cfg.model``, where ``null`` means the default above.
 
-    ``cfg.model.option_length`` ([min, max]) is overridden by ``cfg.data.option_length`` when a
-    data config sets one (its skills' time scale); with neither, the bounds come from the data
-    (:func:`option_lengths_from_data`, with the data's ``max_length`` window). The exact estimator's ``action_rms`` comes
+    ``cfg.model.option_length`` ([min, max]; ``auto``: from the data, :func:`option_lengths_from_data`
+    with the data's ``max_length`` window; null: the config's default) is overridden by
+    ``cfg.data.option_length`` when a data config sets one (its skills' time scale). The exact estimator's ``action_rms`` comes
     from the dataset's training statistics, and its option score's β and cost from ``cfg.loss``
     (``kl_weight``, ``option_cost``), the same knobs the REINFORCE loss reads.
     """
@@ -212,10 +212,10 @@ def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[st
     data_lengths = (cfg.get("data") or {}).get("option_length")
     if data_lengths is not None:
         lengths = data_lengths
-    if lengths is not None:
-        values["option_lengths"] = option_lengths(list(lengths))
-    else:
+    if lengths == "auto":
         values["option_lengths"] = option_lengths_from_data(dataset_metadata, (cfg.get("data") or {}).get("max_length"))
+    elif lengths is not None:
+        values["option_lengths"] = option_lengths(list(lengths))
     num_tasks = int(dataset_metadata.get("num_tasks", 0))
     dims = {
         "state_dim": int(dataset_metadata["observation_dim"]),
