@@ -5,6 +5,7 @@
     python recipes/tvi_offline.py data=roboturk data.path=/data/demo.hdf5
     python recipes/tvi_offline.py run_dir=outputs/x resume=true   # continue an interrupted run
     python recipes/tvi_offline.py checkpoint=outputs/x     # evaluate a saved run on its own data
+    torchrun --nproc_per_node=2 recipes/tvi_offline.py run_dir=outputs/x   # data-parallel (docs/distributed.md)
 
 Results (held-out split): ``<run_dir>/metrics.json`` and PNG plots; the checkpoint is
 ``<run_dir>/checkpoint.pt``.
@@ -27,11 +28,11 @@ from omegaconf import DictConfig  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from tvi_utils import make_dataset, make_device, make_trainer  # noqa: E402
+from tvi_utils import join_world, make_dataset, make_device, make_trainer  # noqa: E402
 
 from tvirl.checkpoint import load_tvi  # noqa: E402
 from tvirl.eval.tvi import evaluate  # noqa: E402
-from tvirl.trainers import NonFiniteLossError  # noqa: E402
+from tvirl.trainers import NonFiniteLossError, RankFailureError  # noqa: E402
 
 
 @hydra.main(config_path="conf", config_name="tvi_offline", version_base="1.3")
@@ -39,21 +40,23 @@ def main(cfg: DictConfig) -> None:
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    device = make_device(cfg.device)
-    run_dir = Path(cfg.run_dir)
+    world, device, run_dir = join_world(cfg, make_device(cfg.device))  # torchrun: this rank's part
+    if world is not None and cfg.checkpoint:
+        sys.exit("checkpoint=... evaluates in one process: run it without torchrun")
     if cfg.checkpoint:  # evaluate on the dataset the checkpoint was trained on (same request)
         tvi = load_tvi(cfg.checkpoint, map_location=device)
         q, pi, eta = tvi.q.to(device), tvi.pi.to(device), tvi.eta.to(device)
         dataset = tvi.dataset.open(root=cfg.data.root)
     else:
-        dataset = make_dataset(cfg)
+        dataset = make_dataset(cfg, world)
     print(f"data: {dataset.dataset_id} ({dataset.metadata['num_trajectories']} trajectories, "
-          f"{dataset.metadata['num_transitions']} transitions) at {dataset.data_path}; device: {device}")
+          f"{dataset.metadata['num_transitions']} transitions) at {dataset.data_path}; device: {device}"
+          + ("" if world is None else f"; rank {world.rank} of {world.size}"))
     if not dataset.split_ids("test"):
         sys.exit(f"dataset {dataset.dataset_id} has no held-out trajectories to evaluate on; "
                  "raise data.split.test_fraction or add trajectories")
     if not cfg.checkpoint:
-        trainer, (q, pi, eta) = make_trainer(cfg, dataset, run_dir, device)
+        trainer, (q, pi, eta) = make_trainer(cfg, dataset, run_dir, device, world)
         if cfg.resume:
             if not trainer.resume():
                 sys.exit(f"resume=true but {trainer.checkpoint_path} does not exist")
@@ -63,10 +66,14 @@ def main(cfg: DictConfig) -> None:
         started = time.monotonic()
         try:
             trainer.fit()
-        except NonFiniteLossError as err:
+        except (NonFiniteLossError, RankFailureError) as err:
             sys.exit(f"error: {err}")
         trained = {"train_minutes": (time.monotonic() - started) / 60, "updates": trainer.update}
         print(f"trained {trainer.epoch} epochs, {trainer.update} updates; checkpoint {trainer.checkpoint_path}")
+        if world is not None:  # rank 0 alone evaluates
+            torch.distributed.destroy_process_group()
+            if not world.is_main:
+                return
     metrics = evaluate(q, pi, dataset, run_dir, max_trajectories=cfg.eval.max_trajectories,
                        num_plot=cfg.eval.num_plot, max_embedding_points=cfg.eval.max_embedding_points,
                        device=device, seed=cfg.seed, high_level=eta)

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import math
+import shutil
+import signal
+import sys
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 
@@ -14,7 +18,7 @@ from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
 from tvirl.modules import EpsilonSchedule, WarmupSchedule, make_tvi_modules, model_config_from_hydra
 from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss
-from tvirl.trainers import SetCoefficient, TVITrainer
+from tvirl.trainers import DistributedTVITrainer, SetCoefficient, TVITrainer, World, init_world
 
 
 def make_device(name: str) -> torch.device:
@@ -24,8 +28,35 @@ def make_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def make_dataset(cfg: DictConfig) -> DemonstrationDataset:
-    return load_dataset(OmegaConf.to_container(cfg.data, resolve=True))
+def join_world(cfg: DictConfig, device: torch.device) -> tuple[World | None, torch.device, Path]:
+    """Under torchrun: join the process group (gloo on CPU, NCCL on GPU), this rank's device, and
+    rank 0's ``run_dir`` for every rank (a default timestamped one may differ by a second across
+    ranks; a rank's own empty Hydra folder is removed). Plain run: ``(None, device, run_dir)``."""
+    run_dir = Path(cfg.run_dir)
+    world = init_world(device)
+    if world is None:
+        return None, device, run_dir
+    shared = [str(run_dir)]
+    dist.broadcast_object_list(shared, src=0)
+    if shared[0] != str(run_dir) and run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra"}:
+        shutil.rmtree(run_dir)
+
+    def stopped(signum, frame):  # torchrun stops the other ranks when one fails
+        sys.exit(f"error: rank {world.rank} stopped by the launcher (signal {signum}: another rank failed); "
+                 f"the last checkpoint in {shared[0]} is intact, resume=true continues")
+
+    signal.signal(signal.SIGTERM, stopped)
+    return world, world.device, Path(shared[0])
+
+
+def make_dataset(cfg: DictConfig, world: World | None = None) -> DemonstrationDataset:
+    """The configured dataset (built on first use); under torchrun rank 0 builds it, then the others open it."""
+    spec = OmegaConf.to_container(cfg.data, resolve=True)
+    if world is None:
+        return load_dataset(spec)
+    dataset = load_dataset(spec) if world.is_main else None
+    dist.barrier()
+    return dataset if world.is_main else load_dataset(spec)
 
 
 def make_losses(cfg: DictConfig, q, pi, eta) -> tuple[SkillVAELoss, TVILoss]:
@@ -56,8 +87,11 @@ def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
     return max(int(cfg.train.joint_epochs), math.ceil(int(cfg.train.get("min_updates") or 0) / max(per_epoch, 1)))
 
 
-def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device):
-    """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta))."""
+def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device,
+                 world: World | None = None):
+    """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta)).
+    With a ``world`` (torchrun), the trainer is this rank's :class:`DistributedTVITrainer`: its
+    batcher yields its shard of every ``train.batch_size`` global batch; logs on rank 0 only."""
     model = model_config_from_hydra(cfg, dataset.metadata)
     q, pi, eta = (m.to(device) for m in make_tvi_modules(model))
     exact = model.estimator == "exact"
@@ -65,11 +99,14 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         pretrain, joint = None, SegmentalTVILoss(q, eta)
     else:
         pretrain, joint = make_losses(cfg, q, pi, eta)
+    shards = {} if world is None else {"num_shards": world.size, "shard": world.rank}
     batcher = TrajectoryBatcher(dataset, "train", cfg.train.batch_size, cfg.train.max_length,
-                                seed=cfg.seed, device=device)
+                                seed=cfg.seed, device=device, **shards)
     trained_on = {**DatasetRef.of(dataset, cfg.data.root).to_dict(), "preprocessing": dataset.metadata["preprocessing"]}
     config = {"model": model.to_dict(), "recipe": OmegaConf.to_container(cfg, resolve=True), "dataset": trained_on}
-    trainer = TVITrainer(
+    main = world is None or world.is_main
+    distributed = {} if world is None else {"world": world, "seed": cfg.seed, "mask_key": joint.tensor_keys.mask}
+    trainer = (TVITrainer if world is None else DistributedTVITrainer)(
         pretrain, joint, batcher, run_dir, {"q": q, "eta": eta} if exact else {"q": q, "pi": pi, "eta": eta}, config,
         pretrain_epochs=0 if exact else cfg.train.pretrain_epochs,
         joint_epochs=joint_epochs(cfg, batcher),
@@ -85,6 +122,8 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         checkpoint_every=cfg.train.checkpoint_every,
         log_every=cfg.train.log_every,
         max_minutes=cfg.train.max_minutes,
-        logger=make_logger(cfg, run_dir),
+        logger=make_logger(cfg, run_dir) if main else None,
+        progress=main,
+        **distributed,
     )
     return trainer, (q, pi, eta)

@@ -5,6 +5,11 @@ transitions (a long trajectory into ``ceil(L / max_length)`` windows of near-equ
 so no tiny remainder is left). One epoch visits every window once, in a seeded random
 order (without replacement). Rows are right-padded; padding is zero and
 ``("collector", "mask")`` is False there, torchrl's convention for padded trajectories.
+
+Under data-parallel training (``num_shards`` > 1) every rank builds the same batcher with its
+own ``shard``: all ranks draw the same seeded order of global batches, and each takes its
+contiguous, disjoint part of every batch, so the global batches do not depend on the number of
+ranks (a run resumed with another world size sees the same data, re-sharded).
 """
 
 from __future__ import annotations
@@ -47,6 +52,9 @@ class TrajectoryBatcher:
         drop_last: drop the last, smaller batch of an epoch.
         seed: seed of the permutations (epoch ``k`` uses ``seed + k``).
         device: where batches are put (the whole split is held there once).
+        num_shards, shard: this batcher yields part ``shard`` of ``num_shards`` of every
+            ``batch_size`` global batch (data-parallel ranks); a last global batch with fewer
+            windows than shards is dropped, so every shard has at least one window.
     """
 
     def __init__(
@@ -60,7 +68,14 @@ class TrajectoryBatcher:
         drop_last: bool = False,
         seed: int = 0,
         device: torch.device | str | None = None,
+        num_shards: int = 1,
+        shard: int = 0,
     ) -> None:
+        if not 0 <= shard < num_shards:
+            raise ValueError(f"shard must be in [0, num_shards={num_shards}), got {shard}")
+        if batch_size < num_shards:
+            raise ValueError(f"batch_size {batch_size} is smaller than num_shards {num_shards}: "
+                             "every rank needs at least one trajectory per batch")
         ids = torch.as_tensor(dataset.split_ids(split), dtype=torch.long)
         if ids.numel() == 0:
             raise ValueError(f"split {split!r} of dataset {dataset.dataset_id!r} is empty")
@@ -76,6 +91,7 @@ class TrajectoryBatcher:
         self.shuffle = shuffle
         self.drop_last = drop_last
         self.seed = seed
+        self.num_shards, self.shard = num_shards, shard
         self.epoch = 0
 
     @property
@@ -84,7 +100,7 @@ class TrajectoryBatcher:
 
     def __len__(self) -> int:
         full, rest = divmod(self.num_windows, self.batch_size)
-        return full if (self.drop_last or rest == 0) else full + 1
+        return full if (self.drop_last or rest < max(self.num_shards, 1)) else full + 1
 
     def batch(self, windows: torch.Tensor) -> TensorDict:
         """The [B, T] batch of the given window numbers, trimmed to its longest row."""
@@ -106,4 +122,7 @@ class TrajectoryBatcher:
             order = torch.arange(self.num_windows)
         self.epoch += 1
         for k in range(len(self)):
-            yield self.batch(order[k * self.batch_size : (k + 1) * self.batch_size])
+            windows = order[k * self.batch_size : (k + 1) * self.batch_size]
+            if self.num_shards > 1:
+                windows = windows.tensor_split(self.num_shards)[self.shard]
+            yield self.batch(windows)

@@ -1,5 +1,14 @@
 """Training loops built from tvirl's data, modules and objectives."""
 
+from tvirl.trainers.distributed import (
+    DistributedTVITrainer,
+    RankFailureError,
+    World,
+    init_world,
+    loss_state_buffers,
+    sampling_seed,
+)
 from tvirl.trainers.tvi import NonFiniteLossError, SetCoefficient, TVITrainer
 
-__all__ = ["NonFiniteLossError", "SetCoefficient", "TVITrainer"]
+__all__ = ["DistributedTVITrainer", "NonFiniteLossError", "RankFailureError", "SetCoefficient", "TVITrainer",
+           "World", "init_world", "loss_state_buffers", "sampling_seed"]

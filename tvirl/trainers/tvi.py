@@ -28,6 +28,13 @@ class NonFiniteLossError(RuntimeError):
     """A loss became NaN or infinite; training stopped."""
 
 
+def resharded_note(path: Path, saved_ranks: int, ranks: int, epoch: int) -> str:
+    """What a resume with another number of data-parallel ranks does."""
+    return (f"resume: {path} was written by {saved_ranks} rank(s), this run has {ranks}: the same global "
+            f"batches from epoch {epoch} on, re-sharded over {ranks} rank(s); sampling noise is drawn afresh (the "
+            "run continues, not bit-identically)")
+
+
 @dataclass
 class SetCoefficient:
     """A schedule hook: ``hook(epoch)`` sets ``target.<name> = schedule(epoch)`` (e.g. q's
@@ -131,26 +138,39 @@ class TVITrainer:
                 loss.get_submodule(child).load_state_dict(child_state)
         self.optimizer.load_state_dict(state["optimizer"])
         self.epoch, self.update = state["progress"]["epoch"], state["progress"]["update"]
-        torch.set_rng_state(state["rng"])
+        self._restore_rng(state)
         return True
 
-    def _step(self, loss_module: LossModule, batch: TensorDictBase) -> dict[str, float]:
+    def _restore_rng(self, state: dict) -> None:
+        torch.set_rng_state(state["rng"])  # a data-parallel run's rank 0 state
+        ranks = state.get("distributed", {}).get("world_size", 1)
+        if ranks != 1:
+            print(resharded_note(self.checkpoint_path, ranks, 1, self.epoch))
+
+    def _stopped(self, what: str) -> str:
+        """The message of a stop: what happened, when, and which checkpoint is left."""
+        return (f"{what} at epoch {self.epoch}, update {self.update}; training stopped, the last good checkpoint "
+                f"is {self.checkpoint_path}" + ("" if self.checkpoint_path.is_file() else " (none written yet)"))
+
+    def _forward(self, loss_module: torch.nn.Module, batch: TensorDictBase):
+        """``loss_module(batch)``; a FloatingPointError (e.g. the exact estimator's DP found no
+        finite path) becomes a :class:`NonFiniteLossError`."""
         try:
-            losses = loss_module(batch)
-        except FloatingPointError as err:  # e.g. the exact estimator's DP found no finite path
-            raise NonFiniteLossError(
-                f"{err} at epoch {self.epoch}, update {self.update}; training stopped, the last good checkpoint "
-                f"is {self.checkpoint_path}" + ("" if self.checkpoint_path.is_file() else " (none written yet)")
-            ) from err
+            return loss_module(batch)
+        except FloatingPointError as err:
+            raise NonFiniteLossError(self._stopped(str(err))) from err
+
+    def _total(self, losses: TensorDictBase) -> torch.Tensor:
+        """The sum of the ``loss_*`` terms; a NaN/inf term or total raises :class:`NonFiniteLossError`."""
         terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
         total = sum(terms.values())
         for name, value in {**terms, "loss": total}.items():
             if not torch.isfinite(value):
-                raise NonFiniteLossError(
-                    f"{name} became {value.item()} at epoch {self.epoch}, update {self.update}; "
-                    f"training stopped, the last good checkpoint is {self.checkpoint_path}"
-                    + ("" if self.checkpoint_path.is_file() else " (none written yet)")
-                )
+                raise NonFiniteLossError(self._stopped(f"{name} became {value.item()}"))
+        return total
+
+    def _apply(self, total: torch.Tensor) -> None:
+        """Backpropagate ``total``, clip the gradients, step the optimiser."""
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         if self.grad_clip is not None:
@@ -159,7 +179,15 @@ class TVITrainer:
             )
         self.optimizer.step()
         self.update += 1
+
+    def step(self, loss_module: LossModule, batch: TensorDictBase) -> dict[str, float]:
+        """One update of ``loss_module`` on ``batch``; returns its scalar values (as logged)."""
+        losses = self._forward(loss_module, batch)
+        self._apply(self._total(losses))
         return {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
+
+    def _out_of_time(self, start: float) -> bool:
+        return self.max_minutes is not None and (time.monotonic() - start) / 60 > self.max_minutes
 
     def _loss_state(self, loss: LossModule | None) -> dict:
         """State of the loss's own submodules (e.g. a running baseline), the networks left out:
@@ -191,7 +219,7 @@ class TVITrainer:
             for k, batch in enumerate(self.batcher):
                 if k == batches:
                     break
-                values = self._step(loss_module, batch)
+                values = self.step(loss_module, batch)
                 for key, value in values.items():
                     sums[key] = sums.get(key, 0.0) + value
                 if self.logger is not None and self.update % self.log_every == 0:
@@ -205,7 +233,7 @@ class TVITrainer:
             if self.logger is not None:
                 for key, value in last.items():
                     self.logger.log_scalar(f"epoch/{key}", value, step=self.epoch)
-            out_of_time = self.max_minutes is not None and (time.monotonic() - start) / 60 > self.max_minutes
+            out_of_time = self._out_of_time(start)
             if self.epoch % self.checkpoint_every == 0 or self.epoch == self.total_epochs or out_of_time:
                 self.save()
             if out_of_time:
