@@ -41,7 +41,7 @@ from hier_ddpg_utils import (
 
 from tvirl.checkpoint import load_checkpoint, save_checkpoint
 from tvirl.envs import RobosuiteEnv
-from tvirl.rl import Evaluator
+from tvirl.rl import CollectorWorkerError, Evaluator, batches
 from tvirl.rl.curves import plot_learning_curves
 
 
@@ -50,7 +50,7 @@ def main(cfg: DictConfig) -> None:
     try:
         check_config(cfg)
         run(cfg)
-    except (ValueError, FileNotFoundError, FileExistsError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as err:
         sys.exit(f"error: {err}")
 
 
@@ -122,30 +122,35 @@ def run(cfg: DictConfig) -> None:
     next_eval = (frames // cfg.eval.every_frames + 1) * cfg.eval.every_frames
     next_save = (frames // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
     start, start_frames, train = time.time(), frames, {}
-    for data in collector:
-        data = data.reshape(cfg.collector.num_workers, -1)  # one row per env
-        buffer.extend(data.to(device))
-        frames += data.numel()
-        policy[-1].step(data.numel())
-        done = data.get(("next", "done")).squeeze(-1)
-        if done.any():
-            train["train/episode_reward"] = float(data.get(("next", "episode_reward"))[done].mean())
-        if frames >= cfg.collector.warmup_frames:
-            for _ in range(max(1, int(data.numel() * cfg.optim.updates_per_frame))):
-                train_actor = updates_done >= cfg.optim.actor_warmup_updates
-                losses = update(cfg, loss, buffer.sample().to(device), actor_optim, critic_optim, train_actor)
-                target_updater.step()
-                updates_done += 1
-            train.update({k: float(v) for k, v in losses.items()})
-            collector.update_policy_weights_()
-        if frames >= next_eval or frames >= cfg.collector.total_frames:
-            train["train/fps"] = (frames - start_frames) / max(time.time() - start, 1e-9)  # incl. updates, evals
-            train["train/updates"] = updates_done
-            record(dict(train))
-            next_eval += cfg.eval.every_frames
-        if frames >= next_save or frames >= cfg.collector.total_frames:
-            save()
-            next_save += cfg.checkpoint_every_frames
+    try:
+        for data in batches(collector, cfg.collector.num_workers):  # [workers, steps]: one row per env
+            buffer.extend(data.to(device))
+            frames += data.numel()
+            policy[-1].step(data.numel())
+            done = data.get(("next", "done")).squeeze(-1)
+            if done.any():
+                train["train/episode_reward"] = float(data.get(("next", "episode_reward"))[done].mean())
+            if frames >= cfg.collector.warmup_frames:
+                for _ in range(max(1, int(data.numel() * cfg.optim.updates_per_frame))):
+                    train_actor = updates_done >= cfg.optim.actor_warmup_updates
+                    losses = update(cfg, loss, buffer.sample().to(device), actor_optim, critic_optim, train_actor)
+                    target_updater.step()
+                    updates_done += 1
+                train.update({k: float(v) for k, v in losses.items()})
+                collector.update_policy_weights_()
+            if frames >= next_eval or frames >= cfg.collector.total_frames:
+                train["train/fps"] = (frames - start_frames) / max(time.time() - start, 1e-9)  # incl. updates, evals
+                train["train/updates"] = updates_done
+                record(dict(train))
+                next_eval += cfg.eval.every_frames
+            if frames >= next_save or frames >= cfg.collector.total_frames:
+                save()
+                next_save += cfg.checkpoint_every_frames
+    except CollectorWorkerError as err:
+        collector.shutdown()
+        last = (f"the last checkpoint {state_path} is intact (resume=true continues)" if state_path.exists()
+                else "no checkpoint was written yet")
+        sys.exit(f"error: {err} at {frames} frames; the run stopped, {last}")
     collector.shutdown()
     eval_env.close()
     print(f"results in {run_dir}")

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs import (
     CatTensors,
@@ -21,7 +20,6 @@ from torchrl.envs import (
 )
 from torchrl.modules import OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import SoftUpdate
-from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset, load_dataset
@@ -44,7 +42,9 @@ from tvirl.rl import (
     input_noise_scales,
     load_tvi_init,
     make_critic,
+    require_ray,
 )
+from tvirl.rl import make_collector as make_backend_collector
 
 METHODS = ("tvi", "flat_rl", "flat_il", "hrl", "hrl_init")
 HIERARCHICAL = ("tvi", "hrl", "hrl_init")
@@ -76,6 +76,8 @@ def check_config(cfg: DictConfig) -> None:
                          f"(env.max_steps {cfg.env.max_steps})")
     if cfg.collector.frames_per_batch < 1 or cfg.collector.total_frames < cfg.collector.frames_per_batch:
         raise ValueError("collector.total_frames must be >= collector.frames_per_batch >= 1")
+    if cfg.collector.get("backend", "local") == "ray":
+        require_ray()  # one line naming the extra, before anything is built
 
 
 # ----------------------------------------------------------------------------- env
@@ -242,11 +244,9 @@ def load_replay_buffer(cfg: DictConfig, saved_cfg: DictConfig, path, device: tor
 
 
 def make_collector(cfg: DictConfig, env_fn, policy, frames: int):
-    """``Collector`` for one worker, ``MultiSyncCollector`` (one process per env) otherwise."""
-    common = {"frames_per_batch": cfg.collector.frames_per_batch, "total_frames": frames}
-    if cfg.collector.num_workers > 1:
-        # workers keep their own copy of the weights and take new ones at update_policy_weights_()
-        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
-        return MultiSyncCollector([env_fn] * cfg.collector.num_workers, policy, weight_sync_schemes=schemes,
-                                  **common)
-    return Collector(env_fn, policy, **common)
+    """``collector.backend=local``: ``Collector`` for one worker, ``MultiSyncCollector`` (one process
+    per env) otherwise; ``ray``: ``RayCollector`` with one remote ``Collector`` per worker."""
+    c = cfg.collector
+    return make_backend_collector(env_fn, policy, frames_per_batch=c.frames_per_batch, total_frames=frames,
+                                  num_workers=c.num_workers, backend=c.get("backend", "local"),
+                                  ray_address=c.get("ray_address"), ray_num_cpus=c.get("ray_num_cpus"))

@@ -18,6 +18,7 @@ from tvirl.rl.bc import (
     prepare_demo_batch,
     random_windows,
 )
+from tvirl.rl.collection import CollectorWorkerError, batches, make_collector, require_ray
 from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator, saturated_fraction
 from tvirl.rl.loss import SequenceDDPGLoss
@@ -32,9 +33,9 @@ from tvirl.rl.tvi_init import (
 )
 
 __all__ = [
-    "ARM_DOF", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator",
+    "ARM_DOF", "CollectorWorkerError", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator",
     "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
     "SequenceDDPGLoss", "TVIInit",
-    "add_input_noise", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",
-    "load_tvi_init", "make_critic", "prepare_demo_batch", "random_windows", "saturated_fraction",
+    "add_input_noise", "batches", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "input_noise_scales",
+    "load_tvi_init", "make_collector", "make_critic", "prepare_demo_batch", "random_windows", "require_ray", "saturated_fraction",
 ]

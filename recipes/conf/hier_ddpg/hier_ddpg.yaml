@@ -39,7 +39,11 @@ collector:
   total_frames: 100000       # env-step budget
   frames_per_batch: 500
   warmup_frames: 2000        # frames collected (with the exploring policy) before the first update
-  num_workers: 1             # >1: MultiSyncCollector, one process per env
+  num_workers: 1             # envs; local backend: >1 is a MultiSyncCollector, one process per env
+  backend: local             # local (this machine) | ray: torchrl's RayCollector, one Collector per worker
+                             # on a Ray cluster (pip install -e ".[ray]"; docs/distributed.md)
+  ray_address: null          # ray backend: a running cluster ("auto", "ray://head:10001"); null starts a local one
+  ray_num_cpus: null         # ray backend, local cluster only: CPUs it may use (null: all)
 replay_buffer:
   size: 1000000
   batch_size: 64             # transitions per update (DDPG paper), as slices of sequence_length steps
