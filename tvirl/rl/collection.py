@@ -39,7 +39,7 @@ def require_ray():
 
 def make_collector(
     env_fn: Callable,
-    policy: torch.nn.Module,
+    policy: torch.nn.Module | None,
     *,
     frames_per_batch: int,
     total_frames: int,
@@ -48,7 +48,8 @@ def make_collector(
     ray_address: str | None = None,
     ray_num_cpus: int | None = None,
 ) -> BaseCollector:
-    """A collector of ``frames_per_batch`` frames per batch (all workers together).
+    """A collector of ``frames_per_batch`` frames per batch (all workers together); ``policy``
+    ``None`` acts at random.
 
     ``ray_address``: a running cluster (``"auto"``, ``"ray://host:10001"``); ``None`` starts a
     local one with ``ray_num_cpus`` CPUs (all when ``None``). Each Ray worker reserves one CPU.
@@ -69,11 +70,12 @@ def make_collector(
                 "ignore_reinit_error": True, "include_dashboard": False, "log_to_driver": False}
         collector = RayCollector([env_fn] * num_workers, policy, collector_class=Collector, sync=True,
                                  ray_init_config=init, remote_configs={"num_cpus": 1}, **common)
-        collector.update_policy_weights_(policy)  # starts the weight sync: later calls send the current weights
+        if policy is not None:  # start the weight sync: later calls send the current weights
+            collector.update_policy_weights_(policy)
         return collector
     if num_workers > 1:
         # workers keep their own copy of the weights and take new ones at update_policy_weights_()
-        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)} if policy is not None else None
         return MultiSyncCollector([env_fn] * num_workers, policy, weight_sync_schemes=schemes, **common)
     return Collector(env_fn, policy, **common)
 

@@ -22,6 +22,7 @@ Every rank builds the same modules, losses and a sharded :class:`~tvirl.data.sam
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from datetime import timedelta
@@ -88,14 +89,16 @@ def loss_state_buffers(loss: nn.Module, networks) -> list[torch.Tensor]:
 
 
 class LossForward(nn.Module):
-    """``loss(batch)`` as ``(total, losses)``, the form DDP can wrap (see the module docstring)."""
+    """The run's losses by name; ``forward(batch, name)`` is ``losses[name](batch)`` as
+    ``(total, losses)``, the form DDP can wrap (see the module docstring). One module for every
+    phase: two DDP wrappers over shared parameters would both hook their gradients."""
 
-    def __init__(self, loss: nn.Module) -> None:
+    def __init__(self, losses: dict[str, nn.Module]) -> None:
         super().__init__()
-        self.loss = loss
+        self.losses = nn.ModuleDict(losses)
 
-    def forward(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
-        losses = self.loss(batch)
+    def forward(self, batch: TensorDictBase, name: str) -> tuple[torch.Tensor, TensorDictBase]:
+        losses = self.losses[name](batch)
         total = sum(v for k, v in losses.items() if k.startswith("loss_"))
         return total, losses.detach()
 
@@ -114,7 +117,7 @@ class DistributedTVITrainer(TVITrainer):
     def __init__(self, *args, world: World, seed: int, mask_key=("collector", "mask"), **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.world, self.seed, self.mask_key = world, seed, mask_key
-        self._wrapped: tuple[nn.Module, DistributedDataParallel] | None = None
+        self._wrapped: DistributedDataParallel | None = None
         torch.manual_seed(sampling_seed(seed, world.rank))
 
     # ------------------------------------------------------------------ collectives
@@ -130,28 +133,28 @@ class DistributedTVITrainer(TVITrainer):
         return self._stopped(f"rank {self.world.rank} lost contact with the other ranks (one died or was "
                              f"killed: {str(err).splitlines()[0] if str(err) else type(err).__name__})")
 
-    def _ddp(self, loss_module: nn.Module) -> DistributedDataParallel:
-        """The DDP wrapper of ``loss_module`` (one at a time: a phase change drops the old one
-        and its gradient hooks). ``static_graph``: every step of a phase uses the same parameters,
-        and pretraining leaves some without a gradient (q's termination head), which a static
-        graph handles without searching the autograd graph every step. No buffer broadcast before
-        each forward: the networks' buffers never change in training and the loss's state is
-        merged after every step."""
-        if self._wrapped is None or self._wrapped[0] is not loss_module:
-            self._wrapped = None
+    def _ddp(self) -> DistributedDataParallel:
+        """The DDP wrapper of the losses, built at the first step. ``find_unused_parameters``
+        when there is a pretraining loss: it leaves q's termination head and η without a
+        gradient. No buffer broadcast before each forward: the networks' buffers never change in
+        training and the loss's state is merged after every step."""
+        if self._wrapped is None:
+            losses = {"pretrain": self.pretrain_loss, "joint": self.joint_loss}
+            losses = {k: v for k, v in losses.items() if v is not None}
             device_ids = [self.world.device.index] if self.world.device.type == "cuda" else None
-            self._wrapped = (loss_module, DistributedDataParallel(LossForward(loss_module), device_ids=device_ids,
-                                                                  static_graph=True,
-                                                                  forward_sync_buffers=False))
-        return self._wrapped[1]
+            self._wrapped = DistributedDataParallel(LossForward(losses), device_ids=device_ids,
+                                                    find_unused_parameters=len(losses) > 1,
+                                                    forward_sync_buffers=False)
+        return self._wrapped
 
     # ------------------------------------------------------------------ one update
     def step(self, loss_module, batch: TensorDictBase) -> dict[str, float]:
         world = self.world
         count = batch.get(self.mask_key).sum().float().cpu()
-        ddp, error, total, losses = self._ddp(loss_module), None, None, None
+        name = "pretrain" if loss_module is self.pretrain_loss else "joint"
+        error, total, losses = None, None, None
         try:
-            total, losses = self._forward(ddp, batch)
+            total, losses = self._forward(functools.partial(self._ddp(), name=name), batch)
             self._total(losses)  # raises on a NaN/inf term
         except NonFiniteLossError as err:
             error = str(err)
