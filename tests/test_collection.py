@@ -24,8 +24,8 @@ from hier_ddpg_utils import check_config  # noqa: E402
 STEPS = 10  # episode length of the smoke envs
 
 
-def env_fn():
-    return RobosuiteEnv("Lift", max_steps=STEPS, seed=0)
+# a partial of a library class: Ray workers unpickle it without this test module
+env_fn = functools.partial(RobosuiteEnv, "Lift", max_steps=STEPS, seed=0)
 
 
 def policy() -> TensorDictModule:
@@ -58,7 +58,8 @@ def test_two_local_workers_collect_one_row_each() -> None:
 
 def test_a_local_ray_cluster_collects_and_a_killed_worker_stops_it_with_a_message() -> None:
     ray = pytest.importorskip("ray", reason='the ray extra is not installed (pip install -e ".[ray]")')
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})  # workers import this checkout
     try:
         collector = make_collector(env_fn, policy(), frames_per_batch=4 * STEPS, total_frames=8 * STEPS,
                                    num_workers=2, backend="ray")

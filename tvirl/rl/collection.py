@@ -92,8 +92,8 @@ def _worker_failures() -> tuple[type[BaseException], ...]:
 
 
 def batches(collector: BaseCollector, num_workers: int) -> Iterator[TensorDictBase]:
-    """The collector's batches as ``[workers, steps]``; a dead worker raises
-    :class:`CollectorWorkerError`."""
+    """The collector's batches as ``[workers, steps]``, trajectory ids unique across the rows
+    (``id · workers + row``); a dead worker raises :class:`CollectorWorkerError`."""
     failures = _worker_failures()
     iterator = iter(collector)
     while True:
@@ -104,4 +104,9 @@ def batches(collector: BaseCollector, num_workers: int) -> Iterator[TensorDictBa
         except failures as err:
             first = str(err).strip().splitlines()[0] if str(err).strip() else ""
             raise CollectorWorkerError(f"a collector worker died ({type(err).__name__}: {first[:300]})") from err
-        yield data.reshape(num_workers, -1)
+        data = data.reshape(num_workers, -1)
+        # a remote Collector numbers its trajectories from 0 on its own: make them unique per row
+        traj = data.get(("collector", "traj_ids"))
+        rows = torch.arange(num_workers, device=traj.device).view(-1, *([1] * (traj.ndim - 1)))
+        data.set(("collector", "traj_ids"), traj * num_workers + rows)
+        yield data
