@@ -176,12 +176,13 @@ class NoiseMatchedTrainer(TVITrainer):
     def step(self, loss_module, shards) -> dict[str, float]:
         counts = [b.get(("collector", "mask")).sum().float() for b in shards]
         total_count = sum(counts)
+        everything = loss_state_buffers(loss_module, self.modules.values(), floating=False)
+        state = [b.clone() for b in everything]  # every rank starts from the same state
         buffers = loss_state_buffers(loss_module, self.modules.values())
-        state = [b.clone() for b in buffers]
         merged = [torch.zeros_like(b) for b in buffers]
         total, values = 0.0, {}
         for rank, (batch, count) in enumerate(zip(shards, counts)):
-            for b, s in zip(buffers, state):
+            for b, s in zip(everything, state):
                 b.copy_(s)
             torch.set_rng_state(self.rng[rank])
             losses = self._forward(loss_module, batch)

@@ -38,7 +38,8 @@ def test_shards_are_disjoint_parts_of_the_same_global_batches(data_root: Path) -
     assert len(shards[0]) == len(shards[1]) == full + (rest >= 2)
     for _ in range(2):  # two epochs: new permutations, the same on every rank
         for batch, *parts in zip(whole, *shards):
-            assert [p.shape[0] for p in parts] == [3, 2]
+            rows = batch.shape[0]  # 5, and 4 in the last batch (79 windows)
+            assert [p.shape[0] for p in parts] == [(rows + 1) // 2, rows // 2]
             obs = batch.get("observation")[:, 0]
             got = torch.cat([p.get("observation")[:, 0] for p in parts])
             torch.testing.assert_close(got, obs)  # rank 0 the first rows, rank 1 the rest: disjoint, complete

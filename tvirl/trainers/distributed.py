@@ -81,11 +81,12 @@ def sampling_seed(seed: int, rank: int) -> int:
     return seed + 100_003 * (rank + 1)
 
 
-def loss_state_buffers(loss: nn.Module, networks) -> list[torch.Tensor]:
-    """Floating buffers of ``loss``'s own submodules (its state, e.g. a running baseline), the
-    ``networks`` left out."""
+def loss_state_buffers(loss: nn.Module, networks, floating: bool = True) -> list[torch.Tensor]:
+    """Buffers of ``loss``'s own submodules (its state, e.g. a running baseline), the
+    ``networks`` left out; the floating-point ones (those merged across ranks) by default."""
     skip = {id(m) for m in networks}
-    return [b for child in loss.children() if id(child) not in skip for b in child.buffers() if b.is_floating_point()]
+    return [b for child in loss.children() if id(child) not in skip for b in child.buffers()
+            if b.is_floating_point() or not floating]
 
 
 class LossForward(nn.Module):
@@ -136,7 +137,8 @@ class DistributedTVITrainer(TVITrainer):
     def _ddp(self) -> DistributedDataParallel:
         """The DDP wrapper of the losses, built at the first step. ``find_unused_parameters``
         when there is a pretraining loss: it leaves q's termination head and η without a
-        gradient. No buffer broadcast before each forward: the networks' buffers never change in
+        gradient, which must stay ``None`` (not a reduced zero: Adam would count a step for it).
+        No buffer broadcast before each forward: the networks' buffers never change in
         training and the loss's state is merged after every step."""
         if self._wrapped is None:
             losses = {"pretrain": self.pretrain_loss, "joint": self.joint_loss}
@@ -144,6 +146,7 @@ class DistributedTVITrainer(TVITrainer):
             device_ids = [self.world.device.index] if self.world.device.type == "cuda" else None
             self._wrapped = DistributedDataParallel(LossForward(losses), device_ids=device_ids,
                                                     find_unused_parameters=len(losses) > 1,
+                                                    skip_all_reduce_unused_params=len(losses) > 1,
                                                     forward_sync_buffers=False)
         return self._wrapped
 
