@@ -67,7 +67,7 @@ def test_recipe_under_torchrun_then_resumed_on_one_process(data_root: Path, tmp_
     done = subprocess.run(cmd, capture_output=True, text=True, env=env(), timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("rank 0 of 2") == 1 and done.stdout.count("rank 1 of 2") == 1
-    assert done.stdout.count("results in") == 1  # rank 0 alone evaluates
+    assert done.stdout.count("held-out metrics") == 1  # rank 0 alone evaluates
     state = load_checkpoint(run_dir)
     assert state["progress"] == {"epoch": 1, "update": 3}
     assert state["distributed"]["world_size"] == 2 and len(state["distributed"]["rng"]) == 2

@@ -128,7 +128,8 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
     """The default recipe and every preset run train=smoke end to end, resume and re-evaluate."""
     run_dir = tmp_path / "run"
     cmd = [sys.executable, str(RECIPES / "tvi_offline.py"), "train=smoke", f"run_dir={run_dir}",
-           "data.params.num_trajectories=200", "data.name=smoke", *([f"preset={preset}"] if preset else [])]
+           "data.params.num_trajectories=200", "data.name=smoke", *([f"preset={preset}"] if preset else []),
+           "train.max_minutes=10"]
     env = {**os.environ, "OMP_NUM_THREADS": "2"}
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -136,11 +137,20 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
     assert metrics["split"] == "test" and metrics["num_trajectories"] == 20
     for key in ("reconstruction_mse", "boundary_f1", "nmi", "ari", "mean_option_length"):
         assert key in metrics and metrics[key] == metrics[key]  # present and not NaN
-    assert 10 <= metrics["mean_option_length"] <= 26  # the option-length bounds hold
+    bounds = load_checkpoint(run_dir)["config"]["model"]["option_lengths"]  # derived from the data (or a preset)
+    assert bounds["min"] <= metrics["mean_option_length"] <= bounds["max"]  # the option-length bounds hold
     by_tolerance = metrics["boundary_f1_by_tolerance"]
     assert by_tolerance["2"] == metrics["boundary_f1"] and by_tolerance["8"] >= by_tolerance["1"]
     for png in ("option_embedding.png", "reconstructions.png"):
         assert (run_dir / png).read_bytes()[:4] == b"\x89PNG"
+    # the first-run output: where it writes, the data, the tools to look closer, the table, the files
+    out = done.stdout
+    assert f"run directory: {run_dir.resolve()}" in out and "trajectories 200  (train 180, test 20)" in out
+    assert "tvirl-data summary smoke" in out and "tvirl-data plot smoke --episode 0" in out
+    table = out.split("held-out metrics (test split")[1]
+    assert f"boundary_f1 {metrics['boundary_f1']:.4g}".replace(" ", "") in table.replace(" ", "")
+    assert all(f"  {run_dir / name}" in out for name in ("reconstructions.png", "metrics.json", "checkpoint.pt"))
+    assert "left=" in done.stderr and "loss_" in done.stderr  # the progress bar: loss terms, time left in the budget
     again = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert again.returncode != 0 and "pass resume=true" in again.stderr
     resumed = subprocess.run(cmd + ["resume=true"], capture_output=True, text=True, env=env, timeout=600)
@@ -169,3 +179,18 @@ def test_exact_dp_without_a_finite_path_stops_and_keeps_the_checkpoint(data_root
     with pytest.raises(NonFiniteLossError, match=r"option DP of row 0 .* breaks at step .*epoch 1, update 2.*checkpoint.pt"):
         trainer.fit()
     assert trainer.checkpoint_path.read_bytes() == saved
+
+
+SHARED_CMU = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "cmu_subject01"
+
+
+@pytest.mark.skipif(not SHARED_CMU.is_dir(), reason="shared CMU data absent")
+def test_recipe_without_held_out_data_names_clip_frames(data_root: Path, tmp_path: Path) -> None:
+    """The shared 200-frame take is too short to clip automatically: the recipe stops before
+    training, naming the setting that helps."""
+    cmd = [sys.executable, str(RECIPES / "tvi_offline.py"), "data=mocap", f"data.path={SHARED_CMU}",
+           f"run_dir={tmp_path / 'run'}", "train=smoke"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode != 0 and "(1 in all)" in done.stderr
+    assert "data.params.clip_frames=N" in done.stderr and "data.split.test_fraction" in done.stderr
+    assert "mocap-cmu_subject01-" in done.stdout and not (tmp_path / "run" / "checkpoint.pt").exists()
