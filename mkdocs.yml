@@ -26,6 +26,7 @@ nav:
       - Learning skills offline: tvi_offline.md
       - Hierarchical DDPG: hier_ddpg.md
       - Environments and experts: envs.md
+      - Beyond one machine (torchrun, Ray): distributed.md
   - Method (in depth): method.md
   - Evaluation: evaluation.md
   - Results: results.md
