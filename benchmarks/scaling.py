@@ -118,6 +118,7 @@ def worker(args) -> None:
             torch.distributed.all_reduce(total)
         out.update(timesteps_per_s=float(total) / seconds, updates=timed, seconds=seconds)
     if world is not None:
+        trainer.close()
         torch.distributed.destroy_process_group()
     if rank0:
         Path(args.out).write_text(json.dumps(out))

@@ -78,6 +78,7 @@ def main(cfg: DictConfig) -> None:
         trained = {"train_minutes": (time.monotonic() - started) / 60, "updates": trainer.update}
         print(f"trained {trainer.epoch} epochs, {trainer.update} updates; checkpoint {trainer.checkpoint_path}")
         if world is not None:  # rank 0 alone evaluates
+            trainer.close()
             torch.distributed.destroy_process_group()
             if not world.is_main:
                 return

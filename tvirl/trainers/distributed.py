@@ -23,6 +23,7 @@ Every rank builds the same modules, losses and a sharded :class:`~tvirl.data.sam
 from __future__ import annotations
 
 import functools
+import gc
 import os
 from dataclasses import dataclass
 from datetime import timedelta
@@ -120,6 +121,12 @@ class DistributedTVITrainer(TVITrainer):
         self.world, self.seed, self.mask_key = world, seed, mask_key
         self._wrapped: DistributedDataParallel | None = None
         torch.manual_seed(sampling_seed(seed, world.rank))
+
+    def close(self) -> None:
+        """Drop the DDP wrapper (its reducer holds the process group): call before
+        ``destroy_process_group``, or its teardown at exit can wait on a peer forever."""
+        self._wrapped = None
+        gc.collect()
 
     # ------------------------------------------------------------------ collectives
     def _all_reduce(self, values: torch.Tensor) -> torch.Tensor:
