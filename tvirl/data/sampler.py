@@ -72,7 +72,7 @@ class TrajectoryBatcher:
         shard: int = 0,
     ) -> None:
         if not 0 <= shard < num_shards:
-            raise ValueError(f"shard must be in [0, num_shards={num_shards}), got {shard}")
+            raise ValueError(f"shard {shard} is not one of the {num_shards} shards (0 to {num_shards - 1})")
         if batch_size < num_shards:
             raise ValueError(f"batch_size {batch_size} is smaller than num_shards {num_shards}: "
                              "every rank needs at least one trajectory per batch")
