@@ -50,7 +50,7 @@ def make_tvi_modules(
     """Build (q, π, η) from ``config``: q and η share ``config.option_lengths``.
 
     ``estimator="exact"``: q is the :class:`SegmentalPosterior` and π its option model (a
-    :class:`PrimitiveMixture` by default, or a :class:`SegmentDecoder`)
+    :class:`SegmentDecoder` by default, or a :class:`PrimitiveMixture`)
     (see :func:`make_segmental_modules`). ``"reinforce"``: the paper's networks, π's option
     phase (``config.low_level_phase``) divided by the upper length bound.
 

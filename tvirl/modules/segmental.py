@@ -222,10 +222,10 @@ class SegmentalPosterior(TensorDictModuleBase):
     """q and π of the segmental model, scored together: every candidate option's score, and the
     exact posterior over segmentations they define.
 
-    Two option models: π a :class:`PrimitiveMixture` (the default), whose every candidate's
-    evidence is exact (types and parameters summed out, no encoder); or π a
-    :class:`SegmentDecoder` with an amortised span encoder q(z | option), each candidate scored
-    by its ELBO with z sampled from q.
+    Two option models: π a :class:`SegmentDecoder` with an amortised span encoder q(z | option),
+    each candidate scored by its ELBO with z sampled from q (the default); or π a
+    :class:`PrimitiveMixture` (``preset=primitives``), whose every candidate's evidence is exact
+    (types and parameters summed out, no encoder).
 
     Writes (forward): ``option_b_key`` (the MAP option starts, Viterbi), ``option_z_key`` (each
     MAP option's code, held within it), ``("option", "b_prob")`` (the posterior marginal of
@@ -379,7 +379,7 @@ def segment_rollout(decoder: OptionDecoder, start: torch.Tensor, option_b: torch
 
 def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -> tuple[SegmentalPosterior, HighLevelPolicy]:
     """Build the exact estimator's model from its config: the segmental posterior (π's option
-    model — primitives by default, or a span encoder with a segment decoder — scored together) and
+    model — a span encoder with a segment decoder by default, or primitives — scored together) and
     η (which also reads the option's age and clones the MAP options' codes).
 
     ``config.action_rms`` (the training actions' RMS std over dims) sets π's initial action scale
