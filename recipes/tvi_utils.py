@@ -94,13 +94,23 @@ def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
     return max(int(cfg.train.joint_epochs), math.ceil(int(cfg.train.get("min_updates") or 0) / max(per_epoch, 1)))
 
 
-def type_mixing_schedule(cfg: DictConfig, posterior, epochs: int) -> list:
-    """The primitives' type mixing ε: ``loss.type_mixing`` annealed linearly to 0 over the first
-    ``loss.type_mixing_until`` of the joint epochs (nothing for the amortised option model)."""
-    if not isinstance(posterior.decoder, PrimitiveMixture) or not cfg.loss.get("type_mixing"):
-        return []
-    span = max(1, round(float(cfg.loss.type_mixing_until) * epochs))
-    return [SetCoefficient(posterior.decoder, "type_mixing", LinearSchedule(float(cfg.loss.type_mixing), 0.0, span))]
+def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> list:
+    """The exact estimator's annealing, both linear over a fraction of the joint epochs: the
+    temperature ``loss.temperature`` → 1 over ``loss.temperature_until`` (deterministic annealing
+    of the posterior over segmentations), and, with primitives, the type mixing ε
+    ``loss.type_mixing`` → 0 over ``loss.type_mixing_until``."""
+    def span(fraction) -> int:
+        return max(1, round(float(fraction) * epochs))
+
+    schedules = []
+    if float(cfg.loss.get("temperature") or 1.0) != 1.0:
+        schedules.append(SetCoefficient(joint, "temperature", LinearSchedule(
+            float(cfg.loss.temperature), 1.0, span(cfg.loss.temperature_until))))
+    decoder = joint.posterior.decoder
+    if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_mixing"):
+        schedules.append(SetCoefficient(decoder, "type_mixing", LinearSchedule(
+            float(cfg.loss.type_mixing), 0.0, span(cfg.loss.type_mixing_until))))
+    return schedules
 
 
 def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device,
@@ -112,7 +122,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
     q, pi, eta = (m.to(device) for m in make_tvi_modules(model))
     exact = model.estimator == "exact"
     if exact:
-        pretrain, joint = None, SegmentalTVILoss(q, eta)
+        pretrain, joint = None, SegmentalTVILoss(q, eta, temperature=float(cfg.loss.get("temperature") or 1.0))
     else:
         pretrain, joint = make_losses(cfg, q, pi, eta)
     shards = {} if world is None else {"num_shards": world.size, "shard": world.rank}
@@ -128,7 +138,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         joint_epochs=joint_epochs(cfg, batcher),
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
-        schedules=type_mixing_schedule(cfg, q, joint_epochs(cfg, batcher)) if exact else [
+        schedules=exact_schedules(cfg, joint, joint_epochs(cfg, batcher)) if exact else [
             SetCoefficient(q, "epsilon", EpsilonSchedule(cfg.exploration.start, cfg.exploration.end,
                                                          cfg.exploration.epochs)),
             SetCoefficient(joint, "option_weight", WarmupSchedule(*cfg.loss.option_weight,

@@ -156,3 +156,45 @@ def test_type_mixing_shares_the_gradient_among_the_types_and_keeps_the_value():
     mix.eval()
     _, eval_grad = type_logit_gradient(0.5)
     torch.testing.assert_close(eval_grad, exact_grad)  # evaluation is never mixed
+
+
+def test_per_dim_units_score_each_dim_in_its_own_unit_and_play_back_in_the_data_s():
+    """With units u, a = u ⊙ a′ where a′ follows the unit-free mixture: the evidence is the
+    Gaussian with mean u ⊙ Ψc and covariance U (σ²I + ΨAAᵀΨᵀ) U, and playback is u ⊙ the
+    unit-free path."""
+    unit = torch.tensor([0.5, 2.0, 1.0], dtype=torch.float64)
+    mix, plain = make_mixture(action_unit=unit.tolist()), make_mixture()
+    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
+    start = torch.randn(2, 9, 3, dtype=torch.float64)
+    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
+    sigma2 = float(mix.scale.detach()) ** 2
+    log_type = torch.log_softmax(mix.type_logits, 0)
+    b, i, length = 1, 2, 5
+    psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
+    scale = torch.diag(unit.repeat(length))
+    means = mix.mean(start[b, i]).view(3, 4, 3)
+    terms = []
+    for k in range(3):
+        A = mix.spans[k].reshape(4 * 3, 2)
+        cov = scale @ (sigma2 * torch.eye(3 * length, dtype=torch.float64) + psi @ A @ A.T @ psi.T) @ scale
+        terms.append(log_type[k] + MultivariateNormal(scale @ psi @ means[k].reshape(-1), cov).log_prob(
+            action[b, i : i + length].reshape(-1)))
+    assert torch.allclose(parts["evidence"][b, i, length - 3], torch.logsumexp(torch.stack(terms), 0), atol=1e-6)
+    code = parts["code"][b, i, length - 3]
+    torch.testing.assert_close(mix(code, start[b, i]), plain(code, start[b, i]) * unit)
+    with pytest.raises(ValueError, match="3 positive entries"):
+        make_mixture(action_unit=[1.0, 0.0, 1.0])
+
+
+def test_per_dim_units_come_from_the_data_s_std_with_a_floor():
+    config = TVIModelConfig(2, 3, action_rms=0.1, action_std=(0.2, 0.001, 0.05), action_units="per_dim")
+    rms = math.sqrt((0.04 + 0.001**2 + 0.0025) / 3)
+    assert config.action_unit() == pytest.approx((0.2 / rms, 0.1, 0.05 / rms))  # the near-constant dim floored
+    assert TVIModelConfig(2, 3, action_rms=0.1, action_std=(0.2, 0.001, 0.05)).action_unit() == (1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="per_dim needs action_std"):
+        TVIModelConfig(2, 3, action_rms=0.1, action_units="per_dim")
+    with pytest.raises(ValueError, match="action_std has 2 entries"):
+        TVIModelConfig(2, 3, action_rms=0.1, action_std=(0.1, 0.2))
+    posterior = make_tvi_modules(TVIModelConfig(2, 3, action_rms=0.1, action_std=(0.2, 0.001, 0.05),
+                                                action_units="per_dim", segment_model="amortised"))[0]
+    torch.testing.assert_close(posterior.decoder.unit, torch.tensor(config.action_unit(), dtype=torch.float32))

@@ -72,16 +72,21 @@ def test_span_encoder_candidate_equals_its_features_by_hand():
                                    atol=1e-5, rtol=1e-4)
 
 
-def test_candidate_score_is_the_options_elbo():
+@pytest.mark.parametrize("units", ["shared", "per_dim"])
+def test_candidate_score_is_the_options_elbo(units: str):
+    """Each action dim is Normal(mean, σ · its unit): one σ for all dims with ``shared``, σ times
+    the dim's std / RMS with ``per_dim`` (the decoder's mean is in the data's units either way)."""
     torch.manual_seed(1)
-    posterior, _ = tiny_model(kl_weight=0.5, option_cost=2.0)
+    posterior, _ = tiny_model(kl_weight=0.5, option_cost=2.0, action_std=(0.3, 0.05), action_units=units)
     batch = batch_of(torch.randn(1, 13, 2).cumsum(1) * 0.1, [12])
     parts = posterior.segment_scores(batch, sample=False)
     i, l = 4, 2
     L = 3 + l
     z = parts["z"][0, i, l]
     mean = posterior.decoder(z, batch.get(C.OBSERVATION)[0, i])[:L]
-    sigma = posterior.decoder.scale
+    unit = torch.tensor([1.0, 1.0]) if units == "shared" else torch.tensor([0.3, 0.05]) / math.sqrt((0.09 + 0.0025) / 2)
+    torch.testing.assert_close(posterior.decoder.unit, unit)
+    sigma = posterior.decoder.scale * unit
     ll = torch.distributions.Normal(mean, sigma).log_prob(batch.get(C.ACTION)[0, i : i + L]).sum()
     loc, scale = parts["loc"], parts["scale"]
     kl = torch.distributions.kl_divergence(torch.distributions.Normal(loc[0, i, l], scale[0, i, l]),
@@ -234,3 +239,41 @@ def test_fit_features_reach_the_span_encoder():
     out = SegmentalTVILoss(posterior, eta)(batch)
     out["loss_segmental"].backward()
     assert posterior.encoder.project_fit.weight.grad.abs().sum() > 0
+
+
+def test_temperature_flattens_the_posterior_the_gradient_weights_candidates_by():
+    """T·log Z_T: at T = 1 the exact objective; the gradient with respect to each candidate's
+    score is its posterior marginal under score / T, which flattens (more candidates share the
+    weight, the MAP options' share falls) as T grows, and tends to the MAP path as T → 0."""
+    torch.manual_seed(0)
+    posterior, _ = tiny_model()
+    batch = batch_of(torch.randn(2, 13, 2).cumsum(1), [12, 12])
+    rows = batch.get(C.MASK).sum(-1)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        score = posterior.segment_scores(batch, sample=True)["score"]
+    for temperature in (1.0, 20.0):
+        torch.manual_seed(3)  # the same sampled z as ``score``
+        out = SegmentalTVILoss(posterior, temperature=temperature)(batch)
+        expected = temperature * log_partition(score / temperature, rows, 3).sum() / 24
+        torch.testing.assert_close(out["log_partition"], expected)
+        torch.testing.assert_close(out["loss_segmental"].detach(), -expected)
+        assert float(out["temperature"]) == temperature
+    assert float(expected) > float(log_partition(score, rows, 3).sum() / 24)  # T log Z_T >= log Z
+
+    def weights(temperature: float) -> torch.Tensor:
+        s = score.clone().requires_grad_(True)
+        (temperature * log_partition(s / temperature, rows, 3)).sum().backward()
+        return s.grad
+
+    cold, exact_w, hot = weights(0.05), weights(1.0), weights(20.0)
+    for w in (cold, exact_w, hot):  # marginals: in [0, 1], each trajectory's T steps covered once
+        assert bool((w >= -1e-6).all()) and bool((w <= 1 + 1e-5).all())
+        covered = (w * torch.arange(3, 7).float()).sum((1, 2))  # Σ P(option) · its length
+        torch.testing.assert_close(covered, rows.float(), atol=1e-3, rtol=0)
+    top = cold.flatten(1).max(-1).values
+    assert bool((top > 0.99).all())  # T → 0: the MAP path alone
+    support = lambda w: (w > 1e-3).sum().item()  # noqa: E731
+    assert support(cold) < support(exact_w) < support(hot)
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        SegmentalTVILoss(posterior, temperature=0.0)

@@ -103,6 +103,19 @@ def test_schedule_hooks_get_the_joint_epoch(data_root: Path, tmp_path: Path) -> 
     torch.testing.assert_close(resumed.joint_loss.baseline.mean, trainer.joint_loss.baseline.mean)
 
 
+def test_exact_annealing_hooks_lower_the_temperature_to_one(data_root: Path, tmp_path: Path) -> None:
+    """loss.temperature T0 → 1 linearly over loss.temperature_until of the joint epochs (here 4 of
+    them: 2 epochs to 1), set on the joint loss by the trainer's hooks; T0 = 1 adds no hook."""
+    trainer, _ = tiny_trainer(tmp_path / "anneal", "loss.temperature=5", "loss.temperature_until=0.5",
+                              "train.joint_epochs=4")
+    seen = []
+    trainer.schedules.append(lambda epoch: seen.append(trainer.joint_loss.temperature))
+    trainer.fit()
+    assert seen == [5.0, 3.0, 1.0, 1.0]
+    plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1")
+    assert plain.schedules == [] and plain.joint_loss.temperature == 1.0
+
+
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:
     trainer, _ = tiny_trainer(tmp_path / "nan", "preset=paper", "train.joint_epochs=2")
     trainer.pretrain_epochs, trainer.joint_epochs = 1, 0

@@ -17,6 +17,8 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
   option_length: null        # [min, max] option length in stored steps (default [10, 26]); auto: from the data (at
                              # most half a mean demonstration, 1/8 of that at least); a data config may set its own
   # exact estimator only (beta and the option cost are loss.kl_weight and loss.option_cost)
+  action_units: null         # shared (default): one noise scale for every action dim; per_dim: each dim scored in
+                             # units of its own training std (a gripper dim that moves 5x more no longer drowns the arm)
   segment_model: null        # amortised (default): a span encoder q(z | option) + basis decoder; primitives
                              # (preset=primitives): pi a mixture of linear-Gaussian movement primitives, every option's evidence exact
   num_primitives: null       # primitives: the number of primitive types (default 8)
@@ -35,6 +37,10 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
 loss:
   kl_weight: 1.0             # beta on KL(q(z | option) || N(0, I)): 1 pays each option's code in full
   option_cost: 0.0           # extra nats per option (exact: in every option's score; reinforce: in the return)
+  # exact estimator: deterministic annealing - the posterior over segmentations is flattened by a temperature T
+  # (the objective T log sum exp(score / T)), T annealed linearly to 1, so no segmentation is locked in early
+  temperature: 1.0           # T at the start (1: off)
+  temperature_until: 0.6     # ... reaching 1 after this fraction of the joint epochs
   # exact estimator with primitives only: every option's gradient is shared among the primitive types as
   # (1 - eps) * posterior + eps / K (the value stays exact), eps annealed linearly to 0, so no type dies early
   type_mixing: 0.5           # eps at the start (0: off)

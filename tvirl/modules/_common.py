@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import (
     ProbabilisticTensorDictModule,
@@ -74,3 +75,13 @@ class OptionNetwork(ProbabilisticTensorDictSequential):
             dist = m.get_dist(tensordict)
             out.append(dist.log_prob(tensordict.get(m.out_keys[0])))
         return out
+
+
+def action_units(unit: Sequence[float] | None, action_dim: int) -> torch.Tensor:
+    """The per-dim action units ``[action_dim]`` an option model scores actions in (1: the data's)."""
+    if unit is None:
+        return torch.ones(action_dim)
+    unit = torch.as_tensor(unit, dtype=torch.float32)
+    if unit.shape != (action_dim,) or not bool((unit > 0).all()):
+        raise ValueError(f"action_unit must hold {action_dim} positive entries, got {unit.tolist()}")
+    return unit

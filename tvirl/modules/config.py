@@ -25,6 +25,13 @@ ESTIMATORS = ("exact", "reinforce")
 # encoder q(z | option), each option scored by its ELBO; the default) or "primitives" (π a mixture
 # of linear-Gaussian movement primitives, every option's evidence exact; ``preset=primitives``).
 SEGMENT_MODELS = ("primitives", "amortised")
+# How the exact estimator's option models weigh the action dims: "shared" (one noise scale for every
+# dim, in the data's units) or "per_dim" (each dim in units of its own training std, so a dim that
+# moves 5x more, e.g. a gripper, does not drown the others).
+ACTION_UNITS = ("shared", "per_dim")
+# per_dim: a dim is never weighted more than 1 / this fraction of the RMS std (near-constant dims
+# stay noise, not signal)
+MIN_UNIT_FRACTION = 0.1
 
 
 @dataclass(frozen=True)
@@ -51,6 +58,9 @@ class TVIModelConfig:
             each type's parameter dims (None: action_dim).
         action_rms: the training actions' RMS std over dims (the data's units; required, set
             from the dataset's statistics): π's initial action scale and its floor.
+        action_std: the training actions' std per dim (set with ``action_rms``).
+        action_units: one of :data:`ACTION_UNITS`; ``per_dim`` scores each dim in units of its std
+            (:meth:`action_unit`).
         basis_degree: π's Legendre polynomials in the option's phase per action dim (None: the
             option model's own, :attr:`degree`: 10 for primitives, whose cost per option does not grow
             with it; 6 for the amortised decoder, where 8 draws
@@ -85,6 +95,8 @@ class TVIModelConfig:
     num_primitives: int = 8
     primitive_dim: int | None = None
     action_rms: float | None = None
+    action_std: tuple[float, ...] | None = None
+    action_units: str = "shared"
     basis_degree: int | None = None
     fit_features: bool = False
     kl_weight: float = 1.0
@@ -109,6 +121,16 @@ class TVIModelConfig:
             _check_positive("low_level_scale", self.low_level_scale)
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"TVIModelConfig.estimator must be one of {list(ESTIMATORS)}, got {self.estimator!r}")
+        if self.action_units not in ACTION_UNITS:
+            raise ValueError(f"TVIModelConfig.action_units must be one of {list(ACTION_UNITS)}, got {self.action_units!r}")
+        if self.action_std is not None:
+            object.__setattr__(self, "action_std", tuple(float(v) for v in self.action_std))
+            if len(self.action_std) != self.action_dim:
+                raise ValueError(f"TVIModelConfig.action_std has {len(self.action_std)} entries, action_dim is "
+                                 f"{self.action_dim}")
+        if self.action_units == "per_dim" and self.action_std is None:
+            raise ValueError("TVIModelConfig.action_units=per_dim needs action_std (the training actions' std "
+                             "per dim: model_config_from_hydra reads it from the dataset statistics)")
         if self.basis_degree is not None:
             _check_int("basis_degree", self.basis_degree, minimum=1)
         if self.segment_model not in SEGMENT_MODELS:
@@ -130,6 +152,14 @@ class TVIModelConfig:
             _check_positive("action_rms", self.action_rms)
             if self.option_lengths.max is None:
                 raise ValueError("the exact estimator needs a maximum option length (option_lengths.max)")
+
+    def action_unit(self) -> tuple[float, ...]:
+        """Each action dim's unit relative to the RMS std (all 1 with ``shared``; with ``per_dim``
+        its std / the RMS, at least :data:`MIN_UNIT_FRACTION`)."""
+        if self.action_units == "shared":
+            return (1.0,) * self.action_dim
+        rms = math.sqrt(sum(v * v for v in self.action_std) / self.action_dim)
+        return tuple(max(v / rms, MIN_UNIT_FRACTION) for v in self.action_std)
 
     @property
     def degree(self) -> int:
@@ -226,6 +256,7 @@ def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[st
     if values.get("estimator", TVIModelConfig.estimator) == "exact":
         std = dataset_metadata["train_statistics"]["action"]["std"]
         dims["action_rms"] = float(sum(v * v for v in std) / len(std)) ** 0.5
+        dims["action_std"] = tuple(float(v) for v in std)
         loss = cfg.get("loss") or {}
         values.update({k: float(loss[k]) for k in ("kl_weight", "option_cost") if loss.get(k) is not None})
     return TVIModelConfig.from_dict({**dims, **values})

@@ -30,9 +30,12 @@ which is what η clones and what :meth:`PrimitiveMixture.forward` plays back.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
+
+from tvirl.modules._common import action_units
 
 
 def legendre_values(tau: torch.Tensor, degree: int) -> torch.Tensor:
@@ -67,6 +70,8 @@ class PrimitiveMixture(nn.Module):
         degree: Legendre polynomials per action dim.
         hidden_size: the width of the start-state MLP c(s).
         init_scale: σ's initial value (the data's action RMS); ``floor``: σ's lower bound.
+        action_unit: each action dim's unit (default all 1): the evidence is that of a / unit, with
+            its Jacobian; played-back actions are in the data's units.
     """
 
     def __init__(
@@ -82,9 +87,11 @@ class PrimitiveMixture(nn.Module):
         hidden_size: int = 64,
         init_scale: float = 0.1,
         floor: float = 1e-3,
+        action_unit: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         self.action_dim, self.degree = action_dim, degree
+        self.register_buffer("unit", action_units(action_unit, action_dim), persistent=False)
         self.min_length, self.horizon = int(min_length), int(max_length)
         self.num_primitives = int(num_primitives)
         self.parameter_dim = int(parameter_dim or action_dim)
@@ -119,6 +126,7 @@ class PrimitiveMixture(nn.Module):
         lengths = torch.arange(self.min_length, self.horizon + 1, device=windows.device)
         upto = (torch.arange(self.horizon, device=windows.device) < lengths[:, None]).to(windows.dtype)
         with torch.no_grad():
+            windows = windows / self.unit
             return {
                 "energy": torch.einsum("lk,btkd->btl", upto, windows.pow(2)),
                 "projected": torch.einsum("lkj,btkd->btljd", self.basis, windows),
@@ -155,7 +163,8 @@ class PrimitiveMixture(nn.Module):
         values = (torch.arange(self.min_length, self.horizon + 1, device=spans.device) * D).to(variance.dtype)
         values = values.view(1, 1, nL, 1)
         log_evidence = -0.5 * ((residual_energy - explained).clamp_min(0.0) / variance
-                               + (values - Z) * variance.log() + logdet + values * math.log(2 * math.pi))
+                               + (values - Z) * variance.log() + logdet + values * math.log(2 * math.pi)
+                               + 2 * values / D * self.unit.log().sum())
         joint = torch.log_softmax(self.type_logits, 0) + log_evidence
         evidence = torch.logsumexp(joint, -1)
         type_log_posterior = joint - evidence.unsqueeze(-1)
@@ -183,4 +192,4 @@ class PrimitiveMixture(nn.Module):
         spans = self.spans[kind]  # [..., degree, D, Z]
         weights = means.squeeze(-3) + torch.einsum("...jdz,...z->...jd", spans, parameters)
         basis = self.basis[length - self.min_length]  # [..., horizon, degree]
-        return torch.einsum("...kj,...jd->...kd", basis, weights)
+        return torch.einsum("...kj,...jd->...kd", basis, weights) * self.unit

@@ -17,6 +17,7 @@ Viterbi path the MAP options used for evaluation, behaviour cloning of η and ro
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -28,7 +29,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type, set_exploratio
 from torchrl.modules import set_recurrent_mode
 
 from tvirl.modules import keys as K
-from tvirl.modules._common import external_in_keys
+from tvirl.modules._common import action_units, external_in_keys
 from tvirl.modules.config import TVIModelConfig
 from tvirl.modules.options import hold
 from tvirl.modules.high_level import HighLevelPolicy
@@ -66,6 +67,8 @@ class SegmentDecoder(nn.Module):
     learned, state-dependent forcing term). The action scale is one learned scalar shared by all
     dims and steps (homoscedastic): it cannot shrink on idle dims and ignore the moving ones,
     the trap of a per-step learned scale; ``floor`` keeps it above a data-set fraction.
+    ``action_unit`` (one entry per action dim, default all 1) scores each dim in its own unit:
+    the likelihood is that of a / unit, with its Jacobian, and the means are in the data's units.
     """
 
     def __init__(
@@ -79,9 +82,11 @@ class SegmentDecoder(nn.Module):
         degree: int = 6,
         init_scale: float = 0.1,
         floor: float = 1e-3,
+        action_unit: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
         self.action_dim, self.degree, self.horizon = action_dim, degree, horizon
+        self.register_buffer("unit", action_units(action_unit, action_dim), persistent=False)
         self.from_code = nn.Linear(z_dim, hidden_size)
         self.from_start = nn.Linear(state_dim, hidden_size, bias=False)  # once per start, not per candidate
         self.weights = nn.Sequential(nn.ELU(), nn.Linear(hidden_size, hidden_size), nn.ELU(),
@@ -105,7 +110,7 @@ class SegmentDecoder(nn.Module):
 
     def forward(self, z: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
         """Mean actions ``[..., horizon, action_dim]`` of options with codes z from states ``start``."""
-        return torch.einsum("kj,...jd->...kd", self.basis, self.basis_weights(z, start))
+        return torch.einsum("kj,...jd->...kd", self.basis, self.basis_weights(z, start)) * self.unit
 
     def segment_statistics(self, windows: torch.Tensor, lengths: torch.Tensor,
                            fit: bool = False) -> dict[str, torch.Tensor]:
@@ -120,6 +125,7 @@ class SegmentDecoder(nn.Module):
         """
         upto = (torch.arange(self.horizon, device=windows.device) < lengths[:, None]).to(windows.dtype)
         with torch.no_grad():
+            windows = windows / self.unit
             energy = torch.einsum("lk,btkd->btl", upto, windows.pow(2))
             projected = torch.einsum("lk,kj,btkd->btljd", upto, self.basis, windows)
             gram = torch.einsum("lk,kj,km->ljm", upto, self.basis, self.basis)
@@ -145,7 +151,8 @@ class SegmentDecoder(nn.Module):
         quadratic = (w * torch.einsum("ljm,btlmd->btljd", stats["gram"], w)).sum((-1, -2))
         sq = (stats["energy"] - 2 * cross + quadratic).clamp_min(0.0)
         scale = self.scale
-        return -0.5 * sq / scale**2 - lengths * self.action_dim * (scale.log() + 0.5 * math.log(2 * math.pi))
+        return (-0.5 * sq / scale**2 - lengths * self.action_dim * (scale.log() + 0.5 * math.log(2 * math.pi))
+                - lengths * self.unit.log().sum())
 
 
 class SpanEncoder(nn.Module):
@@ -383,7 +390,8 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
     η (which also reads the option's age and clones the MAP options' codes).
 
     ``config.action_rms`` (the training actions' RMS std over dims) sets π's initial action scale
-    and its floor (10⁻³ of it), so the likelihood has the data's units. ``key_overrides``:
+    and its floor (10⁻³ of it), so the likelihood has the data's units; ``config.action_unit()`` each
+    dim's unit relative to it (``model.action_units=per_dim``). ``key_overrides``:
     ``observation_key``, ``action_key``, ``mask_key``, ``option_b_key``, ``option_z_key`` (q and η)
     and η's own keys (``prev_action_key``, ``prev_b_key``, ``prev_z_key``, ``option_steps_key``,
     ``task_key``, ``context_key``).
@@ -401,7 +409,7 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
         decoder = PrimitiveMixture(c.state_dim, c.action_dim, min_length=lengths.min, max_length=lengths.max,
                                    num_primitives=c.num_primitives, parameter_dim=c.primitive_dim,
                                    degree=c.degree, hidden_size=c.hidden_size, init_scale=c.action_rms,
-                                   floor=1e-3 * c.action_rms)
+                                   floor=1e-3 * c.action_rms, action_unit=c.action_unit())
         code_dim = decoder.code_dim
     else:
         encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size,
@@ -409,7 +417,8 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
                               fit_degree=c.degree if c.fit_features else 0,
                               **{k: v for k, v in q_keys.items() if k in ("observation_key", "action_key", "mask_key")})
         decoder = SegmentDecoder(c.state_dim, c.action_dim, c.z_dim, lengths.max, hidden_size=c.hidden_size,
-                                 degree=c.degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms)
+                                 degree=c.degree, init_scale=c.action_rms, floor=1e-3 * c.action_rms,
+                                 action_unit=c.action_unit())
         code_dim = c.z_dim
     posterior = SegmentalPosterior(encoder, decoder, min_length=lengths.min, max_length=lengths.max,
                                    kl_weight=c.kl_weight, option_cost=c.option_cost,

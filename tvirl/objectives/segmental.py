@@ -11,6 +11,11 @@ log-likelihood with z ~ q(z | option) reparameterised, minus β KL, plus the dur
 the option cost). The gradient of log Z is the posterior-weighted gradient of the options'
 ELBOs: exact in b, no score-function variance. η, when given, is behaviour-cloned on the MAP
 segmentation (b, and each option's mean z), detached from q, as the authors' code trains it.
+
+A ``temperature`` T > 1 maximises T·log Σ_ζ exp(ELBO/T) instead (deterministic annealing, Ueda &
+Nakano 1998): the gradient is the ELBOs' gradient under the posterior flattened by T, so early
+in training every segmentation keeps a share and the option model cannot lock onto the first
+segmentation it happens to fit (docs/method.md). T = 1 is the exact objective.
 """
 
 from __future__ import annotations
@@ -41,7 +46,8 @@ class SegmentalTVILoss(LossModule):
     steps per option, the posterior's entropy proxy ``map_log_prob`` (log of the
     MAP segmentation's posterior probability, per trajectory), π's log-likelihood (with
     primitives: the options' exact evidence) and, with the amortised encoder, the KL per option of
-    the MAP segmentation, and π's action scale.
+    the MAP segmentation, and π's action scale. ``log_partition`` is the objective's value,
+    T·log Z_T, at ``temperature`` T (log Z itself at T = 1).
     """
 
     @dataclass
@@ -65,11 +71,16 @@ class SegmentalTVILoss(LossModule):
         "log_likelihood_per_step",
         "kl_per_option",
         "action_scale",
+        "temperature",
     ]
 
-    def __init__(self, posterior: SegmentalPosterior, high_level: HighLevelPolicy | None = None) -> None:
+    def __init__(self, posterior: SegmentalPosterior, high_level: HighLevelPolicy | None = None,
+                 temperature: float = 1.0) -> None:
         super().__init__()
+        if not temperature > 0:
+            raise ValueError(f"SegmentalTVILoss: temperature must be > 0 (1: the exact objective), got {temperature}")
         self.posterior, self.high_level = posterior, high_level
+        self.temperature = float(temperature)  # a schedule may lower it to 1 (SetCoefficient)
         if high_level is not None:
             self._previous = PreviousStepInputs(
                 posterior.action_key, high_level.option_b_key, high_level.option_z_key,
@@ -97,7 +108,8 @@ class SegmentalTVILoss(LossModule):
         mask = tensordict.get(self.tensor_keys.mask)
         parts = self.posterior.segment_scores(tensordict, sample=True)
         score, rows = parts["score"], parts["rows"]
-        log_z = log_partition(score, rows, self.posterior.min_length)
+        temperature = float(self.temperature)
+        log_z = temperature * log_partition(score / temperature, rows, self.posterior.min_length)
         if not bool(torch.isfinite(log_z).all()) or bool((log_z < NEG / 2).any()):
             raise FloatingPointError(f"SegmentalTVILoss: {first_bad_step(score, rows, self.posterior.min_length)}")
         n = mask.sum().clamp_min(1)
@@ -113,6 +125,7 @@ class SegmentalTVILoss(LossModule):
             "map_log_prob": (map_score - log_z.detach()).mean(),
             "log_likelihood_per_step": (self._path_sum(parts["log_likelihood"].detach(), length).sum() / n),
             "action_scale": self.posterior.decoder.scale.detach(),
+            "temperature": torch.tensor(temperature),
         }
         if "kl" in parts:  # the amortised encoder's code cost (primitives integrate z out exactly)
             out["kl_per_option"] = self._path_sum(parts["kl"].detach(), length).sum() / num_map
