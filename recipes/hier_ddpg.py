@@ -99,14 +99,6 @@ def run(cfg: DictConfig) -> None:
         updates_done = int(state.get("updates", 0))
         torch.set_rng_state(state["rng"])
         print(f"resumed {run_dir} at {frames} frames ({len(buffer)} transitions in the replay buffer)")
-    remaining = cfg.collector.total_frames - frames
-    if remaining < cfg.collector.frames_per_batch:
-        print(f"nothing left to do: {frames} of {cfg.collector.total_frames} frames done")
-        return
-    collector = make_collector(cfg, env_fn, policy, remaining)
-    collector.set_seed(cfg.seed + frames)
-    print(f"{cfg.method} on {cfg.env.task}: {cfg.collector.total_frames} frames, {cfg.collector.num_workers} "
-          f"worker(s), device {device}; model {models.info['model']}")
 
     def save() -> None:
         buffer.dumps(buffer_dir)
@@ -121,10 +113,18 @@ def run(cfg: DictConfig) -> None:
         write_results(cfg, models.info, history, metrics_path, run_dir)
         print(json.dumps(history[-1]))
 
-    if frames == 0:
+    if frames == 0:  # the initialised actor's evaluation (all of a before-RL run: collector.total_frames=0)
         if demo_buffer is not None and cfg.ddpgfd.critic_pretrain_updates:
             pretrain_critic(cfg, loss, demo_buffer, critic_optim, device)
         record({})
+    remaining = cfg.collector.total_frames - frames
+    if remaining < cfg.collector.frames_per_batch:
+        print(f"nothing left to do: {frames} of {cfg.collector.total_frames} frames done; results in {run_dir}")
+        return
+    collector = make_collector(cfg, env_fn, policy, remaining)
+    collector.set_seed(cfg.seed + frames)
+    print(f"{cfg.method} on {cfg.env.task}: {cfg.collector.total_frames} frames, {cfg.collector.num_workers} "
+          f"worker(s), device {device}; model {models.info['model']}")
     next_eval = (frames // cfg.eval.every_frames + 1) * cfg.eval.every_frames
     next_save = (frames // cfg.checkpoint_every_frames + 1) * cfg.checkpoint_every_frames
     start, start_frames, train = time.time(), frames, {}

@@ -85,8 +85,10 @@ def check_config(cfg: DictConfig) -> None:
     if fd.demos < 0 or not 0 < fd.demo_fraction <= 1 or fd.bc_weight < 0 or fd.critic_pretrain_updates < 0:
         raise ValueError(f"need ddpgfd.demos >= 0, 0 < ddpgfd.demo_fraction <= 1, ddpgfd.bc_weight >= 0 and "
                          f"ddpgfd.critic_pretrain_updates >= 0, got {dict(fd)}")
-    if cfg.collector.frames_per_batch < 1 or cfg.collector.total_frames < cfg.collector.frames_per_batch:
-        raise ValueError("collector.total_frames must be >= collector.frames_per_batch >= 1")
+    c = cfg.collector
+    if c.frames_per_batch < 1 or (c.total_frames != 0 and c.total_frames < c.frames_per_batch):
+        raise ValueError("collector.total_frames must be 0 (initialise and evaluate only: before RL) or "
+                         f">= collector.frames_per_batch >= 1, got {c.total_frames} and {c.frames_per_batch}")
     if cfg.collector.get("backend", "local") == "ray":
         require_ray()  # one line naming the extra, before anything is built
 

@@ -37,7 +37,7 @@ critic:
   hidden_size: 256
   num_layers: 2
 collector:
-  total_frames: 100000       # env-step budget
+  total_frames: 100000       # env-step budget; 0: initialise (BC, checkpoint), evaluate once, stop (before RL)
   frames_per_batch: 500
   warmup_frames: 2000        # frames collected (with the exploring policy) before the first update
   num_workers: 1             # envs; local backend: >1 is a MultiSyncCollector, one process per env
