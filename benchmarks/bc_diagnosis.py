@@ -83,14 +83,21 @@ def open_demos(cfg, path: Path, root: Path):
 
 
 class Probe:
-    """Per-step task progress read from the simulator: grip-site distance to the object, grasp,
-    object height above its start, success."""
+    """Per-step task progress read from the simulator: grip-site distance to the object (a nut's
+    handle), grasp, object height above its start, success."""
 
     def __init__(self, env) -> None:
         self.base = env.base_env
         suite = self.base.suite_env
-        self.obj = suite.cube if hasattr(suite, "cube") else suite.objects[suite.object_id]
+        if hasattr(suite, "cube"):  # Lift
+            self.obj = suite.cube
+        elif hasattr(suite, "nuts"):  # NutAssembly: the task's nut, reached at its handle
+            self.obj = suite.nuts[suite.nut_id]
+        else:  # PickPlace
+            self.obj = suite.objects[suite.object_id]
         self.body = suite.sim.model.body_name2id(self.obj.root_body)
+        handle = getattr(self.obj, "important_sites", {}).get("handle")
+        self.target = suite.sim.model.site_name2id(handle) if handle else None
         self.site = suite.sim.model.site_name2id(GRIP_SITE)
         self.suite, self.start_z = suite, None
 
@@ -99,7 +106,8 @@ class Probe:
         pos = data.body_xpos[self.body]
         if self.start_z is None:
             self.start_z = float(pos[2])
-        dist = float(np.linalg.norm(data.site_xpos[self.site] - pos))
+        target = pos if self.target is None else data.site_xpos[self.target]
+        dist = float(np.linalg.norm(data.site_xpos[self.site] - target))
         grasp = bool(self.suite._check_grasp(gripper=self.suite.robots[0].gripper, object_geoms=self.obj))
         return dist, grasp, float(pos[2]) - self.start_z, self.base.is_success()
 
