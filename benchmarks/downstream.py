@@ -118,16 +118,15 @@ def table(results: dict, tasks: list[str], methods: list[str], frames: int, inde
 
 def per_task(parser: argparse.ArgumentParser, items: list[str], flag: str, tasks: list[str], sep: str = "=",
              path: bool = True) -> dict:
-    """``TASK<sep>VALUE`` items as {task: value} (paths checked), or a parser error naming the item."""
+    """``TASK<sep>VALUE`` items as {task: value} (paths of the ``tasks`` run checked), or a parser
+    error naming the item."""
     out: dict = {}
     for item in items:
         task, _, value = item.partition(sep)
         if not value or task not in TASKS:
             parser.error(f"{flag} {item!r}: expected TASK{sep}VALUE with TASK one of {list(TASKS)}")
-        if path and not Path(value).exists():
+        if path and task in tasks and not Path(value).exists():  # other tasks' entries are ignored
             parser.error(f"{flag} {item!r}: {value} does not exist")
-        if task not in tasks:
-            parser.error(f"{flag} {item!r}: {task} is not in --tasks {tasks}")
         if path:
             out[task] = value
         else:

@@ -53,7 +53,8 @@ def test_cell_commands_carry_each_tasks_demos_checkpoint_and_overrides(benchmark
     demos.touch(), ckpt.mkdir()
     args, extra = bench.parse(["--tasks", "Lift", "PickPlaceBread", "--methods", "flat_il", "--frames", "0",
                                "--demos", f"Lift={demos}", "--demos", f"PickPlaceBread={demos}", "--checkpoint",
-                               f"PickPlaceBread={ckpt}", "--task-arg", "Lift:bc.updates=7", "--out", str(tmp_path),
+                               f"PickPlaceBread={ckpt}", "--task-arg", "Lift:bc.updates=7",
+                               "--demos", f"PickPlaceMilk={tmp_path / 'not_yet.hdf5'}", "--out", str(tmp_path),  # Milk: not run, ignored
                                "--", "eval.episodes=3"])
     bread = bench.cell_command("PickPlaceBread", "flat_il", 1, args, extra)
     assert {f"data.path={demos}", "data.name=downstream_PickPlaceBread_bread", f"checkpoint={ckpt}", "seed=1",
