@@ -154,7 +154,9 @@ def test_bad_input_fails_before_training(tvi_run: Path, tmp_path: Path):
         run_checked(ddpg_config(tmp_path / "e", "method=tvi", f"checkpoint={tvi_run}", "env.task=PickPlaceCan"))
     with pytest.raises(IncompatibleCheckpointError, match="control_freq"):
         run_checked(ddpg_config(tmp_path / "f", "method=tvi", f"checkpoint={tvi_run}", "env.control_freq=10"))
-    assert not any((tmp_path / d / "state.pt").exists() for d in "abcdef")
+    with pytest.raises(ValueError, match="must be 0 .* got 30 and 40"):  # 0 is the before-RL run, 30 < one batch
+        run_checked(ddpg_config(tmp_path / "g", "method=flat_rl", "collector.total_frames=30"))
+    assert not any((tmp_path / d / "state.pt").exists() for d in "abcdefg")
 
 
 def run_checked(cfg) -> None:
