@@ -39,6 +39,7 @@ from tvirl.rl import (
     HierarchicalActor,
     JointSpaceMap,
     PreviousStateDifference,
+    SegmentalActor,
     SequenceDDPGLoss,
     behaviour_clone,
     check_dataset,
@@ -173,7 +174,16 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             eta, pi = tvi.eta, tvi.pi
         else:
             _, pi, eta = make_tvi_modules(model, action_key=PI_DELTA)
-        actor = HierarchicalActor(eta, pi, joint_map)
+        if model.estimator == "exact":  # π is the exact estimator's option model: played closed loop
+            if cfg.method == "hrl_init":
+                raise ValueError("method=hrl_init behaviour-clones a recurrent π with z = 0; the checkpoint's π is the "
+                                 "exact estimator's option model (use method=tvi or hrl, or a preset=paper checkpoint)")
+            t = cfg.tvi_actor
+            actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,
+                                   reanchor=t.reanchor)
+            info["tvi_actor"] = OmegaConf.to_container(t, resolve=True)
+        else:
+            actor = HierarchicalActor(eta, pi, joint_map)
     else:
         objects = range(sig.robot_state_dim, sig.context_dim) if cfg.flat_actor.context == "object" else None
         actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden_size=model.hidden_size,

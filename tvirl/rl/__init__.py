@@ -25,6 +25,7 @@ from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator, saturated_fraction
 from tvirl.rl.loss import SequenceDDPGLoss
 from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
+from tvirl.rl.segmental_actor import PLAN, OptionTracker, SegmentalActor, tracking_gains
 from tvirl.rl.transforms import PreviousStateDifference
 from tvirl.rl.tvi_init import (
     EnvSignature,
@@ -36,8 +37,10 @@ from tvirl.rl.tvi_init import (
 
 __all__ = [
     "ARM_DOF", "CollectorWorkerError", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "ExpertTargets",
-    "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "PreviousStateDifference",
+    "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "OptionTracker", "PLAN",
+    "PreviousStateDifference", "SegmentalActor",
     "SequenceDDPGLoss", "TVIInit",
     "add_input_noise", "batches", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "has_expert_actions", "input_noise_scales",
     "load_tvi_init", "make_collector", "make_critic", "prepare_demo_batch", "random_windows", "require_ray", "saturated_fraction",
+    "tracking_gains",
 ]

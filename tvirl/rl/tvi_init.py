@@ -15,6 +15,7 @@ import torch
 from tvirl.checkpoint import load_tvi
 from tvirl.data.storage import DemonstrationDataset
 from tvirl.modules import HighLevelPolicy, LowLevelPolicy, TVIModelConfig
+from tvirl.modules.segmental import OptionDecoder
 from tvirl.rl.actors import PI_DELTA
 from tvirl.rl.normalization import JointSpaceMap
 
@@ -60,18 +61,27 @@ def check_dataset(dataset: DemonstrationDataset, env: EnvSignature, label: str) 
 
 @dataclass
 class TVIInit:
-    """η and π rebuilt from a checkpoint, its dataset, the units map and the model config."""
+    """η and π rebuilt from a checkpoint, its dataset, the units map and the model config.
+
+    ``pi`` is the paper's recurrent π (``model.estimator=reinforce``, run by
+    :class:`~tvirl.rl.HierarchicalActor`) or the exact estimator's option model (run by
+    :class:`~tvirl.rl.SegmentalActor`); :attr:`exact` tells which."""
 
     eta: HighLevelPolicy
-    pi: LowLevelPolicy
+    pi: LowLevelPolicy | OptionDecoder
     joint_map: JointSpaceMap
     dataset: DemonstrationDataset
     model: TVIModelConfig
     path: Path
 
+    @property
+    def exact(self) -> bool:
+        return self.model.estimator == "exact"
+
 
 def load_tvi_init(path: str | Path, env: EnvSignature, map_location: str | torch.device = "cpu") -> TVIInit:
-    """Rebuild η and π (π writing :data:`PI_DELTA`) from a TVI checkpoint checked against ``env``."""
+    """Rebuild η and π (a recurrent π writing :data:`PI_DELTA`, or the exact estimator's option
+    model) from a TVI checkpoint checked against ``env``: dims, task context, task id, dataset."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"TVI checkpoint {path} does not exist (give a run dir or its checkpoint.pt)")
@@ -80,10 +90,6 @@ def load_tvi_init(path: str | Path, env: EnvSignature, map_location: str | torch
     except ValueError as err:
         raise IncompatibleCheckpointError(str(err)) from err
     model = tvi.config
-    if model.estimator != "reinforce":
-        raise IncompatibleCheckpointError(
-            f"{path} was trained with model.estimator={model.estimator}: its π is a per-option decoder that "
-            "hier_ddpg's recurrent actors cannot run yet; train the skills with preset=paper (model.estimator=reinforce)")
     for name, want in (("state_dim", env.state_dim), ("action_dim", env.action_dim),
                        ("context_dim", env.context_dim)):
         if getattr(model, name) != want:

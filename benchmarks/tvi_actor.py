@@ -1,0 +1,175 @@
+"""Before-RL success of the exact TVI hierarchy (η → π) on the robot, per closed-loop variant.
+
+    python benchmarks/tvi_actor.py --checkpoint <TVI run> --task Lift --variants open track \\
+        --episodes 50 --eval-seeds 10000 20000 30000 --max-steps 200 --plot lift.png
+
+Loads an exact-estimator checkpoint the way ``recipes/hier_ddpg.py method=tvi`` does
+(:func:`tvirl.rl.load_tvi_init`, the recipe's env in the dataset's units) and runs
+:class:`tvirl.rl.SegmentalActor` deterministically (greedy b, mean z) in the env, one variant
+of π's closed loop at a time (``variant=arm_gain/gripper_gain[/reanchor]``, or a name of
+:data:`VARIANTS`). Per variant and block of ``--episodes`` seeded episodes (episode i of a block
+from ``eval_seed + i``; an episode ends at success or ``--max-steps``) it prints the success
+rate, the phase each episode reached (reach / grasp / lift / success, read from the simulator as
+``benchmarks/bc_diagnosis.py`` does), the gripper's first close relative to the first step the
+grip site is within 2 cm of the object, the options' median length, and the arm's tracking
+error |p_k − s_t| (rad) against the plan; then mean ± std of the success rate over the blocks.
+``--plot``: one episode's planned and observed joint paths per variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bc_diagnosis import PHASES, REACH_M, Probe, first, first_close, phase_reached, recipe_config  # noqa: E402
+from hier_ddpg_utils import env_kwargs, env_signature, make_env  # noqa: E402
+
+from tvirl.envs import RobosuiteEnv  # noqa: E402
+from tvirl.rl import PLAN, SegmentalActor, load_tvi_init  # noqa: E402
+from tvirl.rl.normalization import ARM_DOF  # noqa: E402
+from tvirl.rl.segmental_actor import TRACKING_ERROR  # noqa: E402
+
+VARIANTS = {  # name: (arm gain κ, gripper gain, re-anchor)
+    "open": (0.0, 0.0, False),       # open-loop playback of the option's increments
+    "track": (1.0, 0.0, False),      # arm commanded to the plan's next state; gripper open loop
+    "track_half": (0.5, 0.0, False),
+    "track_all": (1.0, 1.0, False),  # the gripper tracked too
+    "reanchor": (0.0, 0.0, True),    # the option's increment re-drawn from the observed state each step
+}
+
+
+def parse_variant(name: str) -> tuple[float, float, bool]:
+    if name in VARIANTS:
+        return VARIANTS[name]
+    parts = name.split("/")
+    try:
+        return float(parts[0]), float(parts[1]), len(parts) > 2 and parts[2] == "reanchor"
+    except (IndexError, ValueError):
+        raise SystemExit(f"unknown variant {name!r}: one of {sorted(VARIANTS)} or arm_gain/gripper_gain[/reanchor]")
+
+
+def episode(env, actor, seed: int, max_steps: int, scale: torch.Tensor) -> dict:
+    """One deterministic episode from ``seed``, ending at success; per-step probes and plan."""
+    env.set_seed(seed)
+    td = env.reset()
+    probe = Probe(env)
+    dist, grasp, height, success, grip, starts, errors, observed, planned = [], [], [], [], [], [], [], [], []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(max_steps):
+            td = actor(td)
+            starts.append(bool(td.get(("option", "b"))))
+            errors.append(float((td.get(TRACKING_ERROR)[:ARM_DOF] * scale[:ARM_DOF]).abs().max()))
+            observed.append(td.get("observation").clone())
+            k = int(0 if starts[-1] else td.get(("option", "steps")))
+            planned.append(td.get(("next", *PLAN))[k].clone())
+            grip.append(float(td.get("action")[-1]))
+            td = env.step(td)
+            d, g, h, s = probe()
+            dist.append(d), grasp.append(g), height.append(h), success.append(s)
+            if s:
+                break
+            td = step_mdp(td)
+    return {"dist": np.array(dist), "grasp": np.array(grasp), "height": np.array(height),
+            "success": np.array(success), "grip": np.array(grip), "starts": np.array(starts),
+            "errors": np.array(errors), "observed": torch.stack(observed), "planned": torch.stack(planned)}
+
+
+def option_lengths(starts: np.ndarray) -> list[int]:
+    idx = np.flatnonzero(starts)
+    return np.diff(np.append(idx, len(starts))).tolist()
+
+
+def block(env, actor, seed: int, episodes: int, max_steps: int, scale: torch.Tensor) -> tuple[dict, dict]:
+    phases, lags, steps, lengths, errors, shown = [], [], [], [], [], None
+    for i in range(episodes):
+        ep = episode(env, actor, seed + i, max_steps, scale)
+        shown = shown or ep
+        phases.append(phase_reached(ep))
+        reach, close = first(ep["dist"] < REACH_M), first_close(ep["grip"])
+        if reach is not None and close is not None:
+            lags.append(close - reach)
+        if ep["success"].any():
+            steps.append(len(ep["success"]))
+        lengths += option_lengths(ep["starts"])
+        errors.append(float(np.median(ep["errors"])))
+    return {"episodes": episodes, "success_rate": phases.count("success") / episodes,
+            "phases": {p: phases.count(p) for p in PHASES},
+            "median_first_close_minus_first_reach": float(np.median(lags)) if lags else None,
+            "closed_before_reaching": sum(lag < 0 for lag in lags),
+            "median_steps_to_success": float(np.median(steps)) if steps else None,
+            "median_option_length": float(np.median(lengths)),
+            "median_arm_tracking_error_rad": round(float(np.median(errors)), 4)}, shown
+
+
+def plot(shown: dict[str, dict], loc: torch.Tensor, scale: torch.Tensor, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dims = list(range(ARM_DOF)) + [ARM_DOF]
+    fig, axes = plt.subplots(len(shown), 1, figsize=(9, 2.6 * len(shown)), squeeze=False)
+    for ax, (name, ep) in zip(axes[:, 0], shown.items()):
+        obs, plan = ep["observed"] * scale + loc, ep["planned"] * scale + loc
+        for j, color in zip(dims, plt.cm.tab10.colors):
+            ax.plot(obs[:, j], color=color, lw=1.2)
+            ax.plot(plan[:, j], color=color, lw=0.8, ls="--")
+        for t in np.flatnonzero(ep["starts"]):
+            ax.axvline(t, color="0.85", lw=0.6, zorder=0)
+        ax.set_title(f"{name}: {phase_reached(ep)} (solid observed, dashed plan; grey: option starts)", fontsize=9)
+        ax.set_ylabel("joint (rad) / gripper")
+    axes[-1, 0].set_xlabel("step")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", type=Path, required=True, help="exact-estimator TVI run dir or checkpoint.pt")
+    parser.add_argument("--task", default="Lift")
+    parser.add_argument("--variants", nargs="+", default=["open", "track"])
+    parser.add_argument("--episodes", type=int, default=50, help="episodes per block")
+    parser.add_argument("--eval-seeds", type=int, nargs="+", default=[10_000], help="first seed of each block")
+    parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = recipe_config(args.task, args.max_steps)
+    base = RobosuiteEnv(**env_kwargs(cfg), seed=args.eval_seeds[0])
+    init = load_tvi_init(args.checkpoint, env_signature(base, cfg))
+    if not init.exact:
+        raise SystemExit(f"{args.checkpoint}: model.estimator={init.model.estimator}; this script runs exact checkpoints")
+    loc, scale = init.joint_map.obs_loc, init.joint_map.obs_scale
+    summary, shown = {}, {}
+    for name in args.variants:
+        arm, gripper, reanchor = parse_variant(name)
+        actor = SegmentalActor(init.eta, init.pi, init.joint_map, arm_gain=arm, gripper_gain=gripper, reanchor=reanchor)
+        env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
+        rates = []
+        for seed in args.eval_seeds:
+            out, ep = block(env, actor, seed, args.episodes, args.max_steps, scale)
+            shown.setdefault(name, ep)
+            rates.append(out["success_rate"])
+            print(json.dumps({"task": args.task, "variant": name, "eval_seed": seed, **out}), flush=True)
+        summary[name] = {"success_rate_per_block": rates, "mean": float(np.mean(rates)), "std": float(np.std(rates))}
+    print(json.dumps({"task": args.task, "checkpoint": str(args.checkpoint), "episodes_per_block": args.episodes,
+                      "max_steps": args.max_steps, "summary": summary}))
+    if args.plot:
+        plot(shown, loc, scale, args.plot, f"{args.task}: η → π, {args.checkpoint}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""The exact estimator's hierarchy (η → π) as a step-by-step env actor, closed loop.
+
+The exact TVI model's π (:class:`~tvirl.modules.segmental.SegmentDecoder`, or a
+:class:`~tvirl.modules.primitives.PrimitiveMixture`) draws a whole option at once: the state
+differences a_{i+k}, k < L, from the option's code z and its start state s_i. Played open loop,
+the increments drift (the env never realises exactly the commanded change). The actor here
+turns the option into a *planned state path* p_k = s_i + Σ_{j<k} a_{i+j} and, at phase k, sends
+
+    δ_t = (p_{k+1} − p_k) + κ ⊙ (p_k − s_t)
+
+a DMP-like attractor to the plan: κ = 0 is open-loop playback of the increments, κ = 1 commands
+the difference between the plan's next state and the *observed* one (tracking), per dimension
+(the gripper's own κ: robosuite's gripper driver only uses the command's sign, and a gripper
+closed on an object never reaches its planned value). ``reanchor=True`` instead re-draws the
+option's increments from the observed state at every step (same z, same phase).
+
+η (:class:`~tvirl.modules.HighLevelPolicy`) runs every step, as it was trained (its LSTM reads
+every state, its termination head decides b_t within the option-length bounds); its code z_t
+is used only where b_t = 1, and π is evaluated only there: the plan is carried in the
+tensordict (``PLAN``) with η's LSTM state and the option state (z_{t−1}, b_{t−1}, counter),
+written under ``"next"`` for collectors and replay buffers, as :class:`~tvirl.rl.HierarchicalActor`.
+Under ``set_recurrent_mode(True)`` the actor runs over ``[N, T]`` slices from the stored plan of
+their first step, so DDPG's actor gradient reaches π's weights and, at option starts, η's z head.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torchrl.data import Unbounded
+from torchrl.envs import TensorDictPrimer
+from torchrl.modules import recurrent_mode
+
+from tvirl.modules import HighLevelPolicy
+from tvirl.modules import keys as K
+from tvirl.modules.hierarchical import CarryOptionState
+from tvirl.modules.options import OptionLengths
+from tvirl.modules.segmental import OptionDecoder
+from tvirl.rl.actors import PI_DELTA
+from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
+
+PLAN = ("option", "plan")  # the current option's planned states p_0 … p_H ([H + 1, D], normalised units)
+TRACKING_ERROR = ("option", "tracking_error")  # p_k − s_t: how far the observed state is from the plan
+
+
+class OptionTracker(TensorDictModuleBase):
+    """π of one option, closed loop: the plan drawn at option starts, the attractor command after.
+
+    Reads the observed state, η's ``option_b``/``option_z``, the option counter and the carried
+    plan; writes the state difference ``delta_key``, the tracking error and the plan under
+    ``"next"``. ``gain``: κ per state dim (see the module doc).
+    """
+
+    def __init__(
+        self,
+        decoder: OptionDecoder,
+        gain: torch.Tensor,
+        *,
+        reanchor: bool = False,
+        observation_key: NestedKey = K.OBSERVATION,
+        option_b_key: NestedKey = K.OPTION_B,
+        option_z_key: NestedKey = K.OPTION_Z,
+        option_steps_key: NestedKey = K.OPTION_STEPS,
+        plan_key: NestedKey = PLAN,
+        delta_key: NestedKey = PI_DELTA,
+    ) -> None:
+        super().__init__()
+        self.decoder, self.reanchor = decoder, bool(reanchor)
+        self.register_buffer("gain", torch.as_tensor(gain, dtype=torch.get_default_dtype()).clone())
+        self.in_keys = [observation_key, option_b_key, option_z_key, option_steps_key, plan_key]
+        self.out_keys = [delta_key, TRACKING_ERROR, ("next", *_tuple(plan_key))]
+        self.observation_key, self.option_b_key, self.option_z_key = observation_key, option_b_key, option_z_key
+        self.option_steps_key, self.plan_key, self.delta_key = option_steps_key, plan_key, delta_key
+
+    @property
+    def horizon(self) -> int:
+        return self.decoder.horizon
+
+    def plan(self, z: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
+        """Planned states ``[..., H + 1, D]`` of options with codes z from states ``start``."""
+        increments = self.decoder(z, start)
+        return torch.cat([start.unsqueeze(-2), start.unsqueeze(-2) + increments.cumsum(-2)], -2)
+
+    def step(self, state: torch.Tensor, start: torch.Tensor, z: torch.Tensor, steps: torch.Tensor,
+             plan: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step on ``[B]`` rows: (δ_t, p_k − s_t, the plan now in force)."""
+        if bool(start.any()):
+            rows = start.nonzero().squeeze(-1)
+            fresh = plan.clone()
+            fresh[rows] = self.plan(z[rows], state[rows]).to(plan.dtype)
+            plan = fresh
+        k = torch.where(start, torch.zeros_like(steps), steps).clamp(0, self.horizon - 1).long()
+        index = k.view(-1, 1, 1).expand(-1, 1, plan.shape[-1])
+        here, ahead = plan.gather(-2, index).squeeze(-2), plan.gather(-2, index + 1).squeeze(-2)
+        increment = ahead - here
+        if self.reanchor:  # the same option's increment at phase k, redrawn from the observed state
+            redrawn = self.decoder(z, state)
+            increment = redrawn.gather(-2, index.clamp_max(self.horizon - 1)).squeeze(-2)
+        error = here - state
+        return increment + self.gain * error, error, plan
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state, start, z, steps = (tensordict.get(k) for k in self.in_keys[:4])
+        start = start.bool().reshape(steps.shape)
+        plan = tensordict.get(self.plan_key, None)
+        if plan is None:
+            plan = state.new_zeros(*state.shape[:-1], self.horizon + 1, state.shape[-1])
+        if recurrent_mode():  # [N, T]: from the plan stored at each slice's first step, carried inside
+            lead = state.shape[:-2]
+            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in (state, start, z, steps, plan)]
+            current, deltas, errors, plans = flat[4][:, 0], [], [], []
+            for t in range(flat[0].shape[1]):
+                delta, error, current = self.step(flat[0][:, t], flat[1][:, t], flat[2][:, t], flat[3][:, t], current)
+                deltas.append(delta), errors.append(error), plans.append(current)
+            delta, error, plan = (torch.stack(v, 1) for v in (deltas, errors, plans))
+            delta, error, plan = (v.reshape(*lead, *v.shape[1:]) for v in (delta, error, plan))
+        else:
+            lead = state.shape[:-1]
+            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in (state, start, z, steps, plan)]
+            delta, error, plan = self.step(*flat)
+            delta, error, plan = (v.reshape(*lead, *v.shape[1:]) for v in (delta, error, plan))
+        tensordict.set(self.delta_key, delta)
+        tensordict.set(TRACKING_ERROR, error)
+        tensordict.set(self.out_keys[2], plan)
+        return tensordict
+
+
+def tracking_gains(state_dim: int, arm: float, gripper: float) -> torch.Tensor:
+    """κ per state dim: ``arm`` for the 7 arm joints, ``gripper`` for the rest."""
+    gain = torch.full((state_dim,), float(arm))
+    gain[ARM_DOF:] = float(gripper)
+    return gain
+
+
+class SegmentalActor(TensorDictSequential):
+    """η → :class:`OptionTracker` → :class:`~tvirl.rl.normalization.DeltaToCommand` → carry.
+
+    ``eta`` must read the option's age (``read_option_steps``, as the exact estimator builds
+    it) and have π's code size; its ``prev_action`` is the realised state difference the env
+    writes (:class:`~tvirl.rl.transforms.PreviousStateDifference`). Writes the env command
+    ``action_key`` and, under ``"next"``, η's LSTM state, z_{t−1}, b_{t−1}, the counter and the plan.
+    """
+
+    def __init__(self, eta: HighLevelPolicy, decoder: OptionDecoder, joint_map: JointSpaceMap, *,
+                 arm_gain: float = 1.0, gripper_gain: float = 0.0, reanchor: bool = False,
+                 action_key: NestedKey = K.ACTION) -> None:
+        code = getattr(decoder, "code_dim", None) or decoder.from_code.in_features
+        if eta.z_dim != code:
+            raise ValueError(f"η's codes have {eta.z_dim} dims, π's option model reads {code}")
+        state_dim = joint_map.gain.shape[-1]
+        tracker = OptionTracker(decoder, tracking_gains(state_dim, arm_gain, gripper_gain), reanchor=reanchor,
+                                observation_key=eta.observation_key, option_b_key=eta.option_b_key,
+                                option_z_key=eta.option_z_key, option_steps_key=eta.option_steps_key)
+        # a_{t-1} under "next" is π's δ_t; the env overwrites it with the realised state difference
+        carry = CarryOptionState(action_key=PI_DELTA, option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
+                                 option_steps_key=eta.option_steps_key, prev_action_key=eta.core.input_keys[1],
+                                 prev_b_key=eta.prev_b_key, prev_z_key=eta.prev_z_key)
+        super().__init__(eta, tracker, DeltaToCommand(joint_map, PI_DELTA, action_key), carry)
+        self.delta_key, self.action_dim, self.state_dim = PI_DELTA, decoder.action_dim, state_dim
+
+    @property
+    def high_level(self) -> HighLevelPolicy:
+        return self.module[0]
+
+    @property
+    def tracker(self) -> OptionTracker:
+        return self.module[1]
+
+    @property
+    def option_lengths(self) -> OptionLengths:
+        return self.high_level.option_lengths
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """η's LSTM state, the option state and the plan (all reset to 0: a new option at t = 0)."""
+        eta, core = self.high_level, self.high_level.core
+        shape = (core.lstm.num_layers, core.lstm.hidden_size)
+        specs = {key: Unbounded(shape=shape) for key in core.hidden_keys}
+        specs[eta.prev_z_key] = Unbounded(shape=(eta.z_dim,))
+        specs[eta.prev_b_key] = Unbounded(shape=(), dtype=torch.bool)
+        specs[eta.option_steps_key] = Unbounded(shape=(), dtype=torch.int64)
+        specs[self.tracker.plan_key] = Unbounded(shape=(self.tracker.horizon + 1, self.state_dim))
+        return TensorDictPrimer(specs, expand_specs=True)
+
+
+def _tuple(key: NestedKey) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
