@@ -14,6 +14,11 @@ rate, the phase each episode reached (reach / grasp / lift / success, read from 
 grip site is within 2 cm of the object, the options' median length, and the arm's tracking
 error |p_k − s_t| (rad) against the plan; then mean ± std of the success rate over the blocks.
 ``--plot``: one episode's planned and observed joint paths per variant.
+
+``--oracle-demos N`` separates π from η: the first N held-out demos are replayed from their own
+seeds with q's MAP options of that demo (its option starts and codes, computed offline from the
+recorded trajectory) instead of η's choices, through the same closed loop (``--oracle-variant``);
+it also prints η's teacher-forced code error at the MAP option starts, relative to the codes' spread.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.modules import set_recurrent_mode
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -33,6 +39,13 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bc_diagnosis import PHASES, REACH_M, Probe, first, first_close, phase_reached, recipe_config  # noqa: E402
 from hier_ddpg_utils import env_kwargs, env_signature, make_env  # noqa: E402
+
+import h5py  # noqa: E402
+from tensordict import TensorDictBase  # noqa: E402
+
+from tvirl.data.readers.hdf5io import demo_names  # noqa: E402
+from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
+from tvirl.modules.hierarchical import PreviousStepInputs  # noqa: E402
 
 from tvirl.envs import RobosuiteEnv  # noqa: E402
 from tvirl.rl import PLAN, SegmentalActor, load_tvi_init  # noqa: E402
@@ -82,6 +95,59 @@ def episode(env, actor, seed: int, max_steps: int, scale: torch.Tensor) -> dict:
     return {"dist": np.array(dist), "grasp": np.array(grasp), "height": np.array(height),
             "success": np.array(success), "grip": np.array(grip), "starts": np.array(starts),
             "errors": np.array(errors), "observed": torch.stack(observed), "planned": torch.stack(planned)}
+
+
+def map_options(init, posterior, count: int) -> tuple[list[int], TensorDictBase]:
+    """The first ``count`` held-out demos (file index, batch) with q's MAP options written in."""
+    ids = init.dataset.split_ids("test")[:count]
+    batch = next(iter(TrajectoryBatcher(init.dataset, "test", 10_000, None, shuffle=False)))[: len(ids)]
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        posterior(batch)
+    return ids, batch
+
+
+def eta_code_error(eta, batch) -> dict:
+    """η teacher-forced on the demos' MAP options: its code at the MAP starts against q's, in units of
+    q's code spread (1: no better than the mean code), and how often its b agrees with the MAP starts."""
+    td = batch.clone()
+    PreviousStepInputs(option_b_key=eta.option_b_key, option_z_key=eta.option_z_key)(td)
+    mask, b, z = td.get(("collector", "mask")), td.get(eta.option_b_key).bool(), td.get(eta.option_z_key)
+    with torch.no_grad(), set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = eta(td.exclude(eta.option_b_key, eta.option_z_key))
+    starts = mask & b
+    err = (out.get(eta.z_loc_key)[starts] - z[starts]).pow(2).sum(-1).mean()
+    spread = (z[starts] - z[starts].mean(0)).pow(2).sum(-1).mean()
+    free = mask & (td.get(eta.option_steps_key) >= eta.option_lengths.min)
+    agree = (out.get(eta.option_b_key).bool() == b)[free].float().mean()
+    return {"eta_code_error_over_spread": round(float(err / spread), 3), "eta_b_agreement_free_steps": round(float(agree), 3)}
+
+
+def oracle_episode(env, tracker, joint_map, seed: int, b: torch.Tensor, z: torch.Tensor, extra: int) -> dict:
+    """A demo's seed, its MAP options played through ``tracker`` (``extra`` steps past the demo's end
+    hold the last plan's end state)."""
+    env.set_seed(seed)
+    td = env.reset()
+    probe = Probe(env)
+    dist, grasp, height, success, grip, errors = [], [], [], [], [], []
+    plan, steps = td.get("observation").new_zeros(tracker.horizon + 1, td.get("observation").shape[-1]), 0
+    with torch.no_grad():
+        for t in range(b.shape[0] + extra):
+            start = bool(b[t]) if t < b.shape[0] else False
+            code = z[min(t, b.shape[0] - 1)]
+            delta, error, plan = tracker.step(td.get("observation")[None], torch.tensor([start]), code[None],
+                                              torch.tensor([steps]), plan[None])
+            plan, steps = plan[0], 1 if start else steps + 1
+            errors.append(float((error[0, :ARM_DOF] * joint_map.obs_scale[:ARM_DOF]).abs().max()))
+            td.set("action", joint_map.delta_to_command(delta[0]))
+            grip.append(float(td.get("action")[-1]))
+            td = env.step(td)
+            d, g, h, s_ = probe()
+            dist.append(d), grasp.append(g), height.append(h), success.append(s_)
+            if s_:
+                break
+            td = step_mdp(td)
+    return {"dist": np.array(dist), "grasp": np.array(grasp), "height": np.array(height),
+            "success": np.array(success), "grip": np.array(grip), "errors": np.array(errors)}
 
 
 def option_lengths(starts: np.ndarray) -> list[int]:
@@ -135,15 +201,46 @@ def plot(shown: dict[str, dict], loc: torch.Tensor, scale: torch.Tensor, path: P
     plt.close(fig)
 
 
+def oracle(init, base, cfg, args) -> None:
+    """π alone: held-out demos from their seeds with q's MAP options (see the module doc)."""
+    from tvirl.checkpoint import load_tvi
+
+    posterior = load_tvi(init.path).q
+    ids, batch = map_options(init, posterior, args.oracle_demos)
+    path = init.dataset.metadata["request"]["path"]
+    with h5py.File(path, "r") as f:
+        seeds = [int(f["data"][name].attrs["seed"]) for name in demo_names(f, path)]
+    arm, gripper, reanchor = parse_variant(args.oracle_variant)
+    actor = SegmentalActor(init.eta, init.pi, init.joint_map, arm_gain=arm, gripper_gain=gripper, reanchor=reanchor)
+    env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
+    mask = batch.get(("collector", "mask"))
+    phases, errors, lengths = [], [], []
+    for i, episode_id in enumerate(ids):
+        n = int(mask[i].sum())
+        b, z = batch.get(init.eta.option_b_key)[i, :n], batch.get(init.eta.option_z_key)[i, :n]
+        ep = oracle_episode(env, actor.tracker, init.joint_map, seeds[episode_id], b, z, 20)
+        phases.append(phase_reached(ep))
+        errors.append(float(np.median(ep["errors"])))
+        lengths += option_lengths(b.numpy())
+    print(json.dumps({"task": args.task, "oracle": "q's MAP options of held-out demos, from their seeds",
+                      "variant": args.oracle_variant, "episodes": len(ids),
+                      "success_rate": phases.count("success") / len(ids), "phases": {p: phases.count(p) for p in PHASES},
+                      "median_map_option_length": float(np.median(lengths)),
+                      "median_arm_tracking_error_rad": round(float(np.median(errors)), 4),
+                      **eta_code_error(init.eta, batch)}), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", type=Path, required=True, help="exact-estimator TVI run dir or checkpoint.pt")
     parser.add_argument("--task", default="Lift")
-    parser.add_argument("--variants", nargs="+", default=["open", "track"])
+    parser.add_argument("--variants", nargs="*", default=["open", "track"])
     parser.add_argument("--episodes", type=int, default=50, help="episodes per block")
     parser.add_argument("--eval-seeds", type=int, nargs="+", default=[10_000], help="first seed of each block")
     parser.add_argument("--max-steps", type=int, default=200)
     parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument("--oracle-demos", type=int, default=0, help="held-out demos replayed with q's MAP options")
+    parser.add_argument("--oracle-variant", default="track")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -153,6 +250,8 @@ def main() -> None:
     if not init.exact:
         raise SystemExit(f"{args.checkpoint}: model.estimator={init.model.estimator}; this script runs exact checkpoints")
     loc, scale = init.joint_map.obs_loc, init.joint_map.obs_scale
+    if args.oracle_demos:
+        oracle(init, base, cfg, args)
     summary, shown = {}, {}
     for name in args.variants:
         arm, gripper, reanchor = parse_variant(name)

@@ -91,9 +91,11 @@ class OptionTracker(TensorDictModuleBase):
             fresh = plan.clone()
             fresh[rows] = self.plan(z[rows], state[rows]).to(plan.dtype)
             plan = fresh
-        k = torch.where(start, torch.zeros_like(steps), steps).clamp(0, self.horizon - 1).long()
+        # phase k; past the plan's end (k >= H) it holds its last state
+        k = torch.where(start, torch.zeros_like(steps), steps).clamp(0, self.horizon).long()
         index = k.view(-1, 1, 1).expand(-1, 1, plan.shape[-1])
-        here, ahead = plan.gather(-2, index).squeeze(-2), plan.gather(-2, index + 1).squeeze(-2)
+        here = plan.gather(-2, index).squeeze(-2)
+        ahead = plan.gather(-2, (index + 1).clamp_max(self.horizon)).squeeze(-2)
         increment = ahead - here
         if self.reanchor:  # the same option's increment at phase k, redrawn from the observed state
             redrawn = self.decoder(z, state)
