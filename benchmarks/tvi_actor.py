@@ -6,8 +6,7 @@
 Loads an exact-estimator checkpoint the way ``recipes/hier_ddpg.py method=tvi`` does
 (:func:`tvirl.rl.load_tvi_init`, the recipe's env in the dataset's units) and runs
 :class:`tvirl.rl.SegmentalActor` deterministically (greedy b, mean z) in the env, one variant
-of π's closed loop at a time (``variant=arm_gain/gripper_gain[/reanchor]``, or a name of
-:data:`VARIANTS`). Per variant and block of ``--episodes`` seeded episodes (episode i of a block
+of π's closed loop at a time (a name of :data:`VARIANTS`, or ``key=value,...`` of its keywords). Per variant and block of ``--episodes`` seeded episodes (episode i of a block
 from ``eval_seed + i``; an episode ends at success or ``--max-steps``) it prints the success
 rate, the phase each episode reached (reach / grasp / lift / success, read from the simulator as
 ``benchmarks/bc_diagnosis.py`` does), the gripper's first close relative to the first step the
@@ -52,23 +51,28 @@ from tvirl.rl import PLAN, SegmentalActor, load_tvi_init  # noqa: E402
 from tvirl.rl.normalization import ARM_DOF  # noqa: E402
 from tvirl.rl.segmental_actor import TRACKING_ERROR  # noqa: E402
 
-VARIANTS = {  # name: (arm gain κ, gripper gain, re-anchor)
-    "open": (0.0, 0.0, False),       # open-loop playback of the option's increments
-    "track": (1.0, 0.0, False),      # arm commanded to the plan's next state; gripper open loop
-    "track_half": (0.5, 0.0, False),
-    "track_all": (1.0, 1.0, False),  # the gripper tracked too
-    "reanchor": (0.0, 0.0, True),    # the option's increment re-drawn from the observed state each step
+VARIANTS = {  # name: SegmentalActor keywords
+    "open": {"arm_gain": 0.0},                           # open-loop playback of the option's increments
+    "track": {"arm_gain": 1.0},                          # arm commanded to the plan's next state
+    "track_half": {"arm_gain": 0.5},
+    "track_all": {"arm_gain": 1.0, "gripper_gain": 1.0},  # the gripper tracked too
+    "reanchor": {"arm_gain": 0.0, "reanchor": True},     # the option's increment re-drawn from the observed state
+    "latch": {"arm_gain": 1.0, "gripper_latch": 0.05},   # track + the gripper latched on the plan's direction
+    "replan5": {"arm_gain": 1.0, "gripper_latch": 0.05, "replan_every": 5},  # + a new option every 5 steps
 }
+KEYS = {"arm_gain": float, "gripper_gain": float, "reanchor": lambda v: v in ("1", "true"), "replan_every": int,
+        "gripper_latch": float}
 
 
-def parse_variant(name: str) -> tuple[float, float, bool]:
+def parse_variant(name: str) -> dict:
+    """A name of :data:`VARIANTS`, or ``key=value,...`` of SegmentalActor's keywords."""
     if name in VARIANTS:
         return VARIANTS[name]
-    parts = name.split("/")
     try:
-        return float(parts[0]), float(parts[1]), len(parts) > 2 and parts[2] == "reanchor"
-    except (IndexError, ValueError):
-        raise SystemExit(f"unknown variant {name!r}: one of {sorted(VARIANTS)} or arm_gain/gripper_gain[/reanchor]")
+        pairs = dict(item.split("=") for item in name.split(","))
+        return {key: KEYS[key](value) for key, value in pairs.items()}
+    except (KeyError, ValueError):
+        raise SystemExit(f"unknown variant {name!r}: one of {sorted(VARIANTS)} or key=value,... with keys {sorted(KEYS)}")
 
 
 def episode(env, actor, seed: int, max_steps: int, scale: torch.Tensor) -> dict:
@@ -122,23 +126,25 @@ def eta_code_error(eta, batch) -> dict:
     return {"eta_code_error_over_spread": round(float(err / spread), 3), "eta_b_agreement_free_steps": round(float(agree), 3)}
 
 
-def oracle_episode(env, tracker, joint_map, seed: int, b: torch.Tensor, z: torch.Tensor, extra: int) -> dict:
-    """A demo's seed, its MAP options played through ``tracker`` (``extra`` steps past the demo's end
-    hold the last plan's end state)."""
+def oracle_episode(env, actor: SegmentalActor, joint_map, seed: int, b: torch.Tensor, z: torch.Tensor,
+                   extra: int) -> dict:
+    """A demo's seed, its MAP options (``b``, ``z``) played through the actor's π and closed loop
+    instead of η's (``extra`` steps past the demo's end hold the last plan's end state)."""
+    tracker, eta = actor.tracker, actor.high_level
     env.set_seed(seed)
-    td = env.reset()
+    td = env.reset()  # the primer's zeros: plan, counter (and gripper latch)
     probe = Probe(env)
     dist, grasp, height, success, grip, errors = [], [], [], [], [], []
-    plan, steps = td.get("observation").new_zeros(tracker.horizon + 1, td.get("observation").shape[-1]), 0
+    steps = torch.zeros((), dtype=torch.long)
     with torch.no_grad():
         for t in range(b.shape[0] + extra):
-            start = bool(b[t]) if t < b.shape[0] else False
-            code = z[min(t, b.shape[0] - 1)]
-            delta, error, plan = tracker.step(td.get("observation")[None], torch.tensor([start]), code[None],
-                                              torch.tensor([steps]), plan[None])
-            plan, steps = plan[0], 1 if start else steps + 1
-            errors.append(float((error[0, :ARM_DOF] * joint_map.obs_scale[:ARM_DOF]).abs().max()))
-            td.set("action", joint_map.delta_to_command(delta[0]))
+            start = torch.tensor(bool(b[t]) if t < b.shape[0] else False)
+            td.set(eta.option_b_key, start).set(eta.option_z_key, z[min(t, b.shape[0] - 1)])
+            td.set(eta.option_steps_key, steps)
+            td = tracker(td)
+            steps = torch.ones_like(steps) if start else steps + 1
+            errors.append(float((td.get(TRACKING_ERROR)[:ARM_DOF] * joint_map.obs_scale[:ARM_DOF]).abs().max()))
+            td.set("action", joint_map.delta_to_command(td.get(tracker.delta_key)))
             grip.append(float(td.get("action")[-1]))
             td = env.step(td)
             d, g, h, s_ = probe()
@@ -210,15 +216,14 @@ def oracle(init, base, cfg, args) -> None:
     path = init.dataset.metadata["request"]["path"]
     with h5py.File(path, "r") as f:
         seeds = [int(f["data"][name].attrs["seed"]) for name in demo_names(f, path)]
-    arm, gripper, reanchor = parse_variant(args.oracle_variant)
-    actor = SegmentalActor(init.eta, init.pi, init.joint_map, arm_gain=arm, gripper_gain=gripper, reanchor=reanchor)
+    actor = SegmentalActor(init.eta, init.pi, init.joint_map, **parse_variant(args.oracle_variant))
     env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
     mask = batch.get(("collector", "mask"))
     phases, errors, lengths = [], [], []
     for i, episode_id in enumerate(ids):
         n = int(mask[i].sum())
         b, z = batch.get(init.eta.option_b_key)[i, :n], batch.get(init.eta.option_z_key)[i, :n]
-        ep = oracle_episode(env, actor.tracker, init.joint_map, seeds[episode_id], b, z, 20)
+        ep = oracle_episode(env, actor, init.joint_map, seeds[episode_id], b, z, 20)
         phases.append(phase_reached(ep))
         errors.append(float(np.median(ep["errors"])))
         lengths += option_lengths(b.numpy())
@@ -254,8 +259,7 @@ def main() -> None:
         oracle(init, base, cfg, args)
     summary, shown = {}, {}
     for name in args.variants:
-        arm, gripper, reanchor = parse_variant(name)
-        actor = SegmentalActor(init.eta, init.pi, init.joint_map, arm_gain=arm, gripper_gain=gripper, reanchor=reanchor)
+        actor = SegmentalActor(init.eta, init.pi, init.joint_map, **parse_variant(name))
         env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
         rates = []
         for seed in args.eval_seeds:

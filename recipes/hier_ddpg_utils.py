@@ -180,7 +180,7 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                                  "exact estimator's option model (use method=tvi or hrl, or a preset=paper checkpoint)")
             t = cfg.tvi_actor
             actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,
-                                   reanchor=t.reanchor)
+                                   reanchor=t.reanchor, replan_every=t.replan_every, gripper_latch=t.gripper_latch)
             info["tvi_actor"] = OmegaConf.to_container(t, resolve=True)
         else:
             actor = HierarchicalActor(eta, pi, joint_map)

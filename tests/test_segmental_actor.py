@@ -20,7 +20,7 @@ from tvirl.envs import RobosuiteEnv, collect_demos
 from tvirl.modules import TVIModelConfig, make_tvi_modules
 from tvirl.modules.options import OptionLengths
 from tvirl.rl import PLAN, PI_DELTA, IncompatibleCheckpointError, JointSpaceMap, SegmentalActor, load_tvi_init
-from tvirl.rl.segmental_actor import TRACKING_ERROR
+from tvirl.rl.segmental_actor import TRACKING_ERROR, GripperLatch
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
@@ -121,13 +121,42 @@ def test_closed_loop_command_goes_to_zero_on_the_plan_and_pulls_back_to_it():
         assert torch.allclose(td.get(PI_DELTA), plan_step(td, 1) - plan_step(td, 0), atol=1e-6)
 
 
+def test_forced_replan_starts_an_option_every_k_steps_with_etas_code_for_the_observed_state():
+    actor = tiny_actor(replan_every=2)
+    steps = play(actor, 12, lambda td: td.get("observation") + td.get(PI_DELTA))
+    starts = torch.stack([td.get(("option", "b")) for td in steps], 1)
+    assert starts[:, ::2].all()  # min length 3 > 2: every start after the first is a forced one
+    for td in steps:
+        forced = td.get(("option", "b"))
+        assert torch.equal(td.get(("option", "z"))[forced], td.get(("eta", "z_loc"))[forced])
+
+
+def test_gripper_latch_follows_the_plans_direction_and_holds_it():
+    joint_map = JointSpaceMap.identity(state_dim=STATE, control_freq=20, max_joint_velocity=1.0)
+    latch = GripperLatch(joint_map, threshold=0.05, lookahead=2, settle=3)
+    grip = torch.tensor([0.0, 0.0, 0.2, 0.4, 0.4, 0.4, 0.4, 0.1, -0.2, -0.2])  # close, hold (blocked), open
+    plan = torch.zeros(1, grip.numel(), STATE)
+    plan[0, :, -1] = grip
+    latched, out = torch.zeros(1, 1), []
+    for k in range(grip.numel() - 1):
+        latched = latch(plan, torch.tensor([k]), latched, torch.tensor([k + 3]))
+        out.append(float(latched))
+    assert out == [1.0, 1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0]
+    # before the settle steps the latch stays open, whatever the plan
+    assert float(latch(plan, torch.tensor([1]), torch.zeros(1, 1), torch.tensor([2]))) == -1.0
+    # in the actor: the gripper's state difference commands exactly +-1 (soft-clipped)
+    actor = tiny_actor(gripper_latch=0.05)
+    for td in play(actor, 8, lambda td: td.get("observation") + td.get(PI_DELTA)):
+        assert torch.allclose(td.get(PI_DELTA)[:, -1].abs() * joint_map.gain[-1], torch.ones(3))
+
+
 def test_recurrent_mode_replays_the_step_by_step_rollout_from_its_stored_state_with_gradients():
-    actor = tiny_actor(arm_gain=0.7)
+    actor = tiny_actor(arm_gain=0.7, gripper_latch=0.05, replan_every=4)
     steps = play(actor, 14, lambda td: td.get("observation") + 0.9 * td.get(PI_DELTA), batch=2)
     record = torch.stack(steps, 1)[:, 5:13]  # a slice that starts inside an option
     inputs = record.select("observation", "prev_action", "context", "is_init", strict=False).clone()
     inputs.update(record.select(("option", "prev_z"), ("option", "prev_b"), ("option", "steps"), PLAN,
-                                "recurrent_state"))
+                                ("option", "gripper"), ("option", "episode_steps"), "recurrent_state"))
     with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
         out = actor(inputs)
     assert torch.allclose(out.get(PI_DELTA), record.get(PI_DELTA), atol=1e-5)
@@ -196,7 +225,7 @@ def test_hier_ddpg_evaluates_and_fine_tunes_the_exact_hierarchy(exact_run: Path,
     run_dir = tmp_path / "tvi_exact"
     run(ddpg_config(run_dir, "method=tvi", f"checkpoint={exact_run}"))
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert metrics["info"]["tvi_actor"] == {"arm_gain": 1.0, "gripper_gain": 0.0, "reanchor": False}
+    assert metrics["info"]["tvi_actor"]["arm_gain"] == 1.0
     assert [h["frames"] for h in metrics["history"]] == [0, 40, 80]
     assert metrics["history"][-1]["train/updates"] == 20
     assert all(torch.isfinite(torch.tensor(h["train/loss_actor"])) for h in metrics["history"][1:])

@@ -25,6 +25,8 @@ their first step, so DDPG's actor gradient reaches π's weights and, at option s
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
@@ -43,6 +45,46 @@ from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
 
 PLAN = ("option", "plan")  # the current option's planned states p_0 … p_H ([H + 1, D], normalised units)
 TRACKING_ERROR = ("option", "tracking_error")  # p_k − s_t: how far the observed state is from the plan
+GRIPPER_LATCH = ("option", "gripper")  # the gripper's latched direction (+1 close, −1 open; 0 before the first)
+EPISODE_STEPS = ("option", "episode_steps")  # steps since the episode began (the latch ignores the first ones)
+
+
+@dataclass(frozen=True)
+class GripperLatch:
+    """The gripper commanded by the *direction* of the plan, held until the plan reverses it.
+
+    robosuite's gripper driver moves the fingers at full rate for any nonzero command; a gripper
+    closed on an object stops moving, so its planned state change is ~0 and its sign noise would
+    open it. So: where the plan's gripper moves faster than ``threshold`` (env gripper units per
+    step, over the next ``lookahead`` steps) the command becomes ±1 in that direction, else it keeps
+    the last one (open at first); the first ``settle`` steps of an episode are ignored (after a
+    reset the driver moves the fingers to the middle whatever the command).
+    """
+
+    gain: torch.Tensor   # command per normalised state difference, gripper dims
+    scale: torch.Tensor  # env units per normalised unit, gripper dims
+    threshold: float
+    lookahead: int = 3
+    settle: int = 5
+
+    def __init__(self, joint_map: JointSpaceMap, threshold: float, lookahead: int = 3, settle: int = 5) -> None:
+        object.__setattr__(self, "gain", joint_map.gain[ARM_DOF:].clone())
+        object.__setattr__(self, "scale", joint_map.obs_scale[ARM_DOF:].clone())
+        object.__setattr__(self, "threshold", float(threshold))
+        object.__setattr__(self, "lookahead", int(lookahead))
+        object.__setattr__(self, "settle", int(settle))
+
+    def __call__(self, plan: torch.Tensor, k: torch.Tensor, latched: torch.Tensor,
+                 episode_steps: torch.Tensor) -> torch.Tensor:
+        """The latched direction ``[B, G]`` from the plan ``[B, H + 1, D]`` at phases ``k [B]``."""
+        horizon = plan.shape[-2] - 1
+        ahead = (k + self.lookahead).clamp_max(horizon)
+        rows = torch.arange(plan.shape[0], device=plan.device)
+        rate = (plan[rows, ahead, ARM_DOF:] - plan[rows, k, ARM_DOF:]) * self.scale.to(plan)
+        rate = rate / (ahead - k).clamp_min(1).unsqueeze(-1)
+        moving = (rate.abs() > self.threshold) & (episode_steps >= self.settle).unsqueeze(-1)
+        held = torch.where(latched == 0, -torch.ones_like(latched), latched)
+        return torch.where(moving, torch.sign(rate), held)
 
 
 class OptionTracker(TensorDictModuleBase):
@@ -59,6 +101,7 @@ class OptionTracker(TensorDictModuleBase):
         gain: torch.Tensor,
         *,
         reanchor: bool = False,
+        gripper_latch: GripperLatch | None = None,
         observation_key: NestedKey = K.OBSERVATION,
         option_b_key: NestedKey = K.OPTION_B,
         option_z_key: NestedKey = K.OPTION_Z,
@@ -67,12 +110,15 @@ class OptionTracker(TensorDictModuleBase):
         delta_key: NestedKey = PI_DELTA,
     ) -> None:
         super().__init__()
-        self.decoder, self.reanchor = decoder, bool(reanchor)
+        self.decoder, self.reanchor, self.gripper_latch = decoder, bool(reanchor), gripper_latch
         self.register_buffer("gain", torch.as_tensor(gain, dtype=torch.get_default_dtype()).clone())
         self.in_keys = [observation_key, option_b_key, option_z_key, option_steps_key, plan_key]
         self.out_keys = [delta_key, TRACKING_ERROR, ("next", *_tuple(plan_key))]
         self.observation_key, self.option_b_key, self.option_z_key = observation_key, option_b_key, option_z_key
         self.option_steps_key, self.plan_key, self.delta_key = option_steps_key, plan_key, delta_key
+        if gripper_latch is not None:
+            self.in_keys += [GRIPPER_LATCH, EPISODE_STEPS]
+            self.out_keys += [("next", *GRIPPER_LATCH), ("next", *EPISODE_STEPS)]
 
     @property
     def horizon(self) -> int:
@@ -84,8 +130,9 @@ class OptionTracker(TensorDictModuleBase):
         return torch.cat([start.unsqueeze(-2), start.unsqueeze(-2) + increments.cumsum(-2)], -2)
 
     def step(self, state: torch.Tensor, start: torch.Tensor, z: torch.Tensor, steps: torch.Tensor,
-             plan: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One step on ``[B]`` rows: (δ_t, p_k − s_t, the plan now in force)."""
+             plan: torch.Tensor, latched: torch.Tensor | None = None, episode_steps: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, ...]:
+        """One step on ``[B]`` rows: (δ_t, p_k − s_t, the plan now in force[, the gripper latch])."""
         if bool(start.any()):
             rows = start.nonzero().squeeze(-1)
             fresh = plan.clone()
@@ -101,7 +148,13 @@ class OptionTracker(TensorDictModuleBase):
             redrawn = self.decoder(z, state)
             increment = redrawn.gather(-2, index.clamp_max(self.horizon - 1)).squeeze(-2)
         error = here - state
-        return increment + self.gain * error, error, plan
+        delta = increment + self.gain * error
+        if self.gripper_latch is None:
+            return delta, error, plan
+        latch = self.gripper_latch
+        direction = latch(plan, k, latched, episode_steps)
+        delta = torch.cat([delta[..., :ARM_DOF], direction / latch.gain.to(delta)], -1)
+        return delta, error, plan, direction
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state, start, z, steps = (tensordict.get(k) for k in self.in_keys[:4])
@@ -109,23 +162,58 @@ class OptionTracker(TensorDictModuleBase):
         plan = tensordict.get(self.plan_key, None)
         if plan is None:
             plan = state.new_zeros(*state.shape[:-1], self.horizon + 1, state.shape[-1])
-        if recurrent_mode():  # [N, T]: from the plan stored at each slice's first step, carried inside
+        inputs = [state, start, z, steps, plan]
+        if self.gripper_latch is not None:
+            latched = tensordict.get(GRIPPER_LATCH, None)
+            episode_steps = tensordict.get(EPISODE_STEPS, None)
+            inputs += [state.new_zeros(*state.shape[:-1], state.shape[-1] - ARM_DOF) if latched is None else latched,
+                       torch.zeros_like(steps) if episode_steps is None else episode_steps.reshape(steps.shape)]
+        carried = {4} | ({5} if self.gripper_latch is not None else set())  # plan, latch: carried within a slice
+        if recurrent_mode():  # [N, T]: from the plan (and latch) stored at each slice's first step
             lead = state.shape[:-2]
-            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in (state, start, z, steps, plan)]
-            current, deltas, errors, plans = flat[4][:, 0], [], [], []
+            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in inputs]
+            current = {i: flat[i][:, 0] for i in carried}
+            outs = []
             for t in range(flat[0].shape[1]):
-                delta, error, current = self.step(flat[0][:, t], flat[1][:, t], flat[2][:, t], flat[3][:, t], current)
-                deltas.append(delta), errors.append(error), plans.append(current)
-            delta, error, plan = (torch.stack(v, 1) for v in (deltas, errors, plans))
-            delta, error, plan = (v.reshape(*lead, *v.shape[1:]) for v in (delta, error, plan))
+                step = [current[i] if i in carried else x[:, t] for i, x in enumerate(flat)]
+                out = self.step(*step)
+                current[4] = out[2]
+                if 5 in carried:
+                    current[5] = out[3]
+                outs.append(out)
+            outs = [torch.stack(v, 1) for v in zip(*outs)]
+            outs = [v.reshape(*lead, *v.shape[1:]) for v in outs]
         else:
             lead = state.shape[:-1]
-            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in (state, start, z, steps, plan)]
-            delta, error, plan = self.step(*flat)
-            delta, error, plan = (v.reshape(*lead, *v.shape[1:]) for v in (delta, error, plan))
-        tensordict.set(self.delta_key, delta)
-        tensordict.set(TRACKING_ERROR, error)
-        tensordict.set(self.out_keys[2], plan)
+            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in inputs]
+            outs = [v.reshape(*lead, *v.shape[1:]) for v in self.step(*flat)]
+        tensordict.set(self.delta_key, outs[0])
+        tensordict.set(TRACKING_ERROR, outs[1])
+        tensordict.set(self.out_keys[2], outs[2])
+        if self.gripper_latch is not None:
+            tensordict.set(self.out_keys[3], outs[3])
+            tensordict.set(self.out_keys[4], inputs[6] + 1)
+        return tensordict
+
+
+class ForcedReplan(TensorDictModuleBase):
+    """Starts a new option wherever the current one has lasted ``every`` steps: b_t = 1 and z_t = η's
+    mean code for the observed state (``z_loc``), whatever η's termination head chose. Shorter options
+    re-plan from the observed state and context more often (feedback through η)."""
+
+    def __init__(self, eta: HighLevelPolicy, every: int) -> None:
+        super().__init__()
+        if every < 1:
+            raise ValueError(f"replan_every must be >= 1, got {every}")
+        self.every = int(every)
+        self.in_keys = [eta.option_b_key, eta.option_z_key, eta.z_loc_key, eta.option_steps_key]
+        self.out_keys = [eta.option_b_key, eta.option_z_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        b, z, loc, steps = (tensordict.get(k) for k in self.in_keys)
+        forced = steps.reshape(b.shape) >= self.every
+        tensordict.set(self.out_keys[0], b.bool() | forced)
+        tensordict.set(self.out_keys[1], torch.where(forced.unsqueeze(-1), loc, z))
         return tensordict
 
 
@@ -147,19 +235,23 @@ class SegmentalActor(TensorDictSequential):
 
     def __init__(self, eta: HighLevelPolicy, decoder: OptionDecoder, joint_map: JointSpaceMap, *,
                  arm_gain: float = 1.0, gripper_gain: float = 0.0, reanchor: bool = False,
+                 replan_every: int | None = None, gripper_latch: float | None = None,
                  action_key: NestedKey = K.ACTION) -> None:
         code = getattr(decoder, "code_dim", None) or decoder.from_code.in_features
         if eta.z_dim != code:
             raise ValueError(f"η's codes have {eta.z_dim} dims, π's option model reads {code}")
         state_dim = joint_map.gain.shape[-1]
+        latch = None if gripper_latch is None else GripperLatch(joint_map, float(gripper_latch))
         tracker = OptionTracker(decoder, tracking_gains(state_dim, arm_gain, gripper_gain), reanchor=reanchor,
-                                observation_key=eta.observation_key, option_b_key=eta.option_b_key,
-                                option_z_key=eta.option_z_key, option_steps_key=eta.option_steps_key)
+                                gripper_latch=latch, observation_key=eta.observation_key,
+                                option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
+                                option_steps_key=eta.option_steps_key)
         # a_{t-1} under "next" is π's δ_t; the env overwrites it with the realised state difference
         carry = CarryOptionState(action_key=PI_DELTA, option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
                                  option_steps_key=eta.option_steps_key, prev_action_key=eta.core.input_keys[1],
                                  prev_b_key=eta.prev_b_key, prev_z_key=eta.prev_z_key)
-        super().__init__(eta, tracker, DeltaToCommand(joint_map, PI_DELTA, action_key), carry)
+        replan = [ForcedReplan(eta, replan_every)] if replan_every else []
+        super().__init__(eta, *replan, tracker, DeltaToCommand(joint_map, PI_DELTA, action_key), carry)
         self.delta_key, self.action_dim, self.state_dim = PI_DELTA, decoder.action_dim, state_dim
 
     @property
@@ -168,7 +260,7 @@ class SegmentalActor(TensorDictSequential):
 
     @property
     def tracker(self) -> OptionTracker:
-        return self.module[1]
+        return next(m for m in self.module if isinstance(m, OptionTracker))
 
     @property
     def option_lengths(self) -> OptionLengths:
@@ -183,6 +275,9 @@ class SegmentalActor(TensorDictSequential):
         specs[eta.prev_b_key] = Unbounded(shape=(), dtype=torch.bool)
         specs[eta.option_steps_key] = Unbounded(shape=(), dtype=torch.int64)
         specs[self.tracker.plan_key] = Unbounded(shape=(self.tracker.horizon + 1, self.state_dim))
+        if self.tracker.gripper_latch is not None:
+            specs[GRIPPER_LATCH] = Unbounded(shape=(self.state_dim - ARM_DOF,))
+            specs[EPISODE_STEPS] = Unbounded(shape=(), dtype=torch.int64)
         return TensorDictPrimer(specs, expand_specs=True)
 
 

@@ -37,6 +37,8 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
   arm_gain: 1.0              # path p_k; command delta = (p_{k+1} - p_k) + gain * (p_k - observed s): 0 = open-loop
   gripper_gain: 0.0          # increments, 1 = track the plan (docs/hier_ddpg.md, "The exact estimator's hierarchy")
   reanchor: false            # true: re-draw the option's increment from the observed state every step
+  replan_every: null         # k: a new option (eta's code for the observed state) once an option has lasted k steps
+  gripper_latch: null        # x: gripper command +-1 by the plan's direction where it moves faster than x per step
 critic:
   hidden_size: 256
   num_layers: 2
