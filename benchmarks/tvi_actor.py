@@ -48,6 +48,7 @@ from tvirl.modules.hierarchical import PreviousStepInputs  # noqa: E402
 
 from tvirl.envs import RobosuiteEnv  # noqa: E402
 from tvirl.rl import PLAN, SegmentalActor, load_tvi_init  # noqa: E402
+from tvirl.rl.high_level_refit import refit_high_level  # noqa: E402
 from tvirl.rl.normalization import ARM_DOF  # noqa: E402
 from tvirl.rl.segmental_actor import TRACKING_ERROR  # noqa: E402
 
@@ -246,6 +247,8 @@ def main() -> None:
     parser.add_argument("--plot", type=Path, default=None)
     parser.add_argument("--oracle-demos", type=int, default=0, help="held-out demos replayed with q's MAP options")
     parser.add_argument("--oracle-variant", default="track")
+    parser.add_argument("--refit-eta", type=int, default=0,
+                        help="re-fit η on q's MAP options with standardised inputs for this many updates first")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -255,6 +258,16 @@ def main() -> None:
     if not init.exact:
         raise SystemExit(f"{args.checkpoint}: model.estimator={init.model.estimator}; this script runs exact checkpoints")
     loc, scale = init.joint_map.obs_loc, init.joint_map.obs_scale
+    if args.refit_eta:
+        from tvirl.checkpoint import load_tvi
+
+        posterior = load_tvi(init.path).q
+        _, batch = map_options(init, posterior, 20)
+        before = eta_code_error(init.eta, batch)
+        losses = refit_high_level(init.eta, posterior, init.dataset, updates=args.refit_eta)
+        print(json.dumps({"refit_eta": {"updates": args.refit_eta, "loss": [round(losses[0], 3), round(losses[-1], 3)],
+                                        "held_out_before": before, "held_out_after": eta_code_error(init.eta, batch)}}),
+              flush=True)
     if args.oracle_demos:
         oracle(init, base, cfg, args)
     summary, shown = {}, {}
