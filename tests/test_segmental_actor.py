@@ -236,3 +236,28 @@ def test_hier_ddpg_evaluates_and_fine_tunes_the_exact_hierarchy(exact_run: Path,
     tuned = "actor_network_params.actor.module."
     assert not torch.equal(state[tuned + "1.decoder.weights.3.weight"], init["q"]["decoder.weights.3.weight"])
     assert not torch.equal(state[tuned + "0.module.2.module.linear.weight"], init["eta"]["module.2.module.linear.weight"])
+
+
+def test_folding_the_standardisation_into_eta_gives_the_same_outputs_on_raw_inputs():
+    from tvirl.modules.hierarchical import PreviousStepInputs
+    from tvirl.rl.high_level_refit import fold_standardisation
+
+    config = TVIModelConfig(STATE, STATE, action_rms=0.1, hidden_size=8, z_dim=4, option_lengths=OptionLengths(3, 6),
+                            context_dim=CONTEXT)
+    _, _, eta = make_tvi_modules(config)
+    T = 9
+    td = TensorDict({"observation": torch.randn(2, T, STATE) * 3 + 1, "action": torch.randn(2, T, STATE) * 0.1,
+                     "context": torch.randn(2, T, CONTEXT) * 0.02 + 0.5, ("option", "b"): torch.rand(2, T) < 0.3,
+                     ("option", "z"): torch.randn(2, T, 4)}, [2, T])
+    td = PreviousStepInputs(prev_action_key="prev_action")(td)
+    inputs = {"observation": (torch.full((STATE,), 1.0), torch.full((STATE,), 3.0)),
+              "prev_action": (torch.zeros(STATE), torch.full((STATE,), 0.1)),
+              "context": (torch.full((CONTEXT,), 0.5), torch.full((CONTEXT,), 0.02))}
+    scaled = td.clone()
+    for key, (mean, std) in inputs.items():
+        scaled.set(key, (td.get(key) - mean) / std)
+    with torch.no_grad(), set_recurrent_mode(True):
+        want = eta(scaled.clone()).get(("eta", "z_loc"))
+        fold_standardisation(eta, inputs, eta(scaled.clone()))
+        got = eta(td.clone()).get(("eta", "z_loc"))
+    assert torch.allclose(got, want, atol=1e-4)
