@@ -12,7 +12,9 @@ a DMP-like attractor to the plan: κ = 0 is open-loop playback of the increments
 the difference between the plan's next state and the *observed* one (tracking), per dimension
 (the gripper's own κ: robosuite's gripper driver only uses the command's sign, and a gripper
 closed on an object never reaches its planned value). ``reanchor=True`` instead re-draws the
-option's increments from the observed state at every step (same z, same phase).
+option's increments from the observed state at every step (same z, same phase);
+:class:`GripperLatch` commands the gripper by the plan's direction; :class:`ForcedReplan` starts
+a new option every k steps (η's code for the observed state).
 
 η (:class:`~tvirl.modules.HighLevelPolicy`) runs every step, as it was trained (its LSTM reads
 every state, its termination head decides b_t within the option-length bounds); its code z_t
@@ -24,8 +26,6 @@ their first step, so DDPG's actor gradient reaches π's weights and, at option s
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
@@ -49,7 +49,6 @@ GRIPPER_LATCH = ("option", "gripper")  # the gripper's latched direction (+1 clo
 EPISODE_STEPS = ("option", "episode_steps")  # steps since the episode began (the latch ignores the first ones)
 
 
-@dataclass(frozen=True)
 class GripperLatch:
     """The gripper commanded by the *direction* of the plan, held until the plan reverses it.
 
@@ -61,18 +60,10 @@ class GripperLatch:
     reset the driver moves the fingers to the middle whatever the command).
     """
 
-    gain: torch.Tensor   # command per normalised state difference, gripper dims
-    scale: torch.Tensor  # env units per normalised unit, gripper dims
-    threshold: float
-    lookahead: int = 3
-    settle: int = 5
-
     def __init__(self, joint_map: JointSpaceMap, threshold: float, lookahead: int = 3, settle: int = 5) -> None:
-        object.__setattr__(self, "gain", joint_map.gain[ARM_DOF:].clone())
-        object.__setattr__(self, "scale", joint_map.obs_scale[ARM_DOF:].clone())
-        object.__setattr__(self, "threshold", float(threshold))
-        object.__setattr__(self, "lookahead", int(lookahead))
-        object.__setattr__(self, "settle", int(settle))
+        self.gain = joint_map.gain[ARM_DOF:].clone()       # command per normalised state difference
+        self.scale = joint_map.obs_scale[ARM_DOF:].clone()  # env units per normalised unit
+        self.threshold, self.lookahead, self.settle = float(threshold), int(lookahead), int(settle)
 
     def __call__(self, plan: torch.Tensor, k: torch.Tensor, latched: torch.Tensor,
                  episode_steps: torch.Tensor) -> torch.Tensor:
