@@ -38,7 +38,9 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
   gripper_gain: 0.0          # increments, 1 = track the plan (docs/hier_ddpg.md, "The exact estimator's hierarchy")
   reanchor: false            # true: re-draw the option's increment from the observed state every step
   replan_every: null         # k: a new option (eta's code for the observed state) once an option has lasted k steps
-  gripper_latch: null        # x: gripper command +-1 by the plan's direction where it moves faster than x per step
+  gripper_latch: 0.05        # x: gripper command +-1 by the plan's direction where it moves faster than x per step
+                             # (env gripper units), held otherwise; null: the plan's own increments (sign noise
+                             # opens a gripper closed on an object: Lift oracle 1/10 without, 10/10 with)
 critic:
   hidden_size: 256
   num_layers: 2
