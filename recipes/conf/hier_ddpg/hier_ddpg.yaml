@@ -33,6 +33,14 @@ flat_actor:                  # the flat methods' actor (flat_rl, flat_il)
   context: object            # object: read only the object state of the context; all: + robot state
                              # (its joint velocities/accelerations are copied the same way)
   memoryless: false          # true: no recurrent state (a feed-forward policy of the current inputs)
+tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalActor): pi's option is a planned state
+  arm_gain: 1.0              # path p_k; command delta = (p_{k+1} - p_k) + gain * (p_k - observed s): 0 = open-loop
+  gripper_gain: 0.0          # increments, 1 = track the plan (docs/hier_ddpg.md, "The exact estimator's hierarchy")
+  reanchor: false            # true: re-draw the option's increment from the observed state every step
+  replan_every: null         # k: a new option (eta's code for the observed state) once an option has lasted k steps
+  gripper_latch: 0.05        # x: gripper command +-1 by the plan's direction where it moves faster than x per step
+                             # (env gripper units), held otherwise; null: the plan's own increments (sign noise
+                             # opens a gripper closed on an object: Lift oracle 1/10 without, 10/10 with)
 critic:
   hidden_size: 256
   num_layers: 2
