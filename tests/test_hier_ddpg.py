@@ -13,11 +13,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.checkpoint import load_tvi
-from tvirl.envs import RobosuiteEnv, collect_demos
+from tvirl.envs import RobosuiteEnv
 from tvirl.modules import HierarchicalPolicy, TVIModelConfig
 from tvirl.rl import (
     PI_DELTA,
@@ -38,30 +37,13 @@ from hier_ddpg_utils import (
     make_env,
     make_replay_buffer,
 )
-from tvi_utils import make_dataset, make_trainer
+from lift_runs import ddpg_config, train_lift_tvi
 
 
 @pytest.fixture(scope="session")
 def tvi_run(tmp_path_factory) -> Path:
-    """A TVI run dir trained (tiny sizes, a few updates) on 3 recorded Lift demonstrations."""
-    root = tmp_path_factory.mktemp("tvi")
-    os.environ["TVIRL_DATA_ROOT"] = str(root / "datasets")
-    demos = root / "lift.hdf5"
-    collect_demos("Lift", 3, str(demos), seed=0, progress=False, env_kwargs={"max_steps": 200})
-    overrides = ["preset=paper", "data=robosuite", f"data.path={demos}", "data.split.test_fraction=0.34", "train=smoke",
-                 "train.batches_per_epoch=2", "train.batch_size=2", "model.hidden_size=8", "model.z_dim=4",
-                 "model.option_length=[3,6]", "logger.backend=", f"run_dir={root / 'run'}"]
-    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
-        cfg = compose("tvi_offline", overrides=overrides)
-    trainer, _ = make_trainer(cfg, make_dataset(cfg), root / "run", torch.device("cpu"))
-    trainer.progress = False
-    trainer.fit()
-    return root / "run"
-
-
-def ddpg_config(run_dir: Path, *overrides: str):
-    with initialize_config_dir(config_dir=str(RECIPES / "conf" / "hier_ddpg"), version_base="1.3"):
-        return compose("hier_ddpg", overrides=["train=smoke", f"run_dir={run_dir}", *overrides])
+    """A TVI run dir trained (tiny sizes, a few updates, ``preset=paper``) on 3 recorded Lift demonstrations."""
+    return train_lift_tvi(tmp_path_factory.mktemp("tvi"), "preset=paper")
 
 
 def test_tvi_checkpoint_gives_the_offline_models_actions(tvi_run: Path):

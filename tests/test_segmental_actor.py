@@ -5,18 +5,16 @@ hier_ddpg recipe with a tiny exact checkpoint on Lift."""
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import set_recurrent_mode
 
-from tvirl.envs import RobosuiteEnv, collect_demos
+from tvirl.envs import RobosuiteEnv
 from tvirl.modules import TVIModelConfig, make_tvi_modules
 from tvirl.modules.options import OptionLengths
 from tvirl.rl import PLAN, PI_DELTA, IncompatibleCheckpointError, JointSpaceMap, SegmentalActor, load_tvi_init
@@ -27,7 +25,7 @@ sys.path.insert(0, str(RECIPES))
 
 from hier_ddpg import run  # noqa: E402
 from hier_ddpg_utils import check_config, env_kwargs, env_signature  # noqa: E402
-from tvi_utils import make_dataset, make_trainer  # noqa: E402
+from lift_runs import ddpg_config, train_lift_tvi  # noqa: E402
 
 STATE, CONTEXT, LENGTHS = 8, 5, (3, 6)
 
@@ -181,25 +179,7 @@ def test_code_size_mismatch_is_refused():
 @pytest.fixture(scope="module")
 def exact_run(tmp_path_factory) -> Path:
     """An exact-estimator TVI run (the recipe's default estimator; tiny sizes, a few updates) on 3 Lift demos."""
-    root = tmp_path_factory.mktemp("tvi_exact")
-    os.environ["TVIRL_DATA_ROOT"] = str(root / "datasets")
-    demos = root / "lift.hdf5"
-    collect_demos("Lift", 3, str(demos), seed=0, progress=False, env_kwargs={"max_steps": 200})
-    overrides = ["data=robosuite", f"data.path={demos}", "data.split.test_fraction=0.34", "train=smoke",
-                 "train.batches_per_epoch=2", "train.batch_size=2", "model.hidden_size=8", "model.z_dim=4",
-                 "model.option_length=[3,6]", "logger.backend=", f"run_dir={root / 'run'}"]
-    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
-        cfg = compose("tvi_offline", overrides=overrides)
-    assert cfg.model.estimator is None  # the recipe's default, TVIModelConfig's: exact
-    trainer, _ = make_trainer(cfg, make_dataset(cfg), root / "run", torch.device("cpu"))
-    trainer.progress = False
-    trainer.fit()
-    return root / "run"
-
-
-def ddpg_config(run_dir: Path, *overrides: str):
-    with initialize_config_dir(config_dir=str(RECIPES / "conf" / "hier_ddpg"), version_base="1.3"):
-        return compose("hier_ddpg", overrides=["train=smoke", f"run_dir={run_dir}", *overrides])
+    return train_lift_tvi(tmp_path_factory.mktemp("tvi_exact"))
 
 
 def test_exact_checkpoint_loads_and_mismatches_are_refused_before_anything_runs(exact_run: Path, tmp_path: Path):
