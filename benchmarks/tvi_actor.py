@@ -76,12 +76,29 @@ def parse_variant(name: str) -> dict:
         raise SystemExit(f"unknown variant {name!r}: one of {sorted(VARIANTS)} or key=value,... with keys {sorted(KEYS)}")
 
 
+class ProbeRecord:
+    """One episode's phase probes, step by step: distance to the object, grasp, height, success."""
+
+    def __init__(self, env) -> None:
+        self.probe = Probe(env)
+        self.values: dict[str, list] = {"dist": [], "grasp": [], "height": [], "success": []}
+
+    def after_step(self) -> bool:
+        """Record the probes of the state just reached; True on success."""
+        for values, value in zip(self.values.values(), self.probe()):
+            values.append(value)
+        return bool(self.values["success"][-1])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {key: np.array(values) for key, values in self.values.items()}
+
+
 def episode(env, actor, seed: int, max_steps: int, scale: torch.Tensor) -> dict:
     """One deterministic episode from ``seed``, ending at success; per-step probes and plan."""
     env.set_seed(seed)
     td = env.reset()
-    probe = Probe(env)
-    dist, grasp, height, success, grip, starts, errors, observed, planned = [], [], [], [], [], [], [], [], []
+    record = ProbeRecord(env)
+    grip, starts, errors, observed, planned = [], [], [], [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(max_steps):
             td = actor(td)
@@ -92,14 +109,11 @@ def episode(env, actor, seed: int, max_steps: int, scale: torch.Tensor) -> dict:
             planned.append(td.get(("next", *PLAN))[k].clone())
             grip.append(float(td.get("action")[-1]))
             td = env.step(td)
-            d, g, h, s = probe()
-            dist.append(d), grasp.append(g), height.append(h), success.append(s)
-            if s:
+            if record.after_step():
                 break
             td = step_mdp(td)
-    return {"dist": np.array(dist), "grasp": np.array(grasp), "height": np.array(height),
-            "success": np.array(success), "grip": np.array(grip), "starts": np.array(starts),
-            "errors": np.array(errors), "observed": torch.stack(observed), "planned": torch.stack(planned)}
+    return {**record.arrays(), "grip": np.array(grip), "starts": np.array(starts), "errors": np.array(errors),
+            "observed": torch.stack(observed), "planned": torch.stack(planned)}
 
 
 def map_options(init, posterior, count: int) -> tuple[list[int], TensorDictBase]:
@@ -134,8 +148,8 @@ def oracle_episode(env, actor: SegmentalActor, joint_map, seed: int, b: torch.Te
     tracker, eta = actor.tracker, actor.high_level
     env.set_seed(seed)
     td = env.reset()  # the primer's zeros: plan, counter (and gripper latch)
-    probe = Probe(env)
-    dist, grasp, height, success, grip, errors = [], [], [], [], [], []
+    record = ProbeRecord(env)
+    grip, errors = [], []
     steps = torch.zeros((), dtype=torch.long)
     with torch.no_grad():
         for t in range(b.shape[0] + extra):
@@ -148,13 +162,10 @@ def oracle_episode(env, actor: SegmentalActor, joint_map, seed: int, b: torch.Te
             td.set("action", joint_map.delta_to_command(td.get(tracker.delta_key)))
             grip.append(float(td.get("action")[-1]))
             td = env.step(td)
-            d, g, h, s_ = probe()
-            dist.append(d), grasp.append(g), height.append(h), success.append(s_)
-            if s_:
+            if record.after_step():
                 break
             td = step_mdp(td)
-    return {"dist": np.array(dist), "grasp": np.array(grasp), "height": np.array(height),
-            "success": np.array(success), "grip": np.array(grip), "errors": np.array(errors)}
+    return {**record.arrays(), "grip": np.array(grip), "errors": np.array(errors)}
 
 
 def option_lengths(starts: np.ndarray) -> list[int]:
