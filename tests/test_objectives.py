@@ -285,3 +285,37 @@ def test_detached_high_level_and_immediate_credit_the_authors_code_setting():
     assert float(out["objective"]) == pytest.approx(objective, rel=1e-5)  # no η term in q's return
     with pytest.raises(ValueError, match="'trajectory', 'reward_to_go' or 'immediate'"):
         TVILoss(q, pi, eta, credit="per_step")
+
+
+def test_skill_vae_learned_prior_sees_each_segment_s_start_and_the_z_before_it():
+    """``prior``: called once per segment with its first observation and the previous segment's z
+    (zeros at a row's first); a prior equal to N(0, I) gives the default loss, a sharper one a larger KL."""
+    q, pi, _ = tiny()
+    data = toy_batch(lengths=(12, 9))
+    starts = torch.zeros(2, 12, dtype=torch.bool)
+    starts[0, [0, 4, 8]] = True
+    starts[1, [0, 5]] = True
+    data.set(("skill", "boundary"), starts)
+    calls = []
+
+    def standard(observation, previous):
+        calls.append((observation.clone(), previous.clone()))
+        return torch.distributions.Normal(torch.zeros_like(previous), torch.ones_like(previous))
+
+    torch.manual_seed(0)
+    reference = SkillVAELoss(q, pi, kl_weight=1.0, use_segmentation=True)(data.clone())
+    torch.manual_seed(0)
+    with_prior = SkillVAELoss(q, pi, kl_weight=1.0, use_segmentation=True, prior=standard)(data.clone())
+    torch.testing.assert_close(with_prior["loss_kl"], reference["loss_kl"])
+    observation, previous = calls[0]
+    obs = data.get("observation")
+    torch.testing.assert_close(observation, torch.stack([obs[0, 0], obs[0, 4], obs[0, 8], obs[1, 0], obs[1, 5]]))
+    assert previous.shape == (5, q.z_dim)
+    assert not previous[[0, 3]].any() and previous[[1, 2, 4]].abs().sum(-1).gt(0).all()  # rows' firsts get zeros
+
+    def sharp(observation, previous):
+        return torch.distributions.Normal(torch.zeros_like(previous), 0.01 * torch.ones_like(previous))
+
+    torch.manual_seed(0)
+    sharper = SkillVAELoss(q, pi, kl_weight=1.0, use_segmentation=True, prior=sharp)(data.clone())
+    assert sharper["loss_kl"] > reference["loss_kl"] + 1.0

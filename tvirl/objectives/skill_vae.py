@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -44,6 +45,11 @@ class SkillVAELoss(WritesModuleInputs, LossModule):
     ``rsample``, and π decodes the whole trajectory with z held per segment (π's LSTM runs
     across segments, as in joint training). Trains π plus q's encoder and z head.
     ``autocast_dtype`` as in :class:`~tvirl.objectives.TVILoss`.
+
+    ``prior`` replaces N(0, I) by a learned prior over each segment's z, the role η plays in TVI:
+    ``prior(observation, previous_z)`` gets every segment's first observation ``[N, D_s]`` and the
+    z drawn for the segment before it in the same row (zeros for a row's first) ``[N, Z]``, and
+    returns a ``torch.distributions.Normal``; its parameters are trained by the KL term.
     """
 
     @dataclass
@@ -73,10 +79,12 @@ class SkillVAELoss(WritesModuleInputs, LossModule):
         kl_weight: float = 0.01,
         segment_length: tuple[int, int] | None = None,
         use_segmentation: bool = False,
+        prior: Callable[[torch.Tensor, torch.Tensor], D.Normal] | None = None,
         autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         self.autocast_dtype = autocast_dtype
+        self.prior = prior
         self.variational, self.low_level = variational, low_level
         self.kl_weight = float(kl_weight)
         if segment_length is None:  # q's option-length bounds (the model config's)
@@ -123,6 +131,15 @@ class SkillVAELoss(WritesModuleInputs, LossModule):
             return starts
         return random_segment_starts(td.shape, *self.segment_length, device=td.device)
 
+    def _prior(self, td: TensorDictBase, rows: torch.Tensor, first: torch.Tensor, z_seg: torch.Tensor) -> D.Normal:
+        """N(0, I), or the learned prior given each segment's first state and the z before it."""
+        if self.prior is None:
+            return D.Normal(torch.zeros_like(z_seg), torch.ones_like(z_seg))
+        observation = td.get(self.low_level.observation_key)[rows, first]
+        continues = torch.cat([rows.new_zeros(1, dtype=torch.bool), rows[1:] == rows[:-1]])  # same row as the one before
+        previous = torch.cat([z_seg.new_zeros(1, z_seg.shape[-1]), z_seg[:-1]]) * continues.unsqueeze(-1)
+        return self.prior(observation, previous)
+
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k, q = self.tensor_keys, self.variational
@@ -154,7 +171,7 @@ class SkillVAELoss(WritesModuleInputs, LossModule):
         scale = segments.get(q.z_scale_key)[:, 0]
         posterior = D.Normal(loc, scale)
         z_seg = posterior.rsample()
-        kl = D.kl_divergence(posterior, D.Normal(torch.zeros_like(loc), torch.ones_like(scale))).sum(-1)
+        kl = D.kl_divergence(posterior, self._prior(td, rows, first, z_seg)).sum(-1)
 
         td.set(k.option_z, z_seg[seg_id.clamp(min=0)])
         td.set(k.option_b, starts)
