@@ -1,6 +1,6 @@
 """Throughput of one update of each estimator (timesteps/s): the exact segmental estimator at the
-recipe's default sizes (its default primitives and its amortised encoder), and REINFORCE's joint
-update and SkillVAE pretraining update.
+recipe's default sizes (its default amortised encoder, and the primitives of ``preset=primitives``),
+and REINFORCE's joint update and SkillVAE pretraining update.
 
 REINFORCE at the paper's sizes by default (8-layer, 128-unit LSTMs, z of 64), and also at the
 exact estimator's sizes (the same modules' widths) for a like-for-like ratio; state dim 16,
@@ -98,13 +98,14 @@ def main() -> None:
     lengths = option_lengths_from_data({"num_transitions": steps, "num_trajectories": args.batch})
     small = TVIModelConfig(args.state_dim, args.state_dim, hidden_size=hidden, num_layers=layers, z_dim=z_dim,
                            action_rms=0.05, option_lengths=lengths)  # the lengths the recipe derives for this data
-    posterior, _, eta_exact = make_tvi_modules(small)
+    primitives = dataclasses.replace(small, segment_model="primitives")
+    posterior, _, eta_exact = make_tvi_modules(primitives)
     amortised, _, eta_amortised = make_tvi_modules(dataclasses.replace(small, segment_model="amortised"))
     q_small, pi_small, eta_small = make_tvi_modules(dataclasses.replace(small, estimator="reinforce"))
     rates = {}
     bounds = f"lengths ({small.option_lengths.min}, {small.option_lengths.max})"
     for name, loss in (
-        (f"exact_update [primitives: {small.num_primitives} types, degree {small.degree}, {bounds}]",
+        (f"exact_update [primitives: {primitives.num_primitives} types, degree {primitives.degree}, {bounds}]",
          SegmentalTVILoss(posterior.to(device), eta_exact.to(device))),
         (f"exact_amortised_update [{layers}x{hidden}, z {z_dim}, {bounds}]",
          SegmentalTVILoss(amortised.to(device), eta_amortised.to(device))),
