@@ -166,10 +166,11 @@ def test_recurrent_mode_replays_the_step_by_step_rollout_from_its_stored_state_w
 
 
 def test_code_size_mismatch_is_refused():
-    config = TVIModelConfig(STATE, STATE, action_rms=0.1, hidden_size=8, z_dim=4, option_lengths=OptionLengths(3, 6))
+    config = TVIModelConfig(STATE, STATE, action_rms=0.1, hidden_size=8, z_dim=4, option_lengths=OptionLengths(3, 6),
+                            segment_model="amortised")
     _, pi, _ = make_tvi_modules(config)
     _, _, eta = make_tvi_modules(TVIModelConfig(STATE, STATE, action_rms=0.1, hidden_size=8, z_dim=5,
-                                                option_lengths=OptionLengths(3, 6)))
+                                                option_lengths=OptionLengths(3, 6), segment_model="amortised"))
     joint_map = JointSpaceMap.identity(state_dim=STATE, control_freq=20, max_joint_velocity=1.0)
     with pytest.raises(ValueError, match="η's codes have 5 dims, π's option model reads 4"):
         SegmentalActor(eta, pi, joint_map)
@@ -214,7 +215,8 @@ def test_hier_ddpg_evaluates_and_fine_tunes_the_exact_hierarchy(exact_run: Path,
     state = torch.load(run_dir / "state.pt", weights_only=True)["loss"]
     init = torch.load(exact_run / "checkpoint.pt", weights_only=True)["modules"]
     tuned = "actor_network_params.actor.module."
-    assert not torch.equal(state[tuned + "1.decoder.weights.3.weight"], init["q"]["decoder.weights.3.weight"])
+    decoder = {k: v for k, v in init["q"].items() if k.startswith("decoder.") and tuned + "1." + k in state}
+    assert decoder and any(not torch.equal(state[tuned + "1." + k], v) for k, v in decoder.items())
     assert not torch.equal(state[tuned + "0.module.2.module.linear.weight"], init["eta"]["module.2.module.linear.weight"])
 
 
@@ -223,7 +225,7 @@ def test_folding_the_standardisation_into_eta_gives_the_same_outputs_on_raw_inpu
     from tvirl.rl.high_level_refit import fold_standardisation
 
     config = TVIModelConfig(STATE, STATE, action_rms=0.1, hidden_size=8, z_dim=4, option_lengths=OptionLengths(3, 6),
-                            context_dim=CONTEXT)
+                            context_dim=CONTEXT, segment_model="amortised")
     _, _, eta = make_tvi_modules(config)
     T = 9
     td = TensorDict({"observation": torch.randn(2, T, STATE) * 3 + 1, "action": torch.randn(2, T, STATE) * 0.1,

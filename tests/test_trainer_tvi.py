@@ -41,7 +41,7 @@ def params(modules) -> list[torch.Tensor]:
     return [p.detach().clone() for m in modules for p in m.parameters()]
 
 
-@pytest.mark.parametrize("preset, epochs", [("preset=paper", 3), ("model.estimator=exact", 2), ("preset=primitives", 2)])
+@pytest.mark.parametrize("preset, epochs", [("preset=paper", 3), ("model.estimator=exact", 2), ("preset=amortised", 2)])
 def test_checkpoint_round_trip_and_exact_resume(data_root: Path, tmp_path: Path, preset: str, epochs: int) -> None:
     """paper: 1 pretraining + 2 joint epochs; exact: 2 joint epochs (no pretraining)."""
     torch.manual_seed(0)
@@ -112,7 +112,7 @@ def test_exact_annealing_hooks_lower_the_temperature_to_one(data_root: Path, tmp
     trainer.schedules.append(lambda epoch: seen.append(trainer.joint_loss.temperature))
     trainer.fit()
     assert seen == [5.0, 3.0, 1.0, 1.0]
-    plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1")
+    plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1", "loss.type_mixing=0")  # primitives mix types too
     assert plain.schedules == [] and plain.joint_loss.temperature == 1.0
 
 
@@ -136,7 +136,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset, epochs", [(None, 2), ("primitives", 2), ("paper", 3), ("csl", 3)])
+@pytest.mark.parametrize("preset, epochs", [(None, 2), ("amortised", 2), ("paper", 3), ("csl", 3)])
 def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, preset: str | None, epochs: int) -> None:
     """The default recipe and every preset run train=smoke end to end, resume and re-evaluate."""
     run_dir = tmp_path / "run"

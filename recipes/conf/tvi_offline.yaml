@@ -1,30 +1,32 @@
 # python recipes/tvi_offline.py [data=<name>] [preset=paper|csl] [train=smoke] [key=value ...]
-# The defaults are the exact segmental estimator (docs/method.md); preset=paper is the paper's
-# REINFORCE setting, preset=csl the authors' code's.
+# The defaults are the exact segmental estimator with movement primitives (docs/method.md);
+# preset=amortised is its amortised option model, preset=paper the paper's REINFORCE setting,
+# preset=csl the authors' code's.
 defaults:
   - _self_                   # first, so that the groups below can override it
   - data: synthetic
-  - preset: null             # conf/preset/<name>.yaml: primitives | paper | csl
+  - preset: null             # conf/preset/<name>.yaml: amortised | paper | csl
   - train: default           # last: train=smoke shrinks whatever the preset chose
 
-model:                       # tvirl.modules.TVIModelConfig; null = its default (the one place defaults live)
+model:                       # tvirl.modules.TVIModelConfig; null = its default (the one place defaults live);
+                             # the recipe's own defaults below are derived from the data: lengths, units
   estimator: null            # exact (default): option boundaries marginalised by a semi-Markov DP;
                              # reinforce: b sampled from q, REINFORCE (the paper's; preset=paper)
   hidden_size: null          # LSTM units of q (and eta) (default 64; paper: 128)
   num_layers: null           # default 1 (paper: 8)
   z_dim: null                # default 16 (paper: 64)
   min_scale: null            # floor of the softplus scales of q and eta (and the reinforce pi) (default 1e-3)
-  option_length: null        # [min, max] option length in stored steps (default [10, 26]); auto: from the data (at
-                             # most half a mean demonstration, 1/8 of that at least); a data config may set its own
+  option_length: auto        # [min, max] option length in stored steps; auto: from the data (at most half a mean
+                             # demonstration, 1/8 of that at least); null: TVIModelConfig's [10, 26]; a data
+                             # config may set its own
   # exact estimator only (beta and the option cost are loss.kl_weight and loss.option_cost)
-  action_units: null         # shared (default): one noise scale for every action dim; per_dim: each dim scored in
-                             # units of its own training std (a gripper dim that moves 5x more no longer drowns the arm)
-  segment_model: null        # amortised (default): a span encoder q(z | option) + basis decoder; primitives
-                             # (preset=primitives): pi a mixture of linear-Gaussian movement primitives, every option's evidence exact
+  action_units: per_dim      # per_dim: each dim scored in units of its own training std (a gripper dim that moves 5x
+                             # more no longer drowns the arm); shared: one noise scale for every action dim
+  segment_model: null        # primitives (default): pi a mixture of linear-Gaussian movement primitives, every
+                             # option's evidence exact; amortised (preset=amortised): a span encoder q(z | option) + basis decoder
   num_primitives: null       # primitives: the number of primitive types (default 8)
   primitive_dim: null        # primitives: each type's parameter dims (default: the action dims)
-  basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 10 for
-                             # primitives, 6 for the amortised decoder)
+  basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 6)
   fit_features: null         # amortised: q also reads each candidate's least-squares fit in that basis (default false)
   learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
   high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)
@@ -39,7 +41,7 @@ loss:
   option_cost: 0.0           # extra nats per option (exact: in every option's score; reinforce: in the return)
   # exact estimator: deterministic annealing - the posterior over segmentations is flattened by a temperature T
   # (the objective T log sum exp(score / T)), T annealed linearly to 1, so no segmentation is locked in early
-  temperature: 1.0           # T at the start (1: off)
+  temperature: 10.0          # T at the start (1: off)
   temperature_until: 0.6     # ... reaching 1 after this fraction of the joint epochs
   # exact estimator with primitives only: every option's gradient is shared among the primitive types as
   # (1 - eps) * posterior + eps / K (the value stays exact), eps annealed linearly to 0, so no type dies early
@@ -66,7 +68,7 @@ exploration:                 # reinforce only: epsilon-greedy on b, epsilon-scal
   end: 0.05
   epochs: 30
 optim:
-  lr: 1.0e-3
+  lr: 3.0e-3
   grad_clip: 10.0
 logger:
   backend: csv               # csv | tensorboard | wandb

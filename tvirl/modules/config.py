@@ -21,9 +21,9 @@ from tvirl.modules.options import OptionLengths
 # (SegmentalTVILoss, the default); "reinforce" samples them and uses the score function (TVILoss,
 # the paper's).
 ESTIMATORS = ("exact", "reinforce")
-# The exact estimator's option model: "amortised" (π a basis decoder of a code sampled from a span
-# encoder q(z | option), each option scored by its ELBO; the default) or "primitives" (π a mixture
-# of linear-Gaussian movement primitives, every option's evidence exact; ``preset=primitives``).
+# The exact estimator's option model: "primitives" (π a mixture of linear-Gaussian movement
+# primitives, every option's evidence exact; the default) or "amortised" (π a basis decoder of a
+# code sampled from a span encoder q(z | option), each option scored by its ELBO; ``preset=amortised``).
 SEGMENT_MODELS = ("primitives", "amortised")
 # How the exact estimator's option models weigh the action dims: "shared" (one noise scale for every
 # dim, in the data's units) or "per_dim" (each dim in units of its own training std, so a dim that
@@ -61,11 +61,10 @@ class TVIModelConfig:
         action_std: the training actions' std per dim (set with ``action_rms``).
         action_units: one of :data:`ACTION_UNITS`; ``per_dim`` scores each dim in units of its std
             (:meth:`action_unit`).
-        basis_degree: π's Legendre polynomials in the option's phase per action dim (None: the
-            option model's own, :attr:`degree`: 10 for primitives, whose cost per option does not grow
-            with it; 6 for the amortised decoder, where 8 draws
-            the synthetic oscillations too, ``benchmarks/basis_fit.py``, but found the Lift phases
-            less well: a more flexible option can span two phases).
+        basis_degree: π's Legendre polynomials in the option's phase per action dim (None:
+            :attr:`degree`, 6 for both option models: 8 draws the synthetic oscillations too,
+            ``benchmarks/basis_fit.py``, but with 8 or 10 an option spans two of the scripted Lift
+            phases, docs/method.md).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
             coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features
             (off by default: it raised the likelihood on the synthetic data but moved the Lift
@@ -91,7 +90,7 @@ class TVIModelConfig:
     low_level_phase: bool = False
     low_level_scale: float | None = None
     estimator: str = "exact"
-    segment_model: str = "amortised"
+    segment_model: str = "primitives"
     num_primitives: int = 8
     primitive_dim: int | None = None
     action_rms: float | None = None
@@ -163,10 +162,8 @@ class TVIModelConfig:
 
     @property
     def degree(self) -> int:
-        """π's basis degree: ``basis_degree``, or the option model's default."""
-        if self.basis_degree is not None:
-            return self.basis_degree
-        return 10 if self.segment_model == "primitives" else 6
+        """π's basis degree: ``basis_degree``, or 6."""
+        return self.basis_degree if self.basis_degree is not None else 6
 
     def to_dict(self) -> dict[str, Any]:
         """Plain containers (option_lengths as ``{"min", "max"}``): checkpoint- and JSON-safe."""
@@ -253,10 +250,17 @@ def model_config_from_hydra(cfg: Mapping[str, Any], dataset_metadata: Mapping[st
         "context_dim": int(dataset_metadata.get("context_dim", 0)),
         "num_tasks": num_tasks if num_tasks > 1 else 0,
     }
-    if values.get("estimator", TVIModelConfig.estimator) == "exact":
-        std = dataset_metadata["train_statistics"]["action"]["std"]
-        dims["action_rms"] = float(sum(v * v for v in std) / len(std)) ** 0.5
-        dims["action_std"] = tuple(float(v) for v in std)
+    exact = values.get("estimator", TVIModelConfig.estimator) == "exact"
+    statistics = (dataset_metadata.get("train_statistics") or {}).get("action")
+    if exact and statistics is None:
+        raise KeyError("model_config_from_hydra: the dataset metadata has no train_statistics.action, from which "
+                       "the exact estimator takes its action scale")
+    if statistics is not None:  # every estimator: model.action_units may be per_dim
+        std = [float(v) for v in statistics["std"]]
+        dims["action_std"] = tuple(std)
+        if exact:
+            dims["action_rms"] = (sum(v * v for v in std) / len(std)) ** 0.5
+    if exact:  # the option score's β and cost are the loss's knobs
         loss = cfg.get("loss") or {}
         values.update({k: float(loss[k]) for k in ("kl_weight", "option_cost") if loss.get(k) is not None})
     return TVIModelConfig.from_dict({**dims, **values})

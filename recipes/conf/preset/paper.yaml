@@ -7,6 +7,7 @@ model:
   hidden_size: 128
   num_layers: 8
   z_dim: 64
+  option_length: null        # TVIModelConfig's [10, 26] (the paper gives no bounds)
 loss:
   kl_weight: 0.01
   option_cost: 0.0
