@@ -35,14 +35,16 @@ def fitted() -> tuple[FlatVAE, list[np.ndarray]]:
     train, test = constant_velocity(rng, 64), constant_velocity(rng, 16)
     # min_scale 0.05: π can copy a_{t-1}, so only the first action needs z, and a tighter
     # scale floor lets that one action's error dominate (measured: worse held-out MSE)
-    vae = FlatVAE(hidden=16, layers=1, z_dim=2, min_scale=0.05, lr=3e-3, batch_size=16, epochs=100, seed=0)
+    # 200 epochs: at 100, one of 4 seeds (seed 0, on an AMD EPYC host) had not fitted the lines yet (MSE 0.32;
+    # the others 0.03-0.05); at 200 all four are below 0.025
+    vae = FlatVAE(hidden=16, layers=1, z_dim=2, min_scale=0.05, lr=3e-3, batch_size=16, epochs=200, seed=0)
     return vae.fit(train), test
 
 
 def test_loss_decreases(fitted) -> None:
     vae, _ = fitted
     history = np.array(vae.history_)
-    assert len(history) == 100 * 4  # 64 trajectories in batches of 16, 100 epochs
+    assert len(history) == 200 * 4  # 64 trajectories in batches of 16, 200 epochs
     assert np.all(np.isfinite(history))
     assert history[-20:].mean() < history[:20].mean() - 2.0
 
