@@ -1,5 +1,5 @@
 """Throughput of one update of each estimator (timesteps/s): the exact segmental estimator at the
-recipe's default sizes (its default amortised encoder, and the primitives of ``preset=primitives``),
+recipe's default sizes (its default primitives, and the amortised encoder of ``preset=amortised``),
 and REINFORCE's joint update and SkillVAE pretraining update.
 
 REINFORCE at the paper's sizes by default (8-layer, 128-unit LSTMs, z of 64), and also at the

@@ -1,4 +1,4 @@
-# python recipes/tvi_offline.py [data=<name>] [preset=paper|csl] [train=smoke] [key=value ...]
+# python recipes/tvi_offline.py [data=<name>] [preset=amortised|paper|csl] [train=smoke] [key=value ...]
 # The defaults are the exact segmental estimator with movement primitives (docs/method.md);
 # preset=amortised is its amortised option model, preset=paper the paper's REINFORCE setting,
 # preset=csl the authors' code's.
@@ -9,7 +9,7 @@ defaults:
   - train: default           # last: train=smoke shrinks whatever the preset chose
 
 model:                       # tvirl.modules.TVIModelConfig; null = its default (the one place defaults live);
-                             # the recipe's own defaults below are derived from the data: lengths, units
+                             # a value set here is the recipe's own default (option_length, action_units: from the data)
   estimator: null            # exact (default): option boundaries marginalised by a semi-Markov DP;
                              # reinforce: b sampled from q, REINFORCE (the paper's; preset=paper)
   hidden_size: null          # LSTM units of q (and eta) (default 64; paper: 128)
