@@ -37,8 +37,34 @@ def test_each_length_s_basis_spans_the_option_s_whole_phase():
         assert not basis[row, length:].any()
 
 
-def test_the_closed_form_evidence_is_the_gaussian_with_z_and_the_type_summed_out():
-    mix = make_mixture()
+def test_harmonic_paths_start_at_the_option_s_start_and_draw_whole_cycles():
+    basis = phase_basis(4, 9, 2, harmonics=2).double()
+    for row, length in enumerate(range(4, 10)):
+        path = basis[row, :length].cumsum(0)
+        tau = torch.linspace(-1.0, 1.0, length + 1, dtype=torch.float64)[1:]
+        for m in (1, 2):  # columns 2 + (m − 1): sin, 2 + 2 + (m − 1): 1 − cos
+            assert torch.allclose(path[:, 1 + m], torch.sin(m * math.pi * (tau + 1)), atol=1e-6)
+            assert torch.allclose(path[:, 3 + m], 1 - torch.cos(m * math.pi * (tau + 1)), atol=1e-6)
+        assert torch.allclose(path[-1, 2:], torch.zeros(4, dtype=torch.float64), atol=1e-6)  # back where it began
+
+
+def test_two_cycles_need_the_harmonics_at_degree_6():
+    length = 16
+    target = torch.sin(4 * math.pi * torch.arange(length + 1, dtype=torch.float64) / length).diff()
+
+    def residual(harmonics: int) -> float:
+        basis = phase_basis(length, length, 6, harmonics)[0].double()
+        weights = torch.linalg.lstsq(basis, target.unsqueeze(-1)).solution
+        return float((basis @ weights).squeeze(-1).sub(target).pow(2).sum() / target.pow(2).sum())
+
+    assert residual(0) > 0.1  # a polynomial of degree 6 cannot draw two cycles
+    assert residual(2) < 1e-8
+
+
+@pytest.mark.parametrize("harmonics", [0, 1])
+def test_the_closed_form_evidence_is_the_gaussian_with_z_and_the_type_summed_out(harmonics):
+    mix = make_mixture(harmonics=harmonics)
+    n = mix.num_basis
     action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
     start = torch.randn(2, 9, 3, dtype=torch.float64)
     parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
@@ -47,10 +73,10 @@ def test_the_closed_form_evidence_is_the_gaussian_with_z_and_the_type_summed_out
     for b, i, length in ((0, 0, 3), (1, 2, 6), (0, 5, 4)):
         psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))  # [(L·D), (deg·D)]
         target = action[b, i : i + length].reshape(-1)
-        means = mix.mean(start[b, i]).view(3, 4, 3)
+        means = mix.mean(start[b, i]).view(3, n, 3)
         terms = []
         for k in range(3):
-            A = mix.spans[k].reshape(4 * 3, 2)
+            A = mix.spans[k].reshape(n * 3, 2)
             cov = sigma2 * torch.eye(3 * length, dtype=torch.float64) + psi @ A @ A.T @ psi.T
             terms.append(log_type[k] + MultivariateNormal(psi @ means[k].reshape(-1), cov).log_prob(target))
         expected = torch.logsumexp(torch.stack(terms), 0)

@@ -65,6 +65,9 @@ class TVIModelConfig:
             :attr:`degree`, 6 for both option models: 8 draws the synthetic oscillations too,
             ``benchmarks/basis_fit.py``, but with 8 or 10 an option spans two of the scripted Lift
             phases, docs/method.md).
+        basis_harmonics: with ``primitives``, periodic paths per action dim besides the Legendre
+            ones (m = 1 … basis_harmonics cycles per option, :func:`~tvirl.modules.primitives.harmonic_values`):
+            rhythmic motions that degree 6 cannot draw (0: none).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
             coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features
             (off by default: it raised the likelihood on the synthetic data but moved the Lift
@@ -97,6 +100,7 @@ class TVIModelConfig:
     action_std: tuple[float, ...] | None = None
     action_units: str = "shared"
     basis_degree: int | None = None
+    basis_harmonics: int = 0
     fit_features: bool = False
     kl_weight: float = 1.0
     option_cost: float = 0.0
@@ -135,6 +139,10 @@ class TVIModelConfig:
         if self.segment_model not in SEGMENT_MODELS:
             raise ValueError(f"TVIModelConfig.segment_model must be one of {list(SEGMENT_MODELS)}, "
                              f"got {self.segment_model!r}")
+        _check_int("basis_harmonics", self.basis_harmonics, minimum=0)
+        if self.basis_harmonics and self.segment_model != "primitives":
+            raise ValueError(f"TVIModelConfig.basis_harmonics={self.basis_harmonics} needs segment_model=primitives "
+                             f"(the {self.segment_model} decoder has Legendre paths only)")
         _check_int("num_primitives", self.num_primitives, minimum=1)
         if self.primitive_dim is not None:
             _check_int("primitive_dim", self.primitive_dim, minimum=1)

@@ -46,14 +46,23 @@ def legendre_values(tau: torch.Tensor, degree: int) -> torch.Tensor:
     return torch.stack(polys[1 : degree + 1], -1)
 
 
-def phase_basis(min_length: int, max_length: int, degree: int) -> torch.Tensor:
-    """``[num_lengths, max_length, degree]``: per option length L, the per-step differences
-    P_n(τ_{j+1}) − P_n(τ_j) of the Legendre polynomials on the option's phase τ_j = 2j/L − 1,
-    j < L (zero past L). A path ``s_i + Σ_n w_n (P_n(τ) − P_n(−1))`` starts at s_i and ends at τ = 1
-    when the option does, whatever its length."""
-    out = torch.zeros(max_length - min_length + 1, max_length, degree, dtype=torch.float64)
+def harmonic_values(tau: torch.Tensor, harmonics: int) -> torch.Tensor:
+    """``[..., 2 · harmonics]``: sin(mπ(τ + 1)) and 1 − cos(mπ(τ + 1)), m = 1 … harmonics — the
+    rhythmic DMP's periodic paths, m cycles per option, zero at the option's start."""
+    phase = math.pi * (tau.unsqueeze(-1) + 1) * torch.arange(1, harmonics + 1, dtype=tau.dtype, device=tau.device)
+    return torch.cat([phase.sin(), 1 - phase.cos()], -1)
+
+
+def phase_basis(min_length: int, max_length: int, degree: int, harmonics: int = 0) -> torch.Tensor:
+    """``[num_lengths, max_length, degree + 2 · harmonics]``: per option length L, the per-step
+    differences f(τ_{j+1}) − f(τ_j) of the Legendre polynomials P_1..P_degree (discrete motions)
+    and of ``harmonics`` periodic paths (rhythmic ones, :func:`harmonic_values`) on the option's
+    phase τ_j = 2j/L − 1, j < L (zero past L). A path ``s_i + Σ_n w_n (f_n(τ) − f_n(−1))`` starts
+    at s_i and ends at τ = 1 when the option does, whatever its length."""
+    out = torch.zeros(max_length - min_length + 1, max_length, degree + 2 * harmonics, dtype=torch.float64)
     for row, length in enumerate(range(min_length, max_length + 1)):
-        values = legendre_values(torch.linspace(-1.0, 1.0, length + 1, dtype=torch.float64), degree)
+        tau = torch.linspace(-1.0, 1.0, length + 1, dtype=torch.float64)
+        values = torch.cat([legendre_values(tau, degree), harmonic_values(tau, harmonics)], -1)
         out[row, :length] = values[1:] - values[:-1]
     return out.float()
 
@@ -68,6 +77,8 @@ class PrimitiveMixture(nn.Module):
         parameter_dim: Z, each type's continuous parameters (default: action_dim, so a type can
             move every dim on its own).
         degree: Legendre polynomials per action dim.
+        harmonics: periodic paths per action dim (m = 1 … harmonics cycles per option, a sine and a
+            cosine each): an oscillation of two cycles needs degree ≥ 8 without them.
         hidden_size: the width of the start-state MLP c(s).
         init_scale: σ's initial value (the data's action RMS); ``floor``: σ's lower bound.
         action_unit: each action dim's unit (default all 1): the evidence is that of a / unit, with
@@ -84,25 +95,27 @@ class PrimitiveMixture(nn.Module):
         num_primitives: int = 8,
         parameter_dim: int | None = None,
         degree: int = 6,
+        harmonics: int = 0,
         hidden_size: int = 64,
         init_scale: float = 0.1,
         floor: float = 1e-3,
         action_unit: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
-        self.action_dim, self.degree = action_dim, degree
+        self.action_dim, self.degree, self.harmonics = action_dim, int(degree), int(harmonics)
+        self.num_basis = self.degree + 2 * self.harmonics  # basis functions per action dim
         self.register_buffer("unit", action_units(action_unit, action_dim), persistent=False)
         self.min_length, self.horizon = int(min_length), int(max_length)
         self.num_primitives = int(num_primitives)
         self.parameter_dim = int(parameter_dim or action_dim)
         K, Z = self.num_primitives, self.parameter_dim
         self.mean = nn.Sequential(nn.Linear(state_dim, hidden_size), nn.ELU(), nn.Linear(hidden_size, hidden_size),
-                                  nn.ELU(), nn.Linear(hidden_size, K * degree * action_dim))
+                                  nn.ELU(), nn.Linear(hidden_size, K * self.num_basis * action_dim))
         # random spans at the data's scale: the types start different and specialise by competing
-        self.spans = nn.Parameter(torch.randn(K, degree, action_dim, Z) * init_scale)
+        self.spans = nn.Parameter(torch.randn(K, self.num_basis, action_dim, Z) * init_scale)
         self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale)))
         self.type_logits = nn.Parameter(torch.zeros(K))
-        self.register_buffer("basis", phase_basis(min_length, max_length, degree))
+        self.register_buffer("basis", phase_basis(min_length, max_length, self.degree, self.harmonics))
         self.floor = float(floor)
         self.type_mixing = 0.0  # ε: the share of every option's gradient spread evenly over the types
 
@@ -120,8 +133,8 @@ class PrimitiveMixture(nn.Module):
         """The data's sums over each candidate's steps (no gradient: they hold no parameters).
 
         ``windows [B, T, horizon, D]`` holds a_{i+j} (zero past a row's end). Returns ``energy``
-        Σ_j |a_j|² ``[B, T, nL]``, ``projected`` Σ_j Ψ_L[j] a_j ``[B, T, nL, degree, D]`` and
-        ``gram`` Σ_j Ψ_L[j] Ψ_L[j]ᵀ ``[nL, degree, degree]``.
+        Σ_j |a_j|² ``[B, T, nL]``, ``projected`` Σ_j Ψ_L[j] a_j ``[B, T, nL, num_basis, D]`` and
+        ``gram`` Σ_j Ψ_L[j] Ψ_L[j]ᵀ ``[nL, num_basis, num_basis]``.
         """
         lengths = torch.arange(self.min_length, self.horizon + 1, device=windows.device)
         upto = (torch.arange(self.horizon, device=windows.device) < lengths[:, None]).to(windows.dtype)
@@ -146,7 +159,7 @@ class PrimitiveMixture(nn.Module):
         K, Z, D = self.num_primitives, self.parameter_dim, self.action_dim
         variance = self.scale.pow(2)
         gram, projected = stats["gram"], stats["projected"]
-        mean = self.mean(start).view(B, T, K, self.degree, D)  # c_k(s_i)
+        mean = self.mean(start).view(B, T, K, self.num_basis, D)  # c_k(s_i)
         spans = self.spans
         gram_spans = torch.einsum("ljm,kmdz->lkjdz", gram, spans)
         # M = σ² I + Aᵀ (G ⊗ I) A per (length, type): tiny, so solved in float64 for accuracy
@@ -187,9 +200,9 @@ class PrimitiveMixture(nn.Module):
         kind = code[..., :K].argmax(-1)
         parameters = code[..., K : K + Z]
         length = (code[..., -1] * self.horizon).round().long().clamp(self.min_length, self.horizon)
-        means = self.mean(start).unflatten(-1, (K, self.degree, self.action_dim))
-        means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, self.degree, self.action_dim))
-        spans = self.spans[kind]  # [..., degree, D, Z]
+        means = self.mean(start).unflatten(-1, (K, self.num_basis, self.action_dim))
+        means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, self.num_basis, self.action_dim))
+        spans = self.spans[kind]  # [..., num_basis, D, Z]
         weights = means.squeeze(-3) + torch.einsum("...jdz,...z->...jd", spans, parameters)
-        basis = self.basis[length - self.min_length]  # [..., horizon, degree]
+        basis = self.basis[length - self.min_length]  # [..., horizon, num_basis]
         return torch.einsum("...kj,...jd->...kd", basis, weights) * self.unit
