@@ -60,9 +60,10 @@ VARIANTS = {  # name: SegmentalActor keywords
     "reanchor": {"arm_gain": 0.0, "reanchor": True},     # the option's increment re-drawn from the observed state
     "latch": {"arm_gain": 1.0, "gripper_latch": 0.05},   # track + the gripper latched on the plan's direction
     "replan5": {"arm_gain": 1.0, "gripper_latch": 0.05, "replan_every": 5},  # + a new option every 5 steps
-}
+    "planned": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True},  # latch + options end at
+}                                                                                       # their planned length
 KEYS = {"arm_gain": float, "gripper_gain": float, "reanchor": lambda v: v in ("1", "true"), "replan_every": int,
-        "gripper_latch": float}
+        "gripper_latch": float, "planned_termination": lambda v: v in ("1", "true")}
 
 
 def parse_variant(name: str) -> dict:

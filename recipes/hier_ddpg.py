@@ -146,7 +146,8 @@ def run(cfg: DictConfig) -> None:
                         weight = bc_weight(updates_done - cfg.optim.actor_warmup_updates)
                         if train_actor and weight > 0:
                             slices = demo.reshape(-1, cfg.replay_buffer.sequence_length)
-                            bc = weight * bc_command_loss(models.actor, slices, cfg.replay_buffer.burn_in)
+                            critic = loss.value_network if cfg.ddpgfd.q_filter else None
+                            bc = weight * bc_command_loss(models.actor, slices, cfg.replay_buffer.burn_in, critic)
                     losses = update(cfg, loss, batch, actor_optim, critic_optim, train_actor, bc)
                     if demo_buffer is not None:
                         losses["train/bc_weight"] = weight if train_actor else 0.0

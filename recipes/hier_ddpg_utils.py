@@ -181,8 +181,12 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                 raise ValueError("method=hrl_init behaviour-clones a recurrent π with z = 0; the checkpoint's π is the "
                                  "exact estimator's option model (use method=tvi or hrl, or a preset=paper checkpoint)")
             t = cfg.tvi_actor
+            if t.option_end not in ("auto", "planned", "eta"):
+                raise ValueError(f"tvi_actor.option_end must be auto, planned or eta, got {t.option_end!r}")
+            planned = t.option_end == "planned" or (t.option_end == "auto" and hasattr(pi, "planned_length"))
             actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,
-                                   reanchor=t.reanchor, replan_every=t.replan_every, gripper_latch=t.gripper_latch)
+                                   reanchor=t.reanchor, replan_every=t.replan_every, gripper_latch=t.gripper_latch,
+                                   planned_termination=planned)
             info["tvi_actor"] = OmegaConf.to_container(t, resolve=True)
         else:
             actor = HierarchicalActor(eta, pi, joint_map)

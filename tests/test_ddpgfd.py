@@ -196,3 +196,39 @@ def test_demonstrations_replayed_through_the_env_reproduce_them():
     assert abs(float(demos[DEMO_RETURN][0]) - ret) < 1e-3
     assert (demos["collector", "traj_ids"] == -5).all()
     assert demos[FLAT_STATE[0]][1:].abs().sum() > 0  # the actor's own recurrent state along the demo
+
+
+class _ScoreCritic(torch.nn.Module):
+    """Q(s, a) = score(a): a critic that ranks commands by a fixed rule."""
+
+    def __init__(self, score) -> None:
+        super().__init__()
+        self.score, self.in_keys, self.out_keys = score, ["observation", "action"], ["state_action_value"]
+
+    def forward(self, tensordict):
+        return tensordict.set("state_action_value", self.score(tensordict.get("action")).unsqueeze(-1))
+
+
+def test_q_filter_clones_only_where_the_critic_ranks_the_expert_higher():
+    actor, slices = toy_actor(), demo_slices(0, 8)
+    expert = slices.get(("expert", "action"))
+    plain = bc_command_loss(actor, slices, burn_in=1)
+    # a critic that always prefers the expert's command: every step counts, as without the filter
+    prefers_expert = _ScoreCritic(lambda a: -(a - expert).pow(2).sum(-1))
+    assert torch.allclose(bc_command_loss(actor, slices, 1, q_filter=prefers_expert), plain)
+    # one that always prefers the actor's: no BC at all
+    prefers_actor = _ScoreCritic(lambda a: (a - expert).pow(2).sum(-1))
+    assert float(bc_command_loss(actor, slices, 1, q_filter=prefers_actor)) == 0.0
+    # one that prefers a larger first command: BC exactly on the steps where the expert's is larger
+    with torch.no_grad():
+        from torchrl.modules import set_recurrent_mode
+
+        with set_recurrent_mode(True):
+            command = actor(slices.clone(False)).get("action")
+    keep = (expert[..., 0] > command[..., 0]).float()
+    assert 0 < float(keep[:, 1:].mean()) < 1  # the toy case has both kinds of steps
+    expected = ((command - expert).pow(2).mean(-1) * keep)[:, 1:].mean()
+    filtered = bc_command_loss(actor, slices, 1, q_filter=_ScoreCritic(lambda a: a[..., 0]))
+    assert torch.allclose(filtered, expected, atol=1e-6)
+    filtered.backward()  # the gradient reaches the actor through the kept steps only
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())

@@ -201,7 +201,8 @@ def test_ddpgfd_smoke_run_mixes_demos_pretrains_the_critic_and_adds_an_annealed_
     run_dir = tmp_path / f"fd_{method}"
     run(ddpg_config(run_dir, f"method={method}", f"checkpoint={tvi_run}", "ddpgfd.demos=2",
                     "ddpgfd.critic_pretrain_updates=5", "ddpgfd.bc_weight=1.0", "ddpgfd.bc_anneal_updates=30",
-                    "replay_buffer.sequence_length=4", "replay_buffer.burn_in=1"))
+                    "replay_buffer.sequence_length=4", "replay_buffer.burn_in=1",
+                    f"ddpgfd.q_filter={str(method == 'flat_il').lower()}"))  # the Q-filtered BC term runs too
     assert "critic pretraining on demonstration returns: 5 updates" in capsys.readouterr().out
     history = json.loads((run_dir / "metrics.json").read_text())["history"]
     assert history[-1]["train/updates"] == 20

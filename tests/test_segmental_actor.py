@@ -129,6 +129,38 @@ def test_forced_replan_starts_an_option_every_k_steps_with_etas_code_for_the_obs
         assert torch.equal(td.get(("option", "z"))[forced], td.get(("eta", "z_loc"))[forced])
 
 
+def test_planned_termination_ends_each_option_at_the_length_its_code_plans():
+    actor = tiny_actor(planned_termination=True)
+    g = torch.Generator().manual_seed(0)
+
+    def random_length_fraction(module, args, td):  # an untrained η plans ~one length: give it a spread
+        loc = td.get(("eta", "z_loc")).clone()
+        loc[..., -1] = torch.rand(loc.shape[:-1], generator=g)
+        td.set(("eta", "z_loc"), loc)
+
+    actor.high_level.register_forward_hook(random_length_fraction)
+    steps = play(actor, 40, lambda td: td.get("observation") + td.get(PI_DELTA))
+    starts = torch.stack([td.get(("option", "b")) for td in steps], 1)
+    codes = torch.stack([td.get(("option", "z")) for td in steps], 1)
+    planned = actor.tracker.decoder.planned_length(codes)  # [B, T]
+    lengths_seen = set()
+    for row in range(starts.shape[0]):
+        idx = torch.nonzero(starts[row]).squeeze(-1).tolist()
+        for a, b in zip(idx[:-1], idx[1:]):
+            assert b - a == int(planned[row, a]), (row, a, b, planned[row, a])  # the option lasted its plan
+            lengths_seen.add(b - a)
+    assert len(lengths_seen) > 1  # the codes plan different lengths, and each is kept
+    for td in steps:  # a new option takes eta's mean code; a held one keeps its code
+        new = td.get(("option", "b"))
+        assert torch.equal(td.get(("option", "z"))[new], td.get(("eta", "z_loc"))[new])
+    amortised = TVIModelConfig(STATE, STATE, action_rms=0.1, hidden_size=8, z_dim=4, segment_model="amortised",
+                               option_lengths=OptionLengths(*LENGTHS), context_dim=CONTEXT)
+    _, pi, eta = make_tvi_modules(amortised)
+    joint_map = JointSpaceMap.identity(state_dim=STATE, control_freq=20, max_joint_velocity=1.0)
+    with pytest.raises(ValueError, match="hold no option length"):
+        SegmentalActor(eta, pi, joint_map, planned_termination=True)
+
+
 def test_gripper_latch_follows_the_plans_direction_and_holds_it():
     joint_map = JointSpaceMap.identity(state_dim=STATE, control_freq=20, max_joint_velocity=1.0)
     latch = GripperLatch(joint_map, threshold=0.05, lookahead=2, settle=3)
@@ -215,8 +247,10 @@ def test_hier_ddpg_evaluates_and_fine_tunes_the_exact_hierarchy(exact_run: Path,
     state = torch.load(run_dir / "state.pt", weights_only=True)["loss"]
     init = torch.load(exact_run / "checkpoint.pt", weights_only=True)["modules"]
     tuned = "actor_network_params.actor.module."
-    decoder = {k: v for k, v in init["q"].items() if k.startswith("decoder.") and tuned + "1." + k in state}
-    assert decoder and any(not torch.equal(state[tuned + "1." + k], v) for k, v in decoder.items())
+    # the tracker's place in the sequence: after η (and the planned termination the primitives get)
+    tracker = tuned + next(f"{i}." for i in range(1, 4) if f"{tuned}{i}.decoder.log_scale" in state)
+    decoder = {k: v for k, v in init["q"].items() if k.startswith("decoder.") and tracker + k in state}
+    assert decoder and any(not torch.equal(state[tracker + k], v) for k, v in decoder.items())
     assert not torch.equal(state[tuned + "0.module.2.module.linear.weight"], init["eta"]["module.2.module.linear.weight"])
 
 

@@ -192,6 +192,10 @@ class PrimitiveMixture(nn.Module):
             code = torch.cat([nn.functional.one_hot(best, K).to(parameters.dtype), parameters, fraction], -1)
         return {"evidence": evidence, "type_log_posterior": type_log_posterior, "code": code}
 
+    def planned_length(self, code: torch.Tensor) -> torch.Tensor:
+        """The option length ``[...]`` (int64) a code plays: its rounded length fraction, within the bounds."""
+        return (code[..., -1] * self.horizon).round().long().clamp(self.min_length, self.horizon)
+
     def forward(self, code: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
         """Mean actions ``[..., horizon, D]`` of options with codes ``code`` from states ``start``
         (zero past each option's length): the type is the code's largest type entry, the length
@@ -199,7 +203,7 @@ class PrimitiveMixture(nn.Module):
         K, Z = self.num_primitives, self.parameter_dim
         kind = code[..., :K].argmax(-1)
         parameters = code[..., K : K + Z]
-        length = (code[..., -1] * self.horizon).round().long().clamp(self.min_length, self.horizon)
+        length = self.planned_length(code)
         means = self.mean(start).unflatten(-1, (K, self.num_basis, self.action_dim))
         means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, self.num_basis, self.action_dim))
         spans = self.spans[kind]  # [..., num_basis, D, Z]

@@ -11,7 +11,9 @@ start while DDPG fine-tunes it, usable with every actor of :mod:`tvirl.rl.actors
 * :func:`critic_return_loss`: pretrain the critic on the demonstrations' returns before the actor
   moves, so the first actor gradients come from a critic that knows the demonstrated value;
 * :func:`bc_command_loss` and :class:`AnnealedWeight`: a BC term on the demonstration slices
-  (the actor's env command against the expert's), with a weight that decays to 0.
+  (the actor's env command against the expert's), with a weight that decays to 0, optionally
+  Q-filtered (Nair et al., ICRA 2018): cloned only where the critic values the expert's command
+  above the actor's, so BC stops pulling where RL has found better.
 
 All of them are off in the paper's plain DDPG (``ddpgfd`` settings of the hier_ddpg recipe).
 """
@@ -100,14 +102,22 @@ def critic_return_loss(critic: Callable[[TensorDictBase], TensorDictBase], batch
 
 
 def bc_command_loss(actor: Callable[[TensorDictBase], TensorDictBase], slices: TensorDictBase,
-                    burn_in: int = 0) -> torch.Tensor:
+                    burn_in: int = 0, q_filter: Callable[[TensorDictBase], TensorDictBase] | None = None,
+                    value_key="state_action_value") -> torch.Tensor:
     """Mean squared error between the actor's env command and the expert's on ``[N, L]``
     demonstration slices, run in recurrent mode from each slice's stored state, the first
     ``burn_in`` steps left out (as the DDPG actor loss does). In command units, so the same for
-    flat and hierarchical actors."""
+    flat and hierarchical actors. ``q_filter`` (a critic writing ``value_key``): a step counts only
+    where Q(s, expert's command) > Q(s, actor's command); the others add 0 (the mean is over all)."""
     with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
         out = actor(slices.clone(False))
-    error = (out.get("action") - slices.get(EXPERT_ACTION)).pow(2).mean(-1)
+    command, expert = out.get("action"), slices.get(EXPERT_ACTION).to(out.get("action"))
+    error = (command - expert).pow(2).mean(-1)
+    if q_filter is not None:
+        with torch.no_grad():
+            expert_value = q_filter(slices.clone(False).set("action", expert)).get(value_key)
+            actor_value = q_filter(slices.clone(False).set("action", command.detach())).get(value_key)
+        error = error * (expert_value > actor_value).reshape(error.shape).to(error)
     return error[:, burn_in:].mean()
 
 

@@ -14,7 +14,8 @@ the difference between the plan's next state and the *observed* one (tracking), 
 closed on an object never reaches its planned value). ``reanchor=True`` instead re-draws the
 option's increments from the observed state at every step (same z, same phase);
 :class:`GripperLatch` commands the gripper by the plan's direction; :class:`ForcedReplan` starts
-a new option every k steps (η's code for the observed state).
+a new option every k steps (η's code for the observed state); :class:`PlannedTermination` ends each
+option when the length its code plans is over (a mixture of primitives' code holds its length).
 
 η (:class:`~tvirl.modules.HighLevelPolicy`) runs every step, as it was trained (its LSTM reads
 every state, its termination head decides b_t within the option-length bounds); its code z_t
@@ -208,6 +209,30 @@ class ForcedReplan(TensorDictModuleBase):
         return tensordict
 
 
+class PlannedTermination(TensorDictModuleBase):
+    """b_t from the current option's own planned length, not η's termination head: a new option
+    (η's mean code for the observed state) starts exactly where the option in force, whose code is
+    z_{t−1}, has lasted its planned length (``decoder.planned_length``), and nowhere else. This is
+    the semi-Markov process q's MAP options come from: each option's duration is part of its code,
+    and η's own b head, trained on every step, need not agree with the code it drew."""
+
+    def __init__(self, eta: HighLevelPolicy, decoder: OptionDecoder) -> None:
+        super().__init__()
+        if not hasattr(decoder, "planned_length"):
+            raise ValueError(f"{type(decoder).__name__}'s codes hold no option length: terminate options by η instead")
+        self.planned_length = decoder.planned_length  # a bound method: the decoder stays the tracker's submodule
+        self.in_keys = [eta.option_b_key, eta.z_loc_key, eta.option_steps_key, eta.prev_z_key]
+        self.out_keys = [eta.option_b_key, eta.option_z_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        b, loc, steps, previous = (tensordict.get(k) for k in self.in_keys)
+        steps = steps.reshape(b.shape)
+        start = (steps == 0) | (steps >= self.planned_length(previous).reshape(b.shape))
+        tensordict.set(self.out_keys[0], start.to(b.dtype))
+        tensordict.set(self.out_keys[1], torch.where(start.unsqueeze(-1), loc, previous.to(loc)))
+        return tensordict
+
+
 def tracking_gains(state_dim: int, arm: float, gripper: float) -> torch.Tensor:
     """κ per state dim: ``arm`` for the 7 arm joints, ``gripper`` for the rest."""
     gain = torch.full((state_dim,), float(arm))
@@ -219,7 +244,8 @@ class SegmentalActor(TensorDictSequential):
     """η → :class:`OptionTracker` → :class:`~tvirl.rl.normalization.DeltaToCommand` → carry.
 
     ``eta`` must read the option's age (``read_option_steps``, as the exact estimator builds
-    it) and have π's code size; its ``prev_action`` is the realised state difference the env
+    it) and have π's code size; ``planned_termination``: options end at their code's planned length
+    (:class:`PlannedTermination`) instead of by η's termination head; its ``prev_action`` is the realised state difference the env
     writes (:class:`~tvirl.rl.transforms.PreviousStateDifference`). Writes the env command
     ``action_key`` and, under ``"next"``, η's LSTM state, z_{t−1}, b_{t−1}, the counter and the plan.
     """
@@ -227,7 +253,7 @@ class SegmentalActor(TensorDictSequential):
     def __init__(self, eta: HighLevelPolicy, decoder: OptionDecoder, joint_map: JointSpaceMap, *,
                  arm_gain: float = 1.0, gripper_gain: float = 0.0, reanchor: bool = False,
                  replan_every: int | None = None, gripper_latch: float | None = None,
-                 action_key: NestedKey = K.ACTION) -> None:
+                 planned_termination: bool = False, action_key: NestedKey = K.ACTION) -> None:
         code = getattr(decoder, "code_dim", None) or decoder.from_code.in_features
         if eta.z_dim != code:
             raise ValueError(f"η's codes have {eta.z_dim} dims, π's option model reads {code}")
@@ -241,7 +267,8 @@ class SegmentalActor(TensorDictSequential):
         carry = CarryOptionState(action_key=PI_DELTA, option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
                                  option_steps_key=eta.option_steps_key, prev_action_key=eta.core.input_keys[1],
                                  prev_b_key=eta.prev_b_key, prev_z_key=eta.prev_z_key)
-        replan = [ForcedReplan(eta, replan_every)] if replan_every else []
+        replan = [PlannedTermination(eta, decoder)] if planned_termination else []
+        replan += [ForcedReplan(eta, replan_every)] if replan_every else []
         super().__init__(eta, *replan, tracker, DeltaToCommand(joint_map, PI_DELTA, action_key), carry)
         self.delta_key, self.action_dim, self.state_dim = PI_DELTA, decoder.action_dim, state_dim
 

@@ -38,6 +38,8 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
   gripper_gain: 0.0          # increments, 1 = track the plan (docs/hier_ddpg.md, "The exact estimator's hierarchy")
   reanchor: false            # true: re-draw the option's increment from the observed state every step
   replan_every: null         # k: a new option (eta's code for the observed state) once an option has lasted k steps
+  option_end: auto           # planned: an option ends when its code's planned length is over; eta: by eta's
+                             # termination head; auto: planned where pi's codes hold a length (primitives), else eta
   gripper_latch: 0.05        # x: gripper command +-1 by the plan's direction where it moves faster than x per step
                              # (env gripper units), held otherwise; null: the plan's own increments (sign noise
                              # opens a gripper closed on an object: Lift oracle 1/10 without, 10/10 with)
@@ -82,6 +84,7 @@ ddpgfd:                      # DDPG from demonstrations (Vecerik et al. 2017), t
   critic_pretrain_updates: 0 # each update's batch drawn from it; critic_pretrain_updates: critic-only steps on
   bc_weight: 0.0             # the demos' discounted returns before collection; bc_weight: weight of a BC term
   bc_anneal_updates: 10000   # (command MSE on the demo slices) at the first actor update, linearly to 0 here
+  q_filter: false            # true: BC only where the critic values the expert's command above the actor's (Nair 2018)
 bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   updates: 2000
   batch_size: 16
