@@ -43,7 +43,7 @@ from hier_ddpg_utils import (
 from tvirl.checkpoint import load_checkpoint, save_checkpoint
 from tvirl.envs import RobosuiteEnv
 from tvirl.rl import CollectorWorkerError, Evaluator, batches
-from tvirl.rl.ddpgfd import AnnealedWeight, bc_command_loss, critic_return_loss, mix_batches
+from tvirl.rl.ddpgfd import AnnealedWeight, bc_command_loss, critic_return_loss, mix_batches, normalised_actor_loss
 from tvirl.rl.curves import plot_learning_curves
 
 
@@ -177,11 +177,15 @@ def update(cfg, loss, batch, actor_optim, critic_optim, train_actor: bool = True
     """One DDPG step: both losses are backpropagated before either optimiser steps (the actor
     loss reads a detached copy of the critic, the critic's target the target networks). With
     ``train_actor=False`` (critic warm-up) only the critic learns; ``bc``: a weighted BC term
-    added to the actor loss (DDPGfD, ``ddpgfd.bc_weight``)."""
+    added to the actor loss (DDPGfD, ``ddpgfd.bc_weight``); ``ddpgfd.q_alpha``: the Q term normalised
+    by its batch mean (TD3+BC)."""
     values = loss(batch)
     actor_optim.zero_grad()
     critic_optim.zero_grad()
-    actor_loss = values["loss_actor"] + (bc if bc is not None else 0.0)
+    actor_loss = values["loss_actor"]
+    if cfg.ddpgfd.q_alpha is not None:  # TD3+BC: −α Q / mean |Q|
+        actor_loss = normalised_actor_loss(actor_loss, cfg.ddpgfd.q_alpha)
+    actor_loss = actor_loss + (bc if bc is not None else 0.0)
     total = values["loss_value"] + (actor_loss if train_actor else 0.0)
     total.backward()
     for optim in (critic_optim, actor_optim) if train_actor else (critic_optim,):

@@ -21,6 +21,7 @@ from tvirl.rl.ddpgfd import (
     critic_return_loss,
     discounted_returns,
     mix_batches,
+    normalised_actor_loss,
     replay_demonstrations,
 )
 
@@ -232,3 +233,20 @@ def test_q_filter_clones_only_where_the_critic_ranks_the_expert_higher():
     assert torch.allclose(filtered, expected, atol=1e-6)
     filtered.backward()  # the gradient reaches the actor through the kept steps only
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+
+
+def test_normalised_actor_loss_scales_ddpgs_gradient_by_alpha_over_the_mean_q():
+    """TD3+BC's λ: the same actor gradient direction, its size α / |mean Q|."""
+    actor = toy_actor()
+    loss = SequenceDDPGLoss(actor, toy_critic(), sequence_length=L, delay_actor=True, delay_value=True)
+    values = loss(demo_slices(0, 8).reshape(-1))
+    params = [p for p in actor.parameters() if p.requires_grad]
+    plain = torch.autograd.grad(values["loss_actor"], params, retain_graph=True, allow_unused=True)
+    scaled = torch.autograd.grad(normalised_actor_loss(values["loss_actor"], 2.5), params, allow_unused=True)
+    q = float(values["loss_actor"].detach().abs())
+    assert q > 0 and any(g is not None and g.abs().sum() > 0 for g in plain)
+    for g_plain, g_scaled in zip(plain, scaled):
+        if g_plain is not None:
+            assert torch.allclose(g_scaled, 2.5 / q * g_plain, rtol=1e-4, atol=1e-8)
+    with pytest.raises(ValueError, match="alpha > 0"):
+        normalised_actor_loss(torch.tensor(1.0), 0.0)

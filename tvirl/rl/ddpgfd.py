@@ -13,7 +13,10 @@ start while DDPG fine-tunes it, usable with every actor of :mod:`tvirl.rl.actors
 * :func:`bc_command_loss` and :class:`AnnealedWeight`: a BC term on the demonstration slices
   (the actor's env command against the expert's), with a weight that decays to 0, optionally
   Q-filtered (Nair et al., ICRA 2018): cloned only where the critic values the expert's command
-  above the actor's, so BC stops pulling where RL has found better.
+  above the actor's, so BC stops pulling where RL has found better;
+* :func:`normalised_actor_loss`: the actor's −Q term divided by the batch's mean |Q| and scaled by
+  α (TD3+BC, Fujimoto & Gu, NeurIPS 2021), so that the BC term's weight means the same whatever
+  the reward's scale.
 
 All of them are off in the paper's plain DDPG (``ddpgfd`` settings of the hier_ddpg recipe).
 """
@@ -119,6 +122,14 @@ def bc_command_loss(actor: Callable[[TensorDictBase], TensorDictBase], slices: T
             actor_value = q_filter(slices.clone(False).set("action", command.detach())).get(value_key)
         error = error * (expert_value > actor_value).reshape(error.shape).to(error)
     return error[:, burn_in:].mean()
+
+
+def normalised_actor_loss(loss_actor: torch.Tensor, alpha: float) -> torch.Tensor:
+    """α · L / |L| for the actor loss L = −mean Q(s, π(s)), the scale held fixed (detached): the
+    gradient is α/|mean Q| times DDPG's, so its size no longer grows with the returns."""
+    if alpha <= 0:
+        raise ValueError(f"the normalised actor loss needs alpha > 0, got {alpha}")
+    return alpha * loss_actor / loss_actor.detach().abs().clamp_min(1e-6)
 
 
 @dataclass(frozen=True)
