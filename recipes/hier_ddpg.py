@@ -21,6 +21,7 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -43,7 +44,8 @@ from hier_ddpg_utils import (
 from tvirl.checkpoint import load_checkpoint, save_checkpoint
 from tvirl.envs import RobosuiteEnv
 from tvirl.rl import CollectorWorkerError, Evaluator, batches
-from tvirl.rl.ddpgfd import AnnealedWeight, bc_command_loss, critic_return_loss, mix_batches, normalised_actor_loss
+from tvirl.rl.ddpgfd import (AnnealedWeight, anchor_loss, bc_command_loss, critic_return_loss, mix_batches,
+                             normalised_actor_loss)
 from tvirl.rl.curves import plot_learning_curves
 
 
@@ -83,6 +85,8 @@ def run(cfg: DictConfig) -> None:
     demo_buffer = make_demo_buffer(cfg, models, eval_env, device)
     bc_weight = AnnealedWeight(cfg.ddpgfd.bc_weight, cfg.ddpgfd.bc_anneal_updates)
     frames, history, updates_done = 0, [], 0
+    # the imitation weights the actor is anchored to (ddpgfd.anchor_weight), before any RL update
+    anchor = loss.actor_network_params.detach().clone() if cfg.ddpgfd.anchor_weight else None
     if cfg.resume:
         state = load_checkpoint(state_path, device)
         for key in ("method", "checkpoint"):
@@ -97,6 +101,7 @@ def run(cfg: DictConfig) -> None:
         buffer = load_replay_buffer(cfg, OmegaConf.create(state["config"]), buffer_dir, device)
         frames, history = int(state["frames"]), list(state["history"])
         updates_done = int(state.get("updates", 0))
+        anchor = None if state.get("anchor") is None else TensorDict(state["anchor"]).unflatten_keys("/").to(device)
         torch.set_rng_state(state["rng"])
         print(f"resumed {run_dir} at {frames} frames ({len(buffer)} transitions in the replay buffer)")
 
@@ -105,6 +110,7 @@ def run(cfg: DictConfig) -> None:
         save_checkpoint({"loss": loss.state_dict(), "policy": policy.state_dict(),
                          "actor_optim": actor_optim.state_dict(), "critic_optim": critic_optim.state_dict(),
                          "frames": frames, "updates": updates_done, "history": history, "rng": torch.get_rng_state(),
+                         "anchor": None if anchor is None else anchor.flatten_keys("/").to_dict(),
                          "config": OmegaConf.to_container(cfg, resolve=True),
                          "model": models.info["model"]}, state_path)  # TVIModelConfig.to_dict() of the actor
 
@@ -148,7 +154,9 @@ def run(cfg: DictConfig) -> None:
                             slices = demo.reshape(-1, cfg.replay_buffer.sequence_length)
                             critic = loss.value_network if cfg.ddpgfd.q_filter else None
                             bc = weight * bc_command_loss(models.actor, slices, cfg.replay_buffer.burn_in, critic)
-                    losses = update(cfg, loss, batch, actor_optim, critic_optim, train_actor, bc)
+                    anchored = (cfg.ddpgfd.anchor_weight * anchor_loss(loss.actor_network_params, anchor)
+                                if anchor is not None and train_actor else None)
+                    losses = update(cfg, loss, batch, actor_optim, critic_optim, train_actor, bc, anchored)
                     if demo_buffer is not None:
                         losses["train/bc_weight"] = weight if train_actor else 0.0
                     target_updater.step()
@@ -173,19 +181,21 @@ def run(cfg: DictConfig) -> None:
     print(f"results in {run_dir}")
 
 
-def update(cfg, loss, batch, actor_optim, critic_optim, train_actor: bool = True, bc=None) -> dict:
+def update(cfg, loss, batch, actor_optim, critic_optim, train_actor: bool = True, bc=None, anchored=None) -> dict:
     """One DDPG step: both losses are backpropagated before either optimiser steps (the actor
     loss reads a detached copy of the critic, the critic's target the target networks). With
-    ``train_actor=False`` (critic warm-up) only the critic learns; ``bc``: a weighted BC term
-    added to the actor loss (DDPGfD, ``ddpgfd.bc_weight``); ``ddpgfd.q_alpha``: the Q term normalised
-    by its batch mean (TD3+BC)."""
+    ``train_actor=False`` (critic warm-up) only the critic learns. Added to the actor loss: ``bc``,
+    DDPGfD's weighted BC term (``ddpgfd.bc_weight``), and ``anchored``, the weighted pull to the
+    imitation weights (``ddpgfd.anchor_weight``); ``ddpgfd.q_alpha`` normalises the Q term by its
+    batch mean (TD3+BC)."""
     values = loss(batch)
     actor_optim.zero_grad()
     critic_optim.zero_grad()
     actor_loss = values["loss_actor"]
     if cfg.ddpgfd.q_alpha is not None:  # TD3+BC: −α Q / mean |Q|
         actor_loss = normalised_actor_loss(actor_loss, cfg.ddpgfd.q_alpha)
-    actor_loss = actor_loss + (bc if bc is not None else 0.0)
+    for term in (bc, anchored):
+        actor_loss = actor_loss + (term if term is not None else 0.0)
     total = values["loss_value"] + (actor_loss if train_actor else 0.0)
     total.backward()
     for optim in (critic_optim, actor_optim) if train_actor else (critic_optim,):
@@ -196,6 +206,8 @@ def update(cfg, loss, batch, actor_optim, critic_optim, train_actor: bool = True
            "train/pred_value": values["pred_value"].detach().mean()}
     if bc is not None:
         out["train/loss_bc"] = bc.detach()
+    if anchored is not None:
+        out["train/loss_anchor"] = anchored.detach()
     return out
 
 

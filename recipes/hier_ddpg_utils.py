@@ -85,6 +85,8 @@ def check_config(cfg: DictConfig) -> None:
     fd = cfg.ddpgfd
     if fd.q_alpha is not None and not fd.q_alpha > 0:
         raise ValueError(f"ddpgfd.q_alpha must be null or > 0, got {fd.q_alpha}")
+    if fd.anchor_weight < 0:
+        raise ValueError(f"ddpgfd.anchor_weight must be >= 0, got {fd.anchor_weight}")
     if fd.demos < 0 or not 0 < fd.demo_fraction <= 1 or fd.bc_weight < 0 or fd.critic_pretrain_updates < 0:
         raise ValueError(f"need ddpgfd.demos >= 0, 0 < ddpgfd.demo_fraction <= 1, ddpgfd.bc_weight >= 0 and "
                          f"ddpgfd.critic_pretrain_updates >= 0, got {dict(fd)}")

@@ -17,6 +17,7 @@ from tvirl.rl.actors import FLAT_STATE
 from tvirl.rl.ddpgfd import (
     DEMO_RETURN,
     AnnealedWeight,
+    anchor_loss,
     bc_command_loss,
     critic_return_loss,
     discounted_returns,
@@ -250,3 +251,18 @@ def test_normalised_actor_loss_scales_ddpgs_gradient_by_alpha_over_the_mean_q():
             assert torch.allclose(g_scaled, 2.5 / q * g_plain, rtol=1e-4, atol=1e-8)
     with pytest.raises(ValueError, match="alpha > 0"):
         normalised_actor_loss(torch.tensor(1.0), 0.0)
+
+
+def test_anchor_loss_is_half_the_squared_distance_to_the_imitation_weights():
+    loss = SequenceDDPGLoss(toy_actor(), toy_critic(), sequence_length=L, delay_actor=True, delay_value=True)
+    params = loss.actor_network_params
+    reference = params.detach().clone()
+    assert float(anchor_loss(params, reference)) == 0.0
+    trained = [v for v in params.values(True, True) if v.requires_grad]  # buffers stay where they are
+    with torch.no_grad():
+        for value in trained:
+            value.add_(0.1)
+    value = anchor_loss(params, reference)
+    assert torch.allclose(value, torch.tensor(0.5 * 0.01 * sum(v.numel() for v in trained)), rtol=1e-4)
+    grads = torch.autograd.grad(value, trained)
+    assert all(torch.allclose(g, torch.full_like(g, 0.1), atol=1e-6) for g in grads)  # the pull: θ − θ₀

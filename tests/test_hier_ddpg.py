@@ -203,12 +203,15 @@ def test_ddpgfd_smoke_run_mixes_demos_pretrains_the_critic_and_adds_an_annealed_
                     "ddpgfd.critic_pretrain_updates=5", "ddpgfd.bc_weight=1.0", "ddpgfd.bc_anneal_updates=30",
                     "replay_buffer.sequence_length=4", "replay_buffer.burn_in=1",
                     f"ddpgfd.q_filter={str(method == 'flat_il').lower()}",  # the Q-filtered BC term runs too
-                    "ddpgfd.q_alpha=" + ("2.5" if method == "tvi" else "null")))  # and TD3+BC's Q scale
+                    "ddpgfd.q_alpha=" + ("2.5" if method == "tvi" else "null"),  # and TD3+BC's Q scale
+                    "ddpgfd.anchor_weight=" + ("0.5" if method == "flat_il" else "0")))  # and the anchor
     assert "critic pretraining on demonstration returns: 5 updates" in capsys.readouterr().out
     history = json.loads((run_dir / "metrics.json").read_text())["history"]
     assert history[-1]["train/updates"] == 20
     # the BC term reached the actor loss, its weight annealed: 1 - 14 / 30 at the last (20th) update
     assert history[-1]["train/loss_bc"] >= 0.0 and abs(history[-1]["train/bc_weight"] - (1 - 14 / 30)) < 1e-6
+    # the anchor to the imitation weights: > 0 once the actor has moved, logged only where it is on
+    assert (history[-1].get("train/loss_anchor", 0.0) > 0) == (method == "flat_il")
     with pytest.raises(ValueError, match="demo_fraction"):
         check_config(ddpg_config(run_dir, "method=flat_rl", "ddpgfd.demo_fraction=0"))
     with pytest.raises(ValueError, match="q_alpha"):

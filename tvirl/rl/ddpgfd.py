@@ -16,7 +16,11 @@ start while DDPG fine-tunes it, usable with every actor of :mod:`tvirl.rl.actors
   above the actor's, so BC stops pulling where RL has found better;
 * :func:`normalised_actor_loss`: the actor's −Q term divided by the batch's mean |Q| and scaled by
   α (TD3+BC, Fujimoto & Gu, NeurIPS 2021), so that the BC term's weight means the same whatever
-  the reward's scale.
+  the reward's scale;
+* :func:`anchor_loss`: ½‖θ − θ₀‖² of the actor's parameters from the imitation weights θ₀ (L2-SP,
+  Li et al., ICML 2018): Adam steps every parameter by ~lr however small its gradient, so where BC
+  is already fitted the critic's gradient moves the actor at full rate; the anchor's pull grows
+  with the distance and bounds it.
 
 All of them are off in the paper's plain DDPG (``ddpgfd`` settings of the hier_ddpg recipe).
 """
@@ -130,6 +134,11 @@ def normalised_actor_loss(loss_actor: torch.Tensor, alpha: float) -> torch.Tenso
     if alpha <= 0:
         raise ValueError(f"the normalised actor loss needs alpha > 0, got {alpha}")
     return alpha * loss_actor / loss_actor.detach().abs().clamp_min(1e-6)
+
+
+def anchor_loss(params: TensorDictBase, reference: TensorDictBase) -> torch.Tensor:
+    """½ Σ (θ − θ₀)² over the entries of ``reference`` (θ₀, detached) and their values in ``params``."""
+    return 0.5 * sum((params.get(key) - value).pow(2).sum() for key, value in reference.items(True, True))
 
 
 @dataclass(frozen=True)

@@ -86,6 +86,7 @@ ddpgfd:                      # DDPG from demonstrations (Vecerik et al. 2017), t
   bc_anneal_updates: 10000   # (command MSE on the demo slices) at the first actor update, linearly to 0 here
   q_filter: false            # true: BC only where the critic values the expert's command above the actor's (Nair 2018)
   q_alpha: null              # a: the actor's -Q term as -a Q / mean|Q| (TD3+BC, Fujimoto & Gu 2021: a = 2.5); null: -Q
+  anchor_weight: 0.0         # w: + w/2 |theta - theta_0|^2 on the actor, theta_0 its weights before RL (L2-SP)
 bc:                          # behaviour cloning (flat_il; hrl_init's low level)
   updates: 2000
   batch_size: 16
