@@ -3,7 +3,8 @@
 An option of ``L`` steps from state ``s_i`` is drawn by one of ``K`` primitive types. A type
 ``k`` is a DMP-like position path in the option's own phase τ = 2k/L − 1 (the canonical
 system of a DMP, from −1 to 1 over the option), anchored at ``s_i``: Legendre polynomials
-P_1..P_degree per action dim, whose weights are affine in the option's parameters z::
+P_1..P_degree per action dim (and, with ``harmonics``, periodic paths: the rhythmic DMP's family),
+whose weights are affine in the option's parameters z::
 
     a_{i+j} = Σ_n Ψ_L[j, n] · (c_k(s_i) + A_k z)[n]  +  ε,   z ~ N(0, I),  ε ~ N(0, σ² I)
 
