@@ -122,7 +122,7 @@ def test_critic_warmup_updates_leave_the_actor_alone():
     actor_optim = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=0.1)
     critic_optim = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=0.1)
     critic_before = loss.value_network_params.clone()
-    cfg = OmegaConf.create({"optim": {"grad_clip": 10.0}})
+    cfg = OmegaConf.create({"optim": {"grad_clip": 10.0}, "ddpgfd": {"q_alpha": None}})
     batch = TensorDict({"observation": torch.randn(4, 2), "action": torch.randn(4, 1),
                         "next": {"observation": torch.randn(4, 2), "reward": torch.randn(4, 1),
                                  "terminated": torch.zeros(4, 1, dtype=torch.bool),
