@@ -90,21 +90,49 @@ def test_the_code_holds_the_map_type_its_parameters_posterior_mean_and_the_lengt
     action = torch.randn(1, 8, 3, dtype=torch.float64) * 0.4
     start = torch.randn(1, 8, 3, dtype=torch.float64)
     parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
-    b, i, length = 0, 1, 5
-    code = parts["code"][b, i, length - 3]
-    k = int(parts["type_log_posterior"][b, i, length - 3].argmax())
-    assert torch.equal(code[:3], torch.nn.functional.one_hot(torch.tensor(k), 3).double())
-    assert code[-1] == pytest.approx(length / 6)
-    psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
-    A = psi @ mix.spans[k].reshape(12, 2)
-    residual = action[b, i : i + length].reshape(-1) - psi @ mix.mean(start[b, i]).view(3, 12)[k]
+    index = torch.randint(0, 4, (1, 8, 2), generator=torch.Generator().manual_seed(0))  # two lengths per start
+    codes = mix.codes(parts, index)
     sigma2 = float(mix.scale.detach()) ** 2
-    mean_z = torch.linalg.solve(sigma2 * torch.eye(2, dtype=torch.float64) + A.T @ A, A.T @ residual)
-    assert torch.allclose(code[3:5], mean_z, atol=1e-6)
+    checked = 0
+    for i in range(8):
+        for n in range(2):
+            length = int(index[0, i, n]) + 3
+            if i + length > 8:
+                continue
+            code = codes[0, i, n]
+            k = int(parts["type_log_posterior"][0, i, length - 3].argmax())
+            assert torch.equal(code[:3], torch.nn.functional.one_hot(torch.tensor(k), 3).double())
+            assert code[-1] == pytest.approx(length / 6)
+            psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
+            A = psi @ mix.spans[k].reshape(12, 2)
+            residual = action[0, i : i + length].reshape(-1) - psi @ mix.mean(start[0, i]).view(3, 12)[k]
+            mean_z = torch.linalg.solve(sigma2 * torch.eye(2, dtype=torch.float64) + A.T @ A, A.T @ residual)
+            assert torch.allclose(code[3:5], mean_z, atol=1e-6)
+            checked += 1
+    assert checked >= 6
     # playback draws the type's mean path with those parameters, for L steps, then holds
-    plan = mix(code, start[b, i])
-    assert torch.allclose(plan[:length].reshape(-1), psi @ (mix.mean(start[b, i]).view(3, 12)[k] + mix.spans[k].reshape(12, 2) @ mean_z), atol=1e-6)
+    i, length = 1, 5
+    code = mix.codes(parts, torch.full((1, 8, 1), length - 3))[0, i, 0]
+    k = int(code[:3].argmax())
+    psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
+    plan = mix(code, start[0, i])
+    expected = psi @ (mix.mean(start[0, i]).view(3, 12)[k] + mix.spans[k].reshape(12, 2) @ code[3:5])
+    assert torch.allclose(plan[:length].reshape(-1), expected, atol=1e-6)
     assert not plan[length:].any()
+
+
+def test_starts_outside_the_mask_are_not_scored_and_the_rest_are_unchanged():
+    mix = make_mixture(2)
+    mask = torch.arange(9)[None] < torch.tensor([[5], [9]])  # the padded row first: positions shift
+    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4 * mask.unsqueeze(-1)
+    start = torch.randn(2, 9, 3, dtype=torch.float64)
+    full = mix.segment_evidence(windows_of(action, mix.horizon), start)
+    masked = mix.segment_evidence(windows_of(action, mix.horizon), start, mask)
+    assert masked["whitened"].shape[1] == int(mask.sum())  # only the valid starts were scored
+    torch.testing.assert_close(masked["evidence"][mask], full["evidence"][mask])
+    assert not masked["evidence"][~mask].any()
+    index = torch.randint(0, 4, (2, 9, 3), generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(mix.codes(masked, index)[mask], mix.codes(full, index)[mask])
 
 
 def test_exact_inference_with_primitives_finds_a_toy_segmentation_and_its_types():
@@ -206,7 +234,7 @@ def test_per_dim_units_score_each_dim_in_its_own_unit_and_play_back_in_the_data_
         terms.append(log_type[k] + MultivariateNormal(scale @ psi @ means[k].reshape(-1), cov).log_prob(
             action[b, i : i + length].reshape(-1)))
     assert torch.allclose(parts["evidence"][b, i, length - 3], torch.logsumexp(torch.stack(terms), 0), atol=1e-6)
-    code = parts["code"][b, i, length - 3]
+    code = mix.codes(parts, torch.full((2, 9, 1), length - 3))[b, i, 0]
     torch.testing.assert_close(mix(code, start[b, i]), plain(code, start[b, i]) * unit)
     with pytest.raises(ValueError, match="3 positive entries"):
         make_mixture(action_unit=[1.0, 0.0, 1.0])

@@ -68,6 +68,25 @@ def phase_basis(min_length: int, max_length: int, degree: int, harmonics: int = 
     return out.float()
 
 
+class _SquaredNorm(torch.autograd.Function):
+    """|v|² over the last dim, with a one-pass backward (2 v · grad): the explained energy of every
+    candidate and type is the largest tensor of the evidence, so its backward is worth fusing."""
+
+    @staticmethod
+    def forward(ctx, v: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(v)
+        return torch.linalg.vecdot(v, v)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (v,) = ctx.saved_tensors
+        return v * (2 * grad).unsqueeze(-1)
+
+
+def _squared_norm(v: torch.Tensor) -> torch.Tensor:
+    return _SquaredNorm.apply(v)
+
+
 class PrimitiveMixture(nn.Module):
     """π for one option, and every candidate option's exact evidence (see the module docstring).
 
@@ -133,65 +152,114 @@ class PrimitiveMixture(nn.Module):
     def segment_statistics(self, windows: torch.Tensor) -> dict[str, torch.Tensor]:
         """The data's sums over each candidate's steps (no gradient: they hold no parameters).
 
-        ``windows [B, T, horizon, D]`` holds a_{i+j} (zero past a row's end). Returns ``energy``
-        Σ_j |a_j|² ``[B, T, nL]``, ``projected`` Σ_j Ψ_L[j] a_j ``[B, T, nL, num_basis, D]`` and
+        ``windows [N, horizon, D]`` holds a_{i+j} for N option starts (zero past a row's end).
+        Returns, with the lengths first (the layout of the batched products that use them):
+        ``energy`` Σ_j |a_j|² ``[nL, N]``, ``projected`` Σ_j Ψ_L[j] a_j ``[nL, N, num_basis·D]`` and
         ``gram`` Σ_j Ψ_L[j] Ψ_L[j]ᵀ ``[nL, num_basis, num_basis]``.
         """
-        lengths = torch.arange(self.min_length, self.horizon + 1, device=windows.device)
-        upto = (torch.arange(self.horizon, device=windows.device) < lengths[:, None]).to(windows.dtype)
+        N, H, D = windows.shape
+        nL, J = self.basis.shape[0], self.num_basis
         with torch.no_grad():
-            windows = windows / self.unit
+            scaled = windows / self.unit
+            energy = scaled.pow(2).sum(-1).cumsum(-1)[:, self.min_length - 1 :].T  # Σ_{j<L} for each L
+            by_step = scaled.transpose(0, 1).reshape(H, N * D)
+            projected = (self.basis.transpose(1, 2).reshape(nL * J, H) @ by_step).view(nL, J, N, D)
             return {
-                "energy": torch.einsum("lk,btkd->btl", upto, windows.pow(2)),
-                "projected": torch.einsum("lkj,btkd->btljd", self.basis, windows),
-                "gram": torch.einsum("lkj,lkm->ljm", self.basis, self.basis),
+                "energy": energy.contiguous(),
+                "projected": projected.transpose(1, 2).reshape(nL, N, J * D),
+                "gram": self.basis.transpose(1, 2) @ self.basis,
             }
 
-    def segment_evidence(self, windows: torch.Tensor, start: torch.Tensor) -> dict[str, torch.Tensor]:
+    def segment_evidence(self, windows: torch.Tensor, start: torch.Tensor,
+                         mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """log p(a_{i:i+L} | s_i, L) of every candidate, types and parameters summed out exactly.
 
-        ``windows [B, T, horizon, D]`` (a_{i+j}, zero past a row's end), ``start [B, T, D]`` (s_i).
-        Returns ``evidence [B, T, nL]`` (including log p(type)), ``type_log_posterior
-        [B, T, nL, K]`` and ``code [B, T, nL, code_dim]`` (the MAP type, its parameters'
-        posterior mean and the length fraction).
+        ``windows [B, T, horizon, D]`` (a_{i+j}, zero past a row's end), ``start [B, T, D]`` (s_i),
+        ``mask [B, T]`` (optional): the valid steps; starts outside it (padding, where no option
+        can begin) are not scored and read 0. Returns ``evidence [B, T, nL]`` (including
+        log p(type)), ``type_log_posterior [B, T, nL, K]``, and what :meth:`codes` reads any
+        candidate's code from (the detached whitened projections and factors, per scored start).
+
+        With M = σ² I + Aᵀ (G ⊗ I) A = C Cᵀ per (length, type) and the residual r = a − Ψ c, the
+        explained energy rᵀ Ψ A M⁻¹ Aᵀ Ψᵀ r is |C⁻¹ Aᵀ Ψᵀ r|²: the whitened projection
+        Wᵀ(Ψᵀ a) − (G W)ᵀ c with W = A C⁻ᵀ: batched matrix products per length over all scored starts.
         """
+        B, T = start.shape[:2]
+        if mask is None:
+            scored = torch.arange(B * T, device=start.device)
+            windows, start = windows.reshape(B * T, *windows.shape[2:]), start.reshape(B * T, -1)
+        else:
+            scored = mask.flatten().nonzero().squeeze(-1)
+            windows, start = windows[mask], start[mask]
         stats = self.segment_statistics(windows)
-        B, T, nL = stats["energy"].shape
-        K, Z, D = self.num_primitives, self.parameter_dim, self.action_dim
+        K, Z, D, J = self.num_primitives, self.parameter_dim, self.action_dim, self.num_basis
+        energy, projected, gram = stats["energy"], stats["projected"], stats["gram"]
+        nL, BT = energy.shape  # BT: the scored starts
         variance = self.scale.pow(2)
-        gram, projected = stats["gram"], stats["projected"]
-        mean = self.mean(start).view(B, T, K, self.num_basis, D)  # c_k(s_i)
-        spans = self.spans
+        spans = self.spans  # A_k [K, J, D, Z]
         gram_spans = torch.einsum("ljm,kmdz->lkjdz", gram, spans)
-        # M = σ² I + Aᵀ (G ⊗ I) A per (length, type): tiny, so solved in float64 for accuracy
-        precision = torch.einsum("kjdz,lkjdy->lkzy", spans, gram_spans).double() + variance.double() * torch.eye(
-            Z, dtype=torch.float64, device=spans.device)
-        inverse, logdet = torch.linalg.inv(precision).to(spans.dtype), torch.logdet(precision).to(spans.dtype)
-        # residual statistics after the type's mean motion: r = a − Ψ c
-        projection = torch.einsum("kjdz,btljd->btlkz", spans, projected) - torch.einsum(
-            "lkjdz,btkjd->btlkz", gram_spans, mean)
-        mean_outer = torch.einsum("btkjd,btkmd->btkjm", mean, mean)
-        residual_energy = (stats["energy"].unsqueeze(-1) - 2 * torch.einsum("btkjd,btljd->btlk", mean, projected)
-                           + torch.einsum("ljm,btkjm->btlk", gram, mean_outer))
-        explained = torch.einsum("btlkz,lkzy,btlky->btlk", projection, inverse, projection)
+        # M per (length, type): tiny, so factorised in float64 for accuracy
+        eye = torch.eye(Z, dtype=torch.float64, device=spans.device)
+        precision = torch.einsum("kjdz,lkjdy->lkzy", spans, gram_spans).double() + variance.double() * eye
+        chol = torch.linalg.cholesky(precision)
+        logdet = (2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)).to(spans.dtype)  # [nL, K]
+        whiten = torch.linalg.solve_triangular(chol, eye.expand_as(chol), upper=False).to(spans.dtype)  # C⁻¹
+        w = torch.einsum("kjdz,lkyz->ljdky", spans, whiten).reshape(nL, J * D, K * Z)  # W = A C⁻ᵀ
+        gram_w = torch.einsum("lkjdz,lkyz->lkjdy", gram_spans, whiten)  # G W
+        # c_k(s) = V_k h(s) + b_k is affine in the MLP's last hidden layer h, so (G W)ᵀ c is
+        # ((G W)ᵀ V_k) h + (G W)ᵀ b_k: accumulated per length onto Wᵀ(Ψᵀ a) in the same layout
+        hidden = self.mean[:-1](start).view(BT, -1)
+        last = self.mean[-1]
+        gram_w = gram_w.flatten(2, 3)  # [nL, K, J·D, Z]
+        # (the small factors carry the minus signs: the big products' backward passes stay one product each)
+        minus_hidden = -torch.einsum("lkjy,kjh->lhky", gram_w, last.weight.view(K, J * D, -1)).reshape(nL, -1, K * Z)
+        minus_bias = -torch.einsum("lkjy,kj->lky", gram_w, last.bias.view(K, J * D)).reshape(nL, 1, K * Z)
+        whitened = torch.bmm(projected, w).baddbmm_(hidden.expand(nL, BT, -1), minus_hidden)
+        whitened = whitened.add_(minus_bias).view(nL, BT, K, Z)
+        explained = _squared_norm(whitened)  # [nL, BT, K]
+        mean = last(hidden).view(BT, K, J * D)  # c_k(s_i)
+        cross = torch.einsum("bkj,lbj->lbk", mean, projected)
+        outer = torch.bmm(mean.view(BT * K, J, D), mean.view(BT * K, J, D).transpose(1, 2))
+        quadratic = (outer.view(BT * K, J * J) @ gram.view(nL, J * J).T).view(BT, K, nL).permute(2, 0, 1)
+        residual_energy = energy.unsqueeze(-1) - 2 * cross + quadratic  # |a − Ψ c|² [nL, BT, K]
         values = (torch.arange(self.min_length, self.horizon + 1, device=spans.device) * D).to(variance.dtype)
-        values = values.view(1, 1, nL, 1)
+        values = values.view(nL, 1, 1)
         log_evidence = -0.5 * ((residual_energy - explained).clamp_min(0.0) / variance
-                               + (values - Z) * variance.log() + logdet + values * math.log(2 * math.pi)
+                               + (values - Z) * variance.log() + logdet.unsqueeze(1) + values * math.log(2 * math.pi)
                                + 2 * values / D * self.unit.log().sum())
-        joint = torch.log_softmax(self.type_logits, 0) + log_evidence
+        joint = torch.log_softmax(self.type_logits, 0) + log_evidence.transpose(0, 1)  # [BT, nL, K]
         evidence = torch.logsumexp(joint, -1)
         type_log_posterior = joint - evidence.unsqueeze(-1)
         if self.training and self.type_mixing > 0:  # same value; gradient shared (1 − ε)·posterior + ε/K
             share = type_log_posterior.detach().exp() * (1 - self.type_mixing) + self.type_mixing / K
             evidence = evidence.detach() + (share * (joint - joint.detach())).sum(-1)
-        with torch.no_grad():
-            best = type_log_posterior.argmax(-1)
-            parameters = torch.einsum("lkzy,btlky->btlkz", inverse, projection)
-            parameters = parameters.gather(3, best[..., None, None].expand(-1, -1, -1, 1, Z)).squeeze(3)
-            fraction = (values / D / self.horizon).expand(B, T, nL, 1)
-            code = torch.cat([nn.functional.one_hot(best, K).to(parameters.dtype), parameters, fraction], -1)
-        return {"evidence": evidence, "type_log_posterior": type_log_posterior, "code": code}
+        position = torch.zeros(B * T, dtype=torch.long, device=scored.device)
+        position[scored] = torch.arange(BT, device=scored.device)
+
+        def unpack(values: torch.Tensor) -> torch.Tensor:  # scored starts → [B, T, ...], 0 elsewhere
+            if BT == B * T:
+                return values.view(B, T, *values.shape[1:])
+            return values.new_zeros(B * T, *values.shape[1:]).index_copy(0, scored, values).view(B, T, *values.shape[1:])
+
+        return {"evidence": unpack(evidence), "type_log_posterior": unpack(type_log_posterior),
+                "whitened": whitened.detach(), "whiten": whiten.detach(), "position": position.view(B, T)}
+
+    @torch.no_grad()
+    def codes(self, parts: dict[str, torch.Tensor], index: torch.Tensor) -> torch.Tensor:
+        """The codes ``[B, T, n, code_dim]`` of the candidates ``index [B, T, n]`` (each start's
+        length index, e.g. the MAP option's, or every length): the MAP type, its parameters'
+        posterior mean M⁻¹ Aᵀ Ψᵀ r = C⁻ᵀ (the whitened projection) and the length fraction.
+        ``parts`` is :meth:`segment_evidence`'s output; computed only where asked, since η and
+        the rollouts read one option per start, not all ``nL`` candidates."""
+        log_posterior, whitened, whiten = parts["type_log_posterior"], parts["whitened"], parts["whiten"]
+        K, Z, scored = self.num_primitives, self.parameter_dim, whitened.shape[1]
+        best = log_posterior.gather(2, index.unsqueeze(-1).expand(-1, -1, -1, K)).argmax(-1)  # [B, T, n]
+        flat = ((index * scored + parts["position"].unsqueeze(-1)) * K + best).flatten()
+        projection = whitened.reshape(-1, Z)[flat]
+        unwhiten = whiten.reshape(-1, Z, Z)[(index * K + best).flatten()]
+        parameters = torch.einsum("ny,nyz->nz", projection, unwhiten).view(*index.shape, Z)
+        fraction = ((index + self.min_length).to(parameters.dtype) / self.horizon).unsqueeze(-1)
+        return torch.cat([nn.functional.one_hot(best, K).to(parameters.dtype), parameters, fraction], -1)
 
     def planned_length(self, code: torch.Tensor) -> torch.Tensor:
         """The option length ``[...]`` (int64) a code plays: its rounded length fraction, within the bounds."""

@@ -305,10 +305,11 @@ class SegmentalPosterior(TensorDictModuleBase):
 
     def segment_scores(self, tensordict: TensorDictBase, sample: bool = True) -> dict[str, torch.Tensor]:
         """Every candidate's ``score [B, T, num_lengths]`` (its log evidence, or ELBO, plus the
-        duration prior and the option cost), its ``log_likelihood`` part, the codes ``loc``
-        ``[B, T, num_lengths, code]`` (each candidate's code for η and rollouts) and the row
-        lengths; with the amortised encoder also ``kl``, the sampled ``z`` and q's ``scale``
-        (``sample``: z by rsample, else its mean); with primitives ``type_log_posterior``."""
+        duration prior and the option cost), its ``log_likelihood`` part and the row lengths;
+        with the amortised encoder also ``kl``, the codes ``loc`` ``[B, T, num_lengths, Z]``, the
+        sampled ``z`` and q's ``scale`` (``sample``: z by rsample, else its mean); with primitives
+        ``type_log_posterior`` and what their codes are read from (:meth:`option_codes` reads
+        either model's)."""
         mask = tensordict.get(self.mask_key)
         rows = mask.sum(-1)
         check_feasible(rows, self.min_length, self.num_lengths)
@@ -319,9 +320,9 @@ class SegmentalPosterior(TensorDictModuleBase):
         windows = padded.unfold(1, self.decoder.horizon, 1)[:, :T].transpose(-1, -2)  # [B, T, horizon, D]
         prior = self.log_duration_prior - self.option_cost
         if self.encoder is None:
-            parts = self.decoder.segment_evidence(windows, observation)
-            return {"score": parts["evidence"] + prior, "log_likelihood": parts["evidence"], "loc": parts["code"],
-                    "z": parts["code"], "type_log_posterior": parts["type_log_posterior"], "rows": rows}
+            parts = self.decoder.segment_evidence(windows, observation, mask)
+            return {"score": parts["evidence"] + prior, "log_likelihood": parts["evidence"], "rows": rows,
+                    **{key: parts[key] for key in ("type_log_posterior", "whitened", "whiten", "position")}}
         stats = self.decoder.segment_statistics(windows, lengths, fit=self.encoder.project_fit is not None)
         loc, scale = self.encoder(tensordict, lengths, self.max_length, fit=stats.get("fit"))
         z = loc + scale * torch.randn_like(loc) if sample else loc
@@ -331,16 +332,24 @@ class SegmentalPosterior(TensorDictModuleBase):
         return {"score": score, "log_likelihood": log_likelihood, "kl": kl, "z": z, "loc": loc, "scale": scale,
                 "rows": rows}
 
+    def option_codes(self, parts: dict[str, torch.Tensor], index: torch.Tensor, sample: bool = False) -> torch.Tensor:
+        """The codes ``[B, T, code]`` of one candidate per start, ``index [B, T]`` its length index
+        (e.g. the MAP option's): q's mean code (``sample``: the sampled z) with the amortised encoder,
+        the primitives' code (type, parameters' posterior mean, length) otherwise. No gradient."""
+        if self.encoder is None:
+            return self.decoder.codes(parts, index.unsqueeze(-1)).squeeze(2)
+        z = (parts["z"] if sample else parts["loc"]).detach()
+        return z.gather(2, index.view(*index.shape, 1, 1).expand(-1, -1, 1, z.shape[-1])).squeeze(2)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the MAP options and the posterior start marginals (no gradient)."""
         with torch.no_grad():
             sample = exploration_type() == ExplorationType.RANDOM
             parts = self.segment_scores(tensordict, sample=sample)
-            score, rows, z = parts["score"], parts["rows"], parts["z"]
+            score, rows = parts["score"], parts["rows"]
             starts, length = viterbi(score, rows, self.min_length)
             marginals = segment_marginals(score, rows, self.min_length)
-            chosen = (length - self.min_length).clamp_min(0)
-            z_start = z.gather(2, chosen.view(*chosen.shape, 1, 1).expand(-1, -1, 1, z.shape[-1])).squeeze(2)
+            z_start = self.option_codes(parts, (length - self.min_length).clamp_min(0), sample=sample)
             tensordict.set(self.option_b_key, starts)
             tensordict.set(self.option_z_key, hold(z_start, starts))
             tensordict.set(("option", "b_prob"), marginals.sum(-1))

@@ -116,7 +116,6 @@ class SegmentalTVILoss(LossModule):
         loss_segmental = -log_z.sum() / n
         starts, length = viterbi(score, rows, self.posterior.min_length)
         map_score = self._path_sum(score.detach(), length)
-        chosen = (length - self.posterior.min_length).clamp_min(0).unsqueeze(-1)
         num_map = starts.sum().clamp_min(1)
         out = {
             "loss_segmental": loss_segmental,
@@ -130,8 +129,8 @@ class SegmentalTVILoss(LossModule):
         if "kl" in parts:  # the amortised encoder's code cost (primitives integrate z out exactly)
             out["kl_per_option"] = self._path_sum(parts["kl"].detach(), length).sum() / num_map
         if self.high_level is not None:
-            loc = parts["loc"].detach()  # each MAP option's mean code, as the evaluation and rollouts use
-            z = loc.gather(2, chosen.unsqueeze(-1).expand(-1, -1, 1, loc.shape[-1])).squeeze(2)
+            chosen = (length - self.posterior.min_length).clamp_min(0)
+            z = self.posterior.option_codes(parts, chosen)  # each MAP option's mean code, as rollouts use
             out["loss_high_level"] = self._high_level_loss(tensordict, starts, hold(z, starts), mask)
         else:
             out["loss_high_level"] = loss_segmental.new_zeros(())
