@@ -55,6 +55,7 @@ def test_defaults_are_the_recipes_exact_estimator():
     ({"low_level_phase": "yes"}, "low_level_phase must be a bool"),
     ({"segment_model": "lstm"}, "segment_model must be one of"),
     ({"num_primitives": 0}, "num_primitives must be an int >= 1"),
+    ({"option_code": "weights"}, "option_code must be one of"),
 ])
 def test_from_dict_rejects_bad_values_by_name(change, message):
     with pytest.raises((ValueError, TypeError), match=message):
@@ -121,6 +122,15 @@ def test_the_config_builds_the_modules_it_describes():
     assert pi.phase_horizon == 26
     with pytest.raises(TypeError, match="TVIModelConfig"):
         make_tvi_modules(dataclasses.asdict(config))
+
+
+def test_a_path_code_sizes_eta_to_the_path_weights_and_needs_primitives():
+    config = TVIModelConfig(5, 3, hidden_size=8, action_rms=0.1, option_lengths=OptionLengths(3, 6), basis_degree=4,
+                            option_code="path")
+    posterior, _, eta = make_tvi_modules(config)
+    assert posterior.decoder.code == "path" and eta.z_dim == posterior.decoder.code_dim == 4 * 3 + 1
+    with pytest.raises(ValueError, match="option_code=path needs segment_model=primitives"):
+        TVIModelConfig(5, 3, action_rms=0.1, segment_model="amortised", option_code="path")
 
 
 def option_gaps(b: torch.Tensor) -> torch.Tensor:

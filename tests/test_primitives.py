@@ -135,6 +135,27 @@ def test_starts_outside_the_mask_are_not_scored_and_the_rest_are_unchanged():
     torch.testing.assert_close(mix.codes(masked, index)[mask], mix.codes(full, index)[mask])
 
 
+def test_a_path_code_holds_the_motion_its_type_code_draws():
+    """code="path": the MAP type's mean path weights c_k(s) + A_k E[z] and the length; playing it
+    back gives the same plan as the type code, and the code dim is num_basis · D + 1."""
+    type_mix, path_mix = make_mixture(3), make_mixture(3, code="path")
+    path_mix.load_state_dict(type_mix.state_dict())
+    mask = torch.arange(9)[None] < torch.tensor([[6], [9]])
+    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4 * mask.unsqueeze(-1)
+    start = torch.randn(2, 9, 3, dtype=torch.float64)
+    index = torch.randint(0, 4, (2, 9, 2), generator=torch.Generator().manual_seed(2))
+    by_type = type_mix.codes(type_mix.segment_evidence(windows_of(action, 6), start, mask), index)
+    by_path = path_mix.codes(path_mix.segment_evidence(windows_of(action, 6), start, mask), index)
+    assert by_path.shape[-1] == path_mix.code_dim == 4 * 3 + 1
+    torch.testing.assert_close(by_path[..., -1], by_type[..., -1])
+    starts = start.unsqueeze(2).expand(-1, -1, 2, -1)
+    plans = path_mix(by_path, starts)
+    torch.testing.assert_close(plans[mask], type_mix(by_type, starts)[mask])
+    assert plans[mask].abs().amax() > 0.1  # not a trivially empty plan
+    with pytest.raises(ValueError, match="code must be one of"):
+        make_mixture(code="weights")
+
+
 def test_exact_inference_with_primitives_finds_a_toy_segmentation_and_its_types():
     """Two primitive kinds (move dim 0 by a random amount with a min-jerk-like profile; hold),
     alternating in options of 4–7 steps: trained by log Z, the MAP options are the true ones

@@ -28,6 +28,8 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
   primitive_dim: null        # primitives: each type's parameter dims (default: the action dims)
   basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 6)
   basis_harmonics: null      # primitives: periodic paths per action dim, 1..m cycles per option (default 0)
+  option_code: null          # primitives: eta's target per option, type (one-hot type | parameters | length, default)
+                             # or path (the path's basis weights | length: one target per motion, whatever its type)
   fit_features: null         # amortised: q also reads each candidate's least-squares fit in that basis (default false)
   learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
   high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)

@@ -32,6 +32,9 @@ ACTION_UNITS = ("shared", "per_dim")
 # per_dim: a dim is never weighted more than 1 / this fraction of the RMS std (near-constant dims
 # stay noise, not signal)
 MIN_UNIT_FRACTION = 0.1
+# What a primitives option's code (η's target) holds: "type" (its one-hot type, parameters and
+# length) or "path" (its path's basis weights and length; PrimitiveMixture).
+OPTION_CODES = ("type", "path")
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,9 @@ class TVIModelConfig:
         basis_harmonics: with ``primitives``, periodic paths per action dim besides the Legendre
             ones (m = 1 … basis_harmonics cycles per option, :func:`~tvirl.modules.primitives.harmonic_values`):
             rhythmic motions that degree 6 cannot draw (0: none).
+        option_code: with ``primitives``, what each MAP option's code (η's target) holds, one of
+            :data:`OPTION_CODES`: ``type`` (one-hot type, parameters, length) or
+            ``path`` (the path's basis weights and length: one target per motion, whichever type drew it).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
             coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features
             (off by default: it raised the likelihood on the synthetic data but moved the Lift
@@ -101,6 +107,7 @@ class TVIModelConfig:
     action_units: str = "shared"
     basis_degree: int | None = None
     basis_harmonics: int = 0
+    option_code: str = "type"
     fit_features: bool = False
     kl_weight: float = 1.0
     option_cost: float = 0.0
@@ -143,6 +150,11 @@ class TVIModelConfig:
         if self.basis_harmonics and self.segment_model != "primitives":
             raise ValueError(f"TVIModelConfig.basis_harmonics={self.basis_harmonics} needs segment_model=primitives "
                              f"(the {self.segment_model} decoder has Legendre paths only)")
+        if self.option_code not in OPTION_CODES:
+            raise ValueError(f"TVIModelConfig.option_code must be one of {list(OPTION_CODES)}, got {self.option_code!r}")
+        if self.option_code != "type" and self.segment_model != "primitives":
+            raise ValueError(f"TVIModelConfig.option_code={self.option_code} needs segment_model=primitives "
+                             f"(the {self.segment_model} model's code is q's z)")
         _check_int("num_primitives", self.num_primitives, minimum=1)
         if self.primitive_dim is not None:
             _check_int("primitive_dim", self.primitive_dim, minimum=1)

@@ -24,8 +24,11 @@ gradient and never recovers, and one broad type takes every skill it can draw. `
 (1 − ε)·posterior + ε/K — the value, and so the posterior over boundaries, stays exact — so
 that every type keeps learning until the types have split the skills between them.
 
-A MAP option is summarised by its **code** ``[one-hot type (K) | z's posterior mean (Z) | L / L_max]``,
-which is what η clones and what :meth:`PrimitiveMixture.forward` plays back.
+A MAP option is summarised by its **code**, which is what η clones and what
+:meth:`PrimitiveMixture.forward` plays back: ``code="type"`` ``[one-hot type (K) | z's posterior mean
+(Z) | L / L_max]``, or ``code="path"`` ``[the path's basis weights c_k(s_i) + A_k E[z] (num_basis · D) |
+L / L_max]``, the motion itself, whichever type drew it: types that split one skill between them
+across demonstrations give one target to clone, not several (docs/method.md).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ import torch
 from torch import nn
 
 from tvirl.modules._common import action_units
+from tvirl.modules.config import OPTION_CODES
 
 
 def legendre_values(tau: torch.Tensor, degree: int) -> torch.Tensor:
@@ -103,6 +107,7 @@ class PrimitiveMixture(nn.Module):
         init_scale: σ's initial value (the data's action RMS); ``floor``: σ's lower bound.
         action_unit: each action dim's unit (default all 1): the evidence is that of a / unit, with
             its Jacobian; played-back actions are in the data's units.
+        code: what a MAP option's code holds, one of :data:`~tvirl.modules.config.OPTION_CODES` (module docstring).
     """
 
     def __init__(
@@ -120,8 +125,12 @@ class PrimitiveMixture(nn.Module):
         init_scale: float = 0.1,
         floor: float = 1e-3,
         action_unit: Sequence[float] | None = None,
+        code: str = "type",
     ) -> None:
         super().__init__()
+        if code not in OPTION_CODES:
+            raise ValueError(f"PrimitiveMixture: code must be one of {list(OPTION_CODES)}, got {code!r}")
+        self.code = code
         self.action_dim, self.degree, self.harmonics = action_dim, int(degree), int(harmonics)
         self.num_basis = self.degree + 2 * self.harmonics  # basis functions per action dim
         self.register_buffer("unit", action_units(action_unit, action_dim), persistent=False)
@@ -141,7 +150,9 @@ class PrimitiveMixture(nn.Module):
 
     @property
     def code_dim(self) -> int:
-        """``[one-hot type | parameters | length fraction]``."""
+        """``[one-hot type | parameters | length fraction]`` or ``[path weights | length fraction]``."""
+        if self.code == "path":
+            return self.num_basis * self.action_dim + 1
         return self.num_primitives + self.parameter_dim + 1
 
     @property
@@ -242,23 +253,35 @@ class PrimitiveMixture(nn.Module):
             return values.new_zeros(B * T, *values.shape[1:]).index_copy(0, scored, values).view(B, T, *values.shape[1:])
 
         return {"evidence": unpack(evidence), "type_log_posterior": unpack(type_log_posterior),
-                "whitened": whitened.detach(), "whiten": whiten.detach(), "position": position.view(B, T)}
+                "whitened": whitened.detach(), "whiten": whiten.detach(), "position": position.view(B, T),
+                "mean": mean.detach()}
+
+    @torch.no_grad()
+    def types(self, parts: dict[str, torch.Tensor], index: torch.Tensor) -> torch.Tensor:
+        """The MAP primitive type ``[B, T, n]`` of the candidates ``index [B, T, n]`` (length indices)."""
+        log_posterior = parts["type_log_posterior"]
+        return log_posterior.gather(2, index.unsqueeze(-1).expand(-1, -1, -1, log_posterior.shape[-1])).argmax(-1)
 
     @torch.no_grad()
     def codes(self, parts: dict[str, torch.Tensor], index: torch.Tensor) -> torch.Tensor:
         """The codes ``[B, T, n, code_dim]`` of the candidates ``index [B, T, n]`` (each start's
-        length index, e.g. the MAP option's, or every length): the MAP type, its parameters'
-        posterior mean M⁻¹ Aᵀ Ψᵀ r = C⁻ᵀ (the whitened projection) and the length fraction.
-        ``parts`` is :meth:`segment_evidence`'s output; computed only where asked, since η and
-        the rollouts read one option per start, not all ``nL`` candidates."""
-        log_posterior, whitened, whiten = parts["type_log_posterior"], parts["whitened"], parts["whiten"]
+        length index, e.g. the MAP option's, or every length), for the MAP type: its parameters'
+        posterior mean M⁻¹ Aᵀ Ψᵀ r = C⁻ᵀ (the whitened projection), as such or as the path's weights,
+        and the length fraction. ``parts`` is :meth:`segment_evidence`'s output; computed only where
+        asked, since η and the rollouts read one option per start, not all ``nL`` candidates. Starts
+        that were not scored (outside the mask) get arbitrary codes."""
+        whitened, whiten = parts["whitened"], parts["whiten"]
         K, Z, scored = self.num_primitives, self.parameter_dim, whitened.shape[1]
-        best = log_posterior.gather(2, index.unsqueeze(-1).expand(-1, -1, -1, K)).argmax(-1)  # [B, T, n]
-        flat = ((index * scored + parts["position"].unsqueeze(-1)) * K + best).flatten()
-        projection = whitened.reshape(-1, Z)[flat]
+        best = self.types(parts, index)  # [B, T, n]
+        at = parts["position"].unsqueeze(-1).expand_as(index)  # each start's row among the scored ones
+        projection = whitened.reshape(-1, Z)[((index * scored + at) * K + best).flatten()]
         unwhiten = whiten.reshape(-1, Z, Z)[(index * K + best).flatten()]
         parameters = torch.einsum("ny,nyz->nz", projection, unwhiten).view(*index.shape, Z)
         fraction = ((index + self.min_length).to(parameters.dtype) / self.horizon).unsqueeze(-1)
+        if self.code == "path":
+            mean = parts["mean"].view(scored * K, -1)[(at * K + best).flatten()].view(*index.shape, -1)
+            spans = self.spans.flatten(1, 2)[best]  # [B, T, n, num_basis · D, Z]
+            return torch.cat([mean + torch.einsum("...jz,...z->...j", spans, parameters), fraction], -1)
         return torch.cat([nn.functional.one_hot(best, K).to(parameters.dtype), parameters, fraction], -1)
 
     def planned_length(self, code: torch.Tensor) -> torch.Tensor:
@@ -267,15 +290,17 @@ class PrimitiveMixture(nn.Module):
 
     def forward(self, code: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
         """Mean actions ``[..., horizon, D]`` of options with codes ``code`` from states ``start``
-        (zero past each option's length): the type is the code's largest type entry, the length
-        its rounded fraction (a code regressed by η need not be exactly one-hot)."""
-        K, Z = self.num_primitives, self.parameter_dim
-        kind = code[..., :K].argmax(-1)
-        parameters = code[..., K : K + Z]
-        length = self.planned_length(code)
-        means = self.mean(start).unflatten(-1, (K, self.num_basis, self.action_dim))
-        means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, self.num_basis, self.action_dim))
-        spans = self.spans[kind]  # [..., num_basis, D, Z]
-        weights = means.squeeze(-3) + torch.einsum("...jdz,...z->...jd", spans, parameters)
-        basis = self.basis[length - self.min_length]  # [..., horizon, num_basis]
+        (zero past each option's length): the path's weights are the code's own (``code="path"``) or
+        its type's mean motion plus its parameters' span, the type the code's largest type entry;
+        the length is its rounded fraction (a code regressed by η need not be exactly one-hot)."""
+        K, Z, J, D = self.num_primitives, self.parameter_dim, self.num_basis, self.action_dim
+        if self.code == "path":
+            weights = code[..., : J * D].unflatten(-1, (J, D))
+        else:
+            kind = code[..., :K].argmax(-1)
+            parameters = code[..., K : K + Z]
+            means = self.mean(start).unflatten(-1, (K, J, D))
+            means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, J, D))
+            weights = means.squeeze(-3) + torch.einsum("...jdz,...z->...jd", self.spans[kind], parameters)
+        basis = self.basis[self.planned_length(code) - self.min_length]  # [..., horizon, num_basis]
         return torch.einsum("...kj,...jd->...kd", basis, weights) * self.unit

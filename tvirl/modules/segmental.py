@@ -355,8 +355,8 @@ class SegmentalPosterior(TensorDictModuleBase):
             tensordict.set(("option", "b_prob"), marginals.sum(-1))
             tensordict.set(("option", "length"), length)
             if self.encoder is None:
-                kind = z_start[..., : self.decoder.num_primitives].argmax(-1)
-                tensordict.set(("option", "type"), hold(kind.unsqueeze(-1), starts).squeeze(-1))
+                kind = self.decoder.types(parts, (length - self.min_length).clamp_min(0).unsqueeze(-1))
+                tensordict.set(("option", "type"), hold(kind, starts).squeeze(-1))
         return tensordict
 
 
@@ -418,7 +418,8 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
         decoder = PrimitiveMixture(c.state_dim, c.action_dim, min_length=lengths.min, max_length=lengths.max,
                                    num_primitives=c.num_primitives, parameter_dim=c.primitive_dim,
                                    degree=c.degree, harmonics=c.basis_harmonics, hidden_size=c.hidden_size,
-                                   init_scale=c.action_rms, floor=1e-3 * c.action_rms, action_unit=c.action_unit())
+                                   init_scale=c.action_rms, floor=1e-3 * c.action_rms, action_unit=c.action_unit(),
+                                   code=c.option_code)
         code_dim = decoder.code_dim
     else:
         encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size,
