@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDict
 
 from tvirl.checkpoint import convert_legacy_model, model_config
 from tvirl.modules import (
@@ -16,6 +17,7 @@ from tvirl.modules import (
     model_config_from_hydra,
     option_lengths_from_data,
 )
+from tvirl.objectives import SegmentalTVILoss
 
 META = {"observation_dim": 5, "action_dim": 3, "context_dim": 2, "num_tasks": 1,
         "train_statistics": {"action": {"std": [0.3, 0.4, 0.0]}}}
@@ -129,6 +131,13 @@ def test_a_path_code_sizes_eta_to_the_path_weights_and_needs_primitives():
                             option_code="path")
     posterior, _, eta = make_tvi_modules(config)
     assert posterior.decoder.code == "path" and eta.z_dim == posterior.decoder.code_dim == 4 * 3 + 1
+    obs = torch.randn(2, 12, 5)
+    batch = TensorDict({"observation": obs, "action": torch.randn(2, 12, 3) * 0.1,
+                        ("collector", "mask"): torch.arange(12)[None] < torch.tensor([[12], [8]])}, [2, 12])
+    out = SegmentalTVILoss(posterior, eta)(batch)  # η clones the MAP options' path codes
+    assert torch.isfinite(out["loss_high_level"]) and float(out["loss_high_level"]) != 0.0
+    found = posterior(batch.copy())
+    assert found.get(posterior.option_z_key).shape == (2, 12, 13) and found.get(("option", "type")).shape == (2, 12)
     with pytest.raises(ValueError, match="option_code=path needs segment_model=primitives"):
         TVIModelConfig(5, 3, action_rms=0.1, segment_model="amortised", option_code="path")
 

@@ -322,7 +322,7 @@ class SegmentalPosterior(TensorDictModuleBase):
         if self.encoder is None:
             parts = self.decoder.segment_evidence(windows, observation, mask)
             return {"score": parts["evidence"] + prior, "log_likelihood": parts["evidence"], "rows": rows,
-                    **{key: parts[key] for key in ("type_log_posterior", "whitened", "whiten", "position")}}
+                    **{key: parts[key] for key in ("type_log_posterior", "whitened", "whiten", "position", "mean")}}
         stats = self.decoder.segment_statistics(windows, lengths, fit=self.encoder.project_fit is not None)
         loc, scale = self.encoder(tensordict, lengths, self.max_length, fit=stats.get("fit"))
         z = loc + scale * torch.randn_like(loc) if sample else loc
