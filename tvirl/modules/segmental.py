@@ -322,7 +322,7 @@ class SegmentalPosterior(TensorDictModuleBase):
         if self.encoder is None:
             parts = self.decoder.segment_evidence(windows, observation, mask)
             return {"score": parts["evidence"] + prior, "log_likelihood": parts["evidence"], "rows": rows,
-                    **{key: parts[key] for key in ("type_log_posterior", "whitened", "whiten", "position", "mean")}}
+                    **{key: value for key, value in parts.items() if key != "evidence"}}
         stats = self.decoder.segment_statistics(windows, lengths, fit=self.encoder.project_fit is not None)
         loc, scale = self.encoder(tensordict, lengths, self.max_length, fit=stats.get("fit"))
         z = loc + scale * torch.randn_like(loc) if sample else loc
@@ -349,13 +349,14 @@ class SegmentalPosterior(TensorDictModuleBase):
             score, rows = parts["score"], parts["rows"]
             starts, length = viterbi(score, rows, self.min_length)
             marginals = segment_marginals(score, rows, self.min_length)
-            z_start = self.option_codes(parts, (length - self.min_length).clamp_min(0), sample=sample)
+            chosen = (length - self.min_length).clamp_min(0)
+            z_start = self.option_codes(parts, chosen, sample=sample)
             tensordict.set(self.option_b_key, starts)
             tensordict.set(self.option_z_key, hold(z_start, starts))
             tensordict.set(("option", "b_prob"), marginals.sum(-1))
             tensordict.set(("option", "length"), length)
             if self.encoder is None:
-                kind = self.decoder.types(parts, (length - self.min_length).clamp_min(0).unsqueeze(-1))
+                kind = self.decoder.types(parts, chosen.unsqueeze(-1))
                 tensordict.set(("option", "type"), hold(kind, starts).squeeze(-1))
         return tensordict
 
