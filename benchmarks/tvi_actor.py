@@ -10,7 +10,8 @@ of π's closed loop at a time (a name of :data:`VARIANTS`, or ``key=value,...`` 
 from ``eval_seed + i``; an episode ends at success or ``--max-steps``) it prints the success
 rate, the phase each episode reached (reach / grasp / lift / success, read from the simulator as
 ``benchmarks/bc_diagnosis.py`` does), the gripper's first close relative to the first step the
-grip site is within 2 cm of the object, the options' median length, and the arm's tracking
+grip site is within 2 cm of the object, how close the episodes that never reach it come (cm,
+quartiles), the options' median length, and the arm's tracking
 error |p_k − s_t| (rad) against the plan; then mean ± std of the success rate over the blocks.
 ``--plot``: one episode's planned and observed joint paths per variant.
 
@@ -175,11 +176,13 @@ def option_lengths(starts: np.ndarray) -> list[int]:
 
 
 def block(env, actor, seed: int, episodes: int, max_steps: int, scale: torch.Tensor) -> tuple[dict, dict]:
-    phases, lags, steps, lengths, errors, shown = [], [], [], [], [], None
+    phases, lags, steps, lengths, errors, misses, shown = [], [], [], [], [], [], None
     for i in range(episodes):
         ep = episode(env, actor, seed + i, max_steps, scale)
         shown = shown or ep
         phases.append(phase_reached(ep))
+        if phases[-1] == "none":
+            misses.append(100 * float(ep["dist"].min()))
         reach, close = first(ep["dist"] < REACH_M), first_close(ep["grip"])
         if reach is not None and close is not None:
             lags.append(close - reach)
@@ -191,6 +194,7 @@ def block(env, actor, seed: int, episodes: int, max_steps: int, scale: torch.Ten
             "phases": {p: phases.count(p) for p in PHASES},
             "median_first_close_minus_first_reach": float(np.median(lags)) if lags else None,
             "closed_before_reaching": sum(lag < 0 for lag in lags),
+            "never_reached_closest_cm_quartiles": np.percentile(misses, [25, 50, 75]).round(1).tolist() if misses else None,
             "median_steps_to_success": float(np.median(steps)) if steps else None,
             "median_option_length": float(np.median(lengths)),
             "median_arm_tracking_error_rad": round(float(np.median(errors)), 4)}, shown
