@@ -247,10 +247,11 @@ class PrimitiveMixture(nn.Module):
         position = torch.zeros(B * T, dtype=torch.long, device=scored.device)
         position[scored] = torch.arange(BT, device=scored.device)
 
-        def unpack(values: torch.Tensor) -> torch.Tensor:  # scored starts → [B, T, ...], 0 elsewhere
+        def unpack(per_start: torch.Tensor) -> torch.Tensor:  # scored starts → [B, T, ...], 0 elsewhere
+            rest = per_start.shape[1:]
             if BT == B * T:
-                return values.view(B, T, *values.shape[1:])
-            return values.new_zeros(B * T, *values.shape[1:]).index_copy(0, scored, values).view(B, T, *values.shape[1:])
+                return per_start.view(B, T, *rest)
+            return per_start.new_zeros(B * T, *rest).index_copy(0, scored, per_start).view(B, T, *rest)
 
         return {"evidence": unpack(evidence), "type_log_posterior": unpack(type_log_posterior),
                 "whitened": whitened.detach(), "whiten": whiten.detach(), "position": position.view(B, T),
