@@ -50,6 +50,7 @@ from tvirl.modules.hierarchical import PreviousStepInputs  # noqa: E402
 from tvirl.envs import RobosuiteEnv  # noqa: E402
 from tvirl.rl import PLAN, SegmentalActor, load_tvi_init  # noqa: E402
 from tvirl.rl.high_level_refit import refit_high_level  # noqa: E402
+from tvirl.rl.option_goals import OptionGoals  # noqa: E402
 from tvirl.rl.normalization import ARM_DOF  # noqa: E402
 from tvirl.rl.segmental_actor import TRACKING_ERROR  # noqa: E402
 
@@ -62,9 +63,11 @@ VARIANTS = {  # name: SegmentalActor keywords
     "latch": {"arm_gain": 1.0, "gripper_latch": 0.05},   # track + the gripper latched on the plan's direction
     "replan5": {"arm_gain": 1.0, "gripper_latch": 0.05, "replan_every": 5},  # + a new option every 5 steps
     "planned": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True},  # latch + options end at
-}                                                                                       # their planned length
+    "goals": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True,      # their planned length;
+              "goals": True},                                   # + each option's end moved to its goal in the context
+}
 KEYS = {"arm_gain": float, "gripper_gain": float, "reanchor": lambda v: v in ("1", "true"), "replan_every": int,
-        "gripper_latch": float, "planned_termination": lambda v: v in ("1", "true")}
+        "gripper_latch": float, "planned_termination": lambda v: v in ("1", "true"), "goals": lambda v: v in ("1", "true")}
 
 
 def parse_variant(name: str) -> dict:
@@ -233,7 +236,7 @@ def oracle(init, base, cfg, args) -> None:
     path = init.dataset.metadata["request"]["path"]
     with h5py.File(path, "r") as f:
         seeds = [int(f["data"][name].attrs["seed"]) for name in demo_names(f, path)]
-    actor = SegmentalActor(init.eta, init.pi, init.joint_map, **parse_variant(args.oracle_variant))
+    actor = make_actor(init, args.oracle_variant, goals_for(init, [args.oracle_variant]))
     env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
     mask = batch.get(("collector", "mask"))
     phases, errors, lengths = [], [], []
@@ -250,6 +253,27 @@ def oracle(init, base, cfg, args) -> None:
                       "median_map_option_length": float(np.median(lengths)),
                       "median_arm_tracking_error_rad": round(float(np.median(errors)), 4),
                       **eta_code_error(init.eta, batch)}), flush=True)
+
+
+def goals_for(init, variants: list[str]) -> OptionGoals | None:
+    """The option goals of q's MAP options of the train demos, if a variant asks for them (printed summary)."""
+    if not any(parse_variant(name).get("goals") for name in variants):
+        return None
+    from tvirl.checkpoint import load_tvi
+
+    goals = OptionGoals.from_demonstrations(load_tvi(init.path).q, init.dataset)
+    chosen = goals.goal_dims.float()
+    print(json.dumps({"option_goals": {"options": len(chosen), "with_goal_dims": int((chosen.sum(-1) > 0).sum()),
+                                       "goal_dims_per_option_median": float(chosen.sum(-1).median()),
+                                       "most_chosen_context_dims": chosen.mean(0).topk(6).indices.tolist()}}),
+          flush=True)
+    return goals
+
+
+def make_actor(init, variant: str, goals: OptionGoals | None) -> SegmentalActor:
+    keywords = parse_variant(variant)
+    return SegmentalActor(init.eta, init.pi, init.joint_map,
+                          **{**keywords, "goals": goals if keywords.get("goals") else None})
 
 
 def main() -> None:
@@ -287,8 +311,9 @@ def main() -> None:
     if args.oracle_demos:
         oracle(init, base, cfg, args)
     summary, shown = {}, {}
+    goals = goals_for(init, args.variants)
     for name in args.variants:
-        actor = SegmentalActor(init.eta, init.pi, init.joint_map, **parse_variant(name))
+        actor = make_actor(init, name, goals)
         env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
         rates = []
         for seed in args.eval_seeds:

@@ -18,6 +18,7 @@ from tvirl.envs import RobosuiteEnv
 from tvirl.modules import TVIModelConfig, make_tvi_modules
 from tvirl.modules.options import OptionLengths
 from tvirl.rl import PLAN, PI_DELTA, IncompatibleCheckpointError, JointSpaceMap, SegmentalActor, load_tvi_init
+from tvirl.rl.option_goals import OptionGoals
 from tvirl.rl.segmental_actor import TRACKING_ERROR, GripperLatch
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -180,10 +181,25 @@ def test_gripper_latch_follows_the_plans_direction_and_holds_it():
         assert torch.allclose(td.get(PI_DELTA)[:, -1].abs() * joint_map.gain[-1], torch.ones(3))
 
 
-def test_recurrent_mode_replays_the_step_by_step_rollout_from_its_stored_state_with_gradients():
-    actor = tiny_actor(arm_gain=0.7, gripper_latch=0.05, replan_every=4)
-    steps = play(actor, 14, lambda td: td.get("observation") + 0.9 * td.get(PI_DELTA), batch=2)
+def linear_goals() -> OptionGoals:
+    """Option goals of random-walk demos whose context is a linear map of the state."""
+    g = torch.Generator().manual_seed(3)
+    obs = torch.randn(12, 20, STATE, generator=g).cumsum(1) * 0.1
+    ctx = obs @ torch.randn(STATE, CONTEXT, generator=g)
+    starts = torch.rand(12, 20, generator=g) < 0.2
+    starts[:, 0] = True
+    return OptionGoals.fit(obs, ctx, starts, torch.ones(12, 20), neighbours=4)
+
+
+@pytest.mark.parametrize("goals", [False, True])
+def test_recurrent_mode_replays_the_step_by_step_rollout_from_its_stored_state_with_gradients(goals: bool):
+    actor = tiny_actor(arm_gain=0.7, gripper_latch=0.05, replan_every=4, goals=linear_goals() if goals else None)
+    follow = lambda td: td.get("observation") + 0.9 * td.get(PI_DELTA)  # noqa: E731
+    steps = play(actor, 14, follow, batch=2)
     record = torch.stack(steps, 1)[:, 5:13]  # a slice that starts inside an option
+    if goals:  # the goals move the commands away from the bare plan's
+        bare = torch.stack(play(tiny_actor(arm_gain=0.7, gripper_latch=0.05, replan_every=4), 14, follow, batch=2), 1)
+        assert (bare.get(PI_DELTA)[:, 1:, :7] - torch.stack(steps, 1).get(PI_DELTA)[:, 1:, :7]).abs().amax() > 1e-3
     inputs = record.select("observation", "prev_action", "context", "is_init", strict=False).clone()
     inputs.update(record.select(("option", "prev_z"), ("option", "prev_b"), ("option", "steps"), PLAN,
                                 ("option", "gripper"), ("option", "episode_steps"), "recurrent_state"))

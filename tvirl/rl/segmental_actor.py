@@ -43,6 +43,7 @@ from tvirl.modules.options import OptionLengths
 from tvirl.modules.segmental import OptionDecoder
 from tvirl.rl.actors import PI_DELTA
 from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
+from tvirl.rl.option_goals import OptionGoals
 
 PLAN = ("option", "plan")  # the current option's planned states p_0 … p_H ([H + 1, D], normalised units)
 TRACKING_ERROR = ("option", "tracking_error")  # p_k − s_t: how far the observed state is from the plan
@@ -94,7 +95,9 @@ class OptionTracker(TensorDictModuleBase):
         *,
         reanchor: bool = False,
         gripper_latch: GripperLatch | None = None,
+        goals: OptionGoals | None = None,
         observation_key: NestedKey = K.OBSERVATION,
+        context_key: NestedKey = K.CONTEXT,
         option_b_key: NestedKey = K.OPTION_B,
         option_z_key: NestedKey = K.OPTION_Z,
         option_steps_key: NestedKey = K.OPTION_STEPS,
@@ -102,7 +105,7 @@ class OptionTracker(TensorDictModuleBase):
         delta_key: NestedKey = PI_DELTA,
     ) -> None:
         super().__init__()
-        self.decoder, self.reanchor, self.gripper_latch = decoder, bool(reanchor), gripper_latch
+        self.decoder, self.reanchor, self.gripper_latch, self.goals = decoder, bool(reanchor), gripper_latch, goals
         self.register_buffer("gain", torch.as_tensor(gain, dtype=torch.get_default_dtype()).clone())
         self.in_keys = [observation_key, option_b_key, option_z_key, option_steps_key, plan_key]
         self.out_keys = [delta_key, TRACKING_ERROR, ("next", *_tuple(plan_key))]
@@ -111,6 +114,9 @@ class OptionTracker(TensorDictModuleBase):
         if gripper_latch is not None:
             self.in_keys += [GRIPPER_LATCH, EPISODE_STEPS]
             self.out_keys += [("next", *GRIPPER_LATCH), ("next", *EPISODE_STEPS)]
+        self.context_key = context_key
+        if goals is not None:
+            self.in_keys.append(context_key)
 
     @property
     def horizon(self) -> int:
@@ -122,9 +128,11 @@ class OptionTracker(TensorDictModuleBase):
         return torch.cat([start.unsqueeze(-2), start.unsqueeze(-2) + increments.cumsum(-2)], -2)
 
     def step(self, state: torch.Tensor, start: torch.Tensor, z: torch.Tensor, steps: torch.Tensor,
-             plan: torch.Tensor, latched: torch.Tensor | None = None, episode_steps: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, ...]:
-        """One step on ``[B]`` rows: (δ_t, p_k − s_t, the plan now in force[, the gripper latch])."""
+             plan: torch.Tensor, latched: torch.Tensor | None = None, episode_steps: torch.Tensor | None = None,
+             context: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        """One step on ``[B]`` rows: (δ_t, p_k − s_t, the plan now in force[, the gripper latch]); with
+        ``goals``, the plan followed is the carried one with its end moved by the goals' correction,
+        ramped in over the option's phase (the carried plan itself is not changed)."""
         if bool(start.any()):
             rows = start.nonzero().squeeze(-1)
             fresh = plan.clone()
@@ -135,6 +143,12 @@ class OptionTracker(TensorDictModuleBase):
         index = k.view(-1, 1, 1).expand(-1, 1, plan.shape[-1])
         here = plan.gather(-2, index).squeeze(-2)
         ahead = plan.gather(-2, (index + 1).clamp_max(self.horizon)).squeeze(-2)
+        if self.goals is not None:
+            moving = (plan[:, 1:] != plan[:, :-1]).any(-1)              # the plan holds its end after its length
+            length = (moving * torch.arange(1, self.horizon + 1, device=plan.device)).amax(-1).clamp_min(1)
+            shift = self.goals.correction(plan[:, 0], state, context, plan[:, -1])
+            ramp = lambda j: (j.clamp_max(length) / length).to(plan.dtype).unsqueeze(-1)  # noqa: E731
+            here, ahead = here + ramp(k) * shift, ahead + ramp(k + 1) * shift
         increment = ahead - here
         if self.reanchor:  # the same option's increment at phase k, redrawn from the observed state
             redrawn = self.decoder(z, state)
@@ -160,15 +174,17 @@ class OptionTracker(TensorDictModuleBase):
             episode_steps = tensordict.get(EPISODE_STEPS, None)
             inputs += [state.new_zeros(*state.shape[:-1], state.shape[-1] - ARM_DOF) if latched is None else latched,
                        torch.zeros_like(steps) if episode_steps is None else episode_steps.reshape(steps.shape)]
+        context = tensordict.get(self.context_key) if self.goals is not None else None
         carried = {4} | ({5} if self.gripper_latch is not None else set())  # plan, latch: carried within a slice
         if recurrent_mode():  # [N, T]: from the plan (and latch) stored at each slice's first step
             lead = state.shape[:-2]
             flat = [x.reshape(-1, *x.shape[len(lead):]) for x in inputs]
+            flat_context = None if context is None else context.reshape(-1, *context.shape[len(lead):])
             current = {i: flat[i][:, 0] for i in carried}
             outs = []
             for t in range(flat[0].shape[1]):
                 step = [current[i] if i in carried else x[:, t] for i, x in enumerate(flat)]
-                out = self.step(*step)
+                out = self.step(*step, context=None if flat_context is None else flat_context[:, t])
                 current[4] = out[2]
                 if 5 in carried:
                     current[5] = out[3]
@@ -178,7 +194,8 @@ class OptionTracker(TensorDictModuleBase):
         else:
             lead = state.shape[:-1]
             flat = [x.reshape(-1, *x.shape[len(lead):]) for x in inputs]
-            outs = [v.reshape(*lead, *v.shape[1:]) for v in self.step(*flat)]
+            flat_context = None if context is None else context.reshape(-1, context.shape[-1])
+            outs = [v.reshape(*lead, *v.shape[1:]) for v in self.step(*flat, context=flat_context)]
         tensordict.set(self.delta_key, outs[0])
         tensordict.set(TRACKING_ERROR, outs[1])
         tensordict.set(self.out_keys[2], outs[2])
@@ -253,14 +270,15 @@ class SegmentalActor(TensorDictSequential):
     def __init__(self, eta: HighLevelPolicy, decoder: OptionDecoder, joint_map: JointSpaceMap, *,
                  arm_gain: float = 1.0, gripper_gain: float = 0.0, reanchor: bool = False,
                  replan_every: int | None = None, gripper_latch: float | None = None,
-                 planned_termination: bool = False, action_key: NestedKey = K.ACTION) -> None:
+                 planned_termination: bool = False, goals: OptionGoals | None = None,
+                 action_key: NestedKey = K.ACTION) -> None:
         code = getattr(decoder, "code_dim", None) or decoder.from_code.in_features
         if eta.z_dim != code:
             raise ValueError(f"η's codes have {eta.z_dim} dims, π's option model reads {code}")
         state_dim = joint_map.gain.shape[-1]
         latch = None if gripper_latch is None else GripperLatch(joint_map, float(gripper_latch))
         tracker = OptionTracker(decoder, tracking_gains(state_dim, arm_gain, gripper_gain), reanchor=reanchor,
-                                gripper_latch=latch, observation_key=eta.observation_key,
+                                gripper_latch=latch, goals=goals, observation_key=eta.observation_key,
                                 option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
                                 option_steps_key=eta.option_steps_key)
         # a_{t-1} under "next" is π's δ_t; the env overwrites it with the realised state difference
