@@ -13,7 +13,8 @@ rate, the phase each episode reached (reach / grasp / lift / success, read from 
 grip site is within 2 cm of the object, how close the episodes that never reach it come (cm,
 quartiles), the options' median length, and the arm's tracking
 error |p_k − s_t| (rad) against the plan; then mean ± std of the success rate over the blocks.
-``--plot``: one episode's planned and observed joint paths per variant.
+``--plot``: one episode's planned and observed joint paths per variant, and its grip site's
+distance to the object.
 
 ``--oracle-demos N`` separates π from η: the first N held-out demos are replayed from their own
 seeds with q's MAP options of that demo (its option starts and codes, computed offline from the
@@ -48,9 +49,8 @@ from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
 from tvirl.modules.hierarchical import PreviousStepInputs  # noqa: E402
 
 from tvirl.envs import RobosuiteEnv  # noqa: E402
-from tvirl.rl import PLAN, SegmentalActor, load_tvi_init  # noqa: E402
+from tvirl.rl import PLAN, OptionGoals, SegmentalActor, load_tvi_init  # noqa: E402
 from tvirl.rl.high_level_refit import refit_high_level  # noqa: E402
-from tvirl.rl.option_goals import OptionGoals  # noqa: E402
 from tvirl.rl.normalization import ARM_DOF  # noqa: E402
 from tvirl.rl.segmental_actor import TRACKING_ERROR  # noqa: E402
 
@@ -210,8 +210,8 @@ def plot(shown: dict[str, dict], loc: torch.Tensor, scale: torch.Tensor, path: P
     import matplotlib.pyplot as plt
 
     dims = list(range(ARM_DOF)) + [ARM_DOF]
-    fig, axes = plt.subplots(len(shown), 1, figsize=(9, 2.6 * len(shown)), squeeze=False)
-    for ax, (name, ep) in zip(axes[:, 0], shown.items()):
+    fig, axes = plt.subplots(len(shown) + 1, 1, figsize=(9, 2.6 * (len(shown) + 1)), squeeze=False)
+    for ax, (name, ep) in zip(axes[:-1, 0], shown.items()):
         obs, plan = ep["observed"] * scale + loc, ep["planned"] * scale + loc
         for j, color in zip(dims, plt.cm.tab10.colors):
             ax.plot(obs[:, j], color=color, lw=1.2)
@@ -220,6 +220,12 @@ def plot(shown: dict[str, dict], loc: torch.Tensor, scale: torch.Tensor, path: P
             ax.axvline(t, color="0.85", lw=0.6, zorder=0)
         ax.set_title(f"{name}: {phase_reached(ep)} (solid observed, dashed plan; grey: option starts)", fontsize=9)
         ax.set_ylabel("joint (rad) / gripper")
+    for name, ep in shown.items():
+        axes[-1, 0].plot(100 * ep["dist"], lw=1.2, label=name)
+    axes[-1, 0].axhline(100 * REACH_M, color="0.5", lw=0.8, ls=":")
+    axes[-1, 0].set_ylabel("grip site to object (cm)")
+    axes[-1, 0].set_yscale("log")
+    axes[-1, 0].legend(fontsize=8)
     axes[-1, 0].set_xlabel("step")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -259,13 +265,11 @@ def goals_for(init, variants: list[str]) -> OptionGoals | None:
     """The option goals of q's MAP options of the train demos, if a variant asks for them (printed summary)."""
     if not any(parse_variant(name).get("goals") for name in variants):
         return None
-    from tvirl.checkpoint import load_tvi
-
-    goals = OptionGoals.from_demonstrations(load_tvi(init.path).q, init.dataset)
-    chosen = goals.goal_dims.float()
-    print(json.dumps({"option_goals": {"options": len(chosen), "with_goal_dims": int((chosen.sum(-1) > 0).sum()),
-                                       "goal_dims_per_option_median": float(chosen.sum(-1).median()),
-                                       "most_chosen_context_dims": chosen.mean(0).topk(6).indices.tolist()}}),
+    goals = OptionGoals.from_demonstrations(init.q, init.dataset)
+    influence = goals.weight * goals.sensitivity.pow(2).sum(-2)  # per option and context entry: w_c |G_c|²
+    print(json.dumps({"option_goals": {"options": len(influence), "neighbours_of_each": "a tenth of the train demos",
+                                       "most_weighted_context_dims": influence.median(0).values.topk(6).indices.tolist(),
+                                       "modelled_context_dims_median": float((goals.weight > 0).sum(-1).float().median())}}),
           flush=True)
     return goals
 

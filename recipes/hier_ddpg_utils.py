@@ -38,6 +38,7 @@ from tvirl.rl import (
     GripperTargets,
     HierarchicalActor,
     JointSpaceMap,
+    OptionGoals,
     PreviousStateDifference,
     SegmentalActor,
     SequenceDDPGLoss,
@@ -188,9 +189,14 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             if t.option_end not in ("auto", "planned", "eta"):
                 raise ValueError(f"tvi_actor.option_end must be auto, planned or eta, got {t.option_end!r}")
             planned = t.option_end == "planned" or (t.option_end == "auto" and hasattr(pi, "planned_length"))
+            goals = None
+            if t.goals:
+                if tvi is None or not sig.context_dim:
+                    raise ValueError("tvi_actor.goals needs a TVI checkpoint (its q's options) and a task context")
+                goals = OptionGoals.from_demonstrations(tvi.q, tvi.dataset)
             actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,
                                    reanchor=t.reanchor, replan_every=t.replan_every, gripper_latch=t.gripper_latch,
-                                   planned_termination=planned)
+                                   planned_termination=planned, goals=goals)
             info["tvi_actor"] = OmegaConf.to_container(t, resolve=True)
         else:
             actor = HierarchicalActor(eta, pi, joint_map)

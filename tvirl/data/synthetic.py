@@ -97,9 +97,14 @@ def make_trajectory(
     num_skills: int,
     duration: Sequence[int],
     observation_noise: float = 0.0,
+    start: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One trajectory: states [T, state_dim] and per-state skill ids [T]."""
-    state = np.concatenate([rng.uniform(-0.8, 0.8, state_dim - 1), [rng.choice([-1.0, 1.0])]])
+    """One trajectory: states [T, state_dim] and per-state skill ids [T]; from ``start`` if given,
+    else from a random state (a continuation of a given start: ``benchmarks/eta_bound.py``)."""
+    if start is None:
+        state = np.concatenate([rng.uniform(-0.8, 0.8, state_dim - 1), [rng.choice([-1.0, 1.0])]])
+    else:
+        state = np.asarray(start, dtype=np.float64)
     states, ids, previous = [state[None]], [], -1
     for _ in range(num_skills):
         skill = int(rng.choice(_allowed(state, previous)))

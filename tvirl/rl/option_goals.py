@@ -119,6 +119,8 @@ class OptionGoals(nn.Module):
         batch = next(iter(TrajectoryBatcher(dataset, split, 100_000, None, shuffle=False)))
         if context_key not in batch.keys():
             raise ValueError(f"OptionGoals needs the demos' task context ('{context_key}'); the dataset has none")
+        if posterior.action_key not in batch.keys(True):  # q rebuilt for the env reads π's state difference key
+            batch.set(posterior.action_key, batch.get(K.ACTION))
         posterior.eval()
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             posterior(batch)

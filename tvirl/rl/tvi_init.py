@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from torch import nn
 
 from tvirl.checkpoint import load_tvi
 from tvirl.data.storage import DemonstrationDataset
@@ -65,7 +66,8 @@ class TVIInit:
 
     ``pi`` is the paper's recurrent π (``model.estimator=reinforce``, run by
     :class:`~tvirl.rl.HierarchicalActor`) or the exact estimator's option model (run by
-    :class:`~tvirl.rl.SegmentalActor`); :attr:`exact` tells which."""
+    :class:`~tvirl.rl.SegmentalActor`); :attr:`exact` tells which. ``q``: the variational network
+    (its MAP options of the demos set :class:`~tvirl.rl.OptionGoals`)."""
 
     eta: HighLevelPolicy
     pi: LowLevelPolicy | OptionDecoder
@@ -73,6 +75,7 @@ class TVIInit:
     dataset: DemonstrationDataset
     model: TVIModelConfig
     path: Path
+    q: nn.Module | None = None
 
     @property
     def exact(self) -> bool:
@@ -105,4 +108,4 @@ def load_tvi_init(path: str | Path, env: EnvSignature, map_location: str | torch
         raise IncompatibleCheckpointError(
             f"{path}: its dataset (needed for the normalisation statistics) cannot be opened: {err}") from err
     joint_map = check_dataset(dataset, env, f"checkpoint {path}")
-    return TVIInit(tvi.eta, tvi.pi, joint_map, dataset, model, path)
+    return TVIInit(tvi.eta, tvi.pi, joint_map, dataset, model, path, tvi.q)
