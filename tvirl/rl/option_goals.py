@@ -15,7 +15,9 @@ from its neighbours N(i) (the options whose start states are nearest, standardis
 - the goal: N(i)'s median end context, with each entry's spread (median absolute deviation, plus
   the linear model's own error over an option), so a few options of another kind in N(i) do not
   move it;
-- the joint-space prior: how far N(i)'s end states spread (the plan is uncertain by that much).
+- the joint-space prior: how far N(i)'s end states spread (the plan is uncertain by that much); the
+  correction is also clipped to a few times that spread, so a state the demos never visited cannot
+  make it run away.
 
 At run time (:meth:`OptionGoals.correction`) the option in force is matched to the training option
 whose start is nearest its plan's start, and the plan's end is moved by the Δq that maximises
@@ -48,8 +50,8 @@ def _spread(values: torch.Tensor) -> torch.Tensor:
 
 
 class OptionGoals(nn.Module):
-    """Per training option: start state, goal, the goal's weights 1/spread², the local sensitivity G and
-    the correction's gain (G W Gᵀ + prior⁻²)⁻¹ G W.
+    """Per training option: start state, goal, the goal's weights 1/spread², the local sensitivity G,
+    the correction's gain (G W Gᵀ + prior⁻²)⁻¹ G W and its per-joint limit.
 
     Build with :meth:`fit` (arrays) or :meth:`from_demonstrations` (q's MAP options of a dataset).
     States are in the dataset's (normalised) units, the context raw; only the first ``arm_dims``
@@ -57,10 +59,10 @@ class OptionGoals(nn.Module):
     """
 
     def __init__(self, starts: torch.Tensor, goal: torch.Tensor, weight: torch.Tensor, sensitivity: torch.Tensor,
-                 gain: torch.Tensor, start_loc: torch.Tensor, start_scale: torch.Tensor) -> None:
+                 gain: torch.Tensor, limit: torch.Tensor, start_loc: torch.Tensor, start_scale: torch.Tensor) -> None:
         super().__init__()
         for name, value in (("starts", starts), ("goal", goal), ("weight", weight), ("sensitivity", sensitivity),
-                            ("gain", gain), ("start_loc", start_loc), ("start_scale", start_scale)):
+                            ("gain", gain), ("limit", limit), ("start_loc", start_loc), ("start_scale", start_scale)):
             self.register_buffer(name, value)
 
     @property
@@ -69,10 +71,14 @@ class OptionGoals(nn.Module):
 
     @classmethod
     def fit(cls, observation: torch.Tensor, context: torch.Tensor, starts: torch.Tensor, mask: torch.Tensor, *,
-            neighbours: int, min_r2: float = 0.9, arm_dims: int = ARM_DOF) -> OptionGoals:
+            neighbours: int, min_r2: float = 0.9, fallback: float = 0.05, trust: float = 3.0,
+            arm_dims: int = ARM_DOF) -> OptionGoals:
         """From demos ``observation [N, T, D]``, ``context [N, T, C]``, option starts ``starts [N, T]``
         (bool) and ``mask [N, T]``: each option runs from its start to the next one's (or the demo's
-        last state)."""
+        last state). ``fallback``: joint directions that N(i)'s steps excite less than this fraction
+        of their mean excitation take the sensitivity fitted on all steps (a descent that only moves
+        down says nothing about sideways motion); ``trust``: the correction is clipped per joint to
+        this many times N(i)'s end-state spread."""
         if neighbours < 2:
             raise ValueError(f"OptionGoals needs neighbours >= 2, got {neighbours}")
         obs, ctx = observation.double(), context.double()
@@ -95,22 +101,26 @@ class OptionGoals(nn.Module):
         near = torch.cdist((first - loc) / scale, (first - loc) / scale).topk(neighbours, largest=False).indices
         floor = 1e-3 * ctx[mask.bool()].std(0).clamp_min(1e-9)    # no entry is known better than this
         joint_floor = 1e-3 * last.std(0).clamp_min(1e-9)
-        goals, weights, sens, gains = [], [], [], []
+        overall = torch.linalg.lstsq(moves, changes).solution                              # one G for all steps
+        goals, weights, sens, gains, limits = [], [], [], [], []
         for group in near:
             steps = torch.isin(owner, group)
             x, y = moves[steps], changes[steps]
-            g = torch.linalg.lstsq(x, y).solution                                         # [A, C]
+            gram = x.T @ x
+            ridge = fallback * gram.diagonal().mean() * torch.eye(arm_dims, dtype=x.dtype)
+            g = torch.linalg.solve(gram + ridge, x.T @ y + ridge @ overall)               # [A, C]
             residual, total = (y - x @ g).pow(2).sum(0), y.pow(2).sum(0)
             r2 = torch.where(total > 0, 1 - residual / total.clamp_min(1e-30), torch.zeros_like(total))
             per_option = residual / len(group)                                            # model error over an option
             spread2 = _spread(c1[group]).pow(2) + per_option + floor.pow(2)
             w = (r2 >= min_r2) / spread2
-            prior = (_spread(last[group]) + joint_floor).pow(-2)
-            gains.append(torch.linalg.solve((g * w) @ g.T + torch.diag(prior), g * w))   # [A, C]
+            joint_spread = _spread(last[group]) + joint_floor
+            gains.append(torch.linalg.solve((g * w) @ g.T + torch.diag(joint_spread.pow(-2)), g * w))  # [A, C]
             goals.append(c1[group].median(0).values), weights.append(w), sens.append(g)
+            limits.append(trust * joint_spread)
         dtype = torch.get_default_dtype()
-        return cls(((first - loc) / scale).to(dtype), *(torch.stack(v).to(dtype) for v in (goals, weights, sens, gains)),
-                   loc.to(dtype), scale.to(dtype))
+        tensors = (torch.stack(v).to(dtype) for v in (goals, weights, sens, gains, limits))
+        return cls(((first - loc) / scale).to(dtype), *tensors, loc.to(dtype), scale.to(dtype))
 
     @classmethod
     def from_demonstrations(cls, posterior: SegmentalPosterior, dataset, *, split: str = "train",
@@ -140,4 +150,5 @@ class OptionGoals(nn.Module):
         remaining = (end - state)[..., : self.arm_dims]
         predicted = context + torch.einsum("ba,bac->bc", remaining, self.sensitivity[i])
         shift = torch.einsum("bac,bc->ba", self.gain[i], self.goal[i] - predicted)
+        shift = torch.maximum(torch.minimum(shift, self.limit[i]), -self.limit[i])
         return torch.cat([shift, torch.zeros_like(state[..., self.arm_dims :])], -1)
