@@ -189,11 +189,12 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             if t.option_end not in ("auto", "planned", "eta"):
                 raise ValueError(f"tvi_actor.option_end must be auto, planned or eta, got {t.option_end!r}")
             planned = t.option_end == "planned" or (t.option_end == "auto" and hasattr(pi, "planned_length"))
-            goals = None
-            if t.goals:
-                if tvi is None or not sig.context_dim:
-                    raise ValueError("tvi_actor.goals needs a TVI checkpoint (its q's options) and a task context")
-                goals = OptionGoals.from_demonstrations(tvi.q, tvi.dataset)
+            if t.goals not in ("auto", True, False):
+                raise ValueError(f"tvi_actor.goals must be auto, true or false, got {t.goals!r}")
+            can_goal = cfg.method == "tvi" and tvi is not None and sig.context_dim > 0  # demos' goals: tvi only
+            if t.goals is True and not can_goal:
+                raise ValueError("tvi_actor.goals=true needs method=tvi (its checkpoint's q and demos) and a task context")
+            goals = OptionGoals.from_demonstrations(tvi.q, tvi.dataset) if can_goal and t.goals else None
             actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,
                                    reanchor=t.reanchor, replan_every=t.replan_every, gripper_latch=t.gripper_latch,
                                    planned_termination=planned, goals=goals)

@@ -268,6 +268,7 @@ def test_hier_ddpg_evaluates_and_fine_tunes_the_exact_hierarchy(exact_run: Path,
     decoder = {k: v for k, v in init["q"].items() if k.startswith("decoder.") and tracker + k in state}
     assert decoder and any(not torch.equal(state[tracker + k], v) for k, v in decoder.items())
     assert not torch.equal(state[tuned + "0.module.2.module.linear.weight"], init["eta"]["module.2.module.linear.weight"])
+    assert metrics["info"]["tvi_actor"]["goals"] == "auto" and tracker + "goals.goal" in state  # on for method=tvi
 
 
 def test_folding_the_standardisation_into_eta_gives_the_same_outputs_on_raw_inputs():

@@ -43,8 +43,9 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
   gripper_latch: 0.05        # x: gripper command +-1 by the plan's direction where it moves faster than x per step
                              # (env gripper units), held otherwise; null: the plan's own increments (sign noise
                              # opens a gripper closed on an object: Lift oracle 1/10 without, 10/10 with)
-  goals: false               # true: each option's end moved, closed loop, to where the demos' options end in the
-                             # task context (tvirl.rl.OptionGoals: e.g. the gripper relative to the object)
+  goals: auto                # each option's end moved, closed loop, to where the demos' options end in the task
+                             # context (tvirl.rl.OptionGoals: e.g. the gripper relative to the object); auto: on
+                             # for method=tvi where the task has a context, false: the plan alone
 critic:
   hidden_size: 256
   num_layers: 2
