@@ -1,6 +1,6 @@
 """Where the scripted expert's phases end: predictable in joint space, or only relative to the object?
 
-    python benchmarks/phase_endpoints.py --demos /tmp/exp/lift100.hdf5 [--folds 10] [--ridge 1.0]
+    python benchmarks/phase_endpoints.py --demos /tmp/exp/lift100.hdf5 [--folds 10] [--ridge 1.0] [--offset 57 58 59]
 
 For a file of tvirl's recorder (``recipes/collect_demos.py``: per-step ``skill_id``, joint state,
 robot and object state), it takes each demo's state at the end of each expert phase and asks:
@@ -9,9 +9,10 @@ robot and object state), it takes each demo's state at the end of each expert ph
   (standardised; cross-validated over ``--folds`` folds of demos) predict the arm's joint state
   there? Printed as the held-out RMS error per joint over the joint's spread across demos
   (1.0: no better than the mean).
-- **the object's frame**: how much does the context entry that holds the gripper relative to
-  the object (the last three of ``object_state`` in robosuite's Lift, PickPlace and NutAssembly
-  observations) vary there across demos (cm, std per axis)?
+- **the object's frame**: how much do the context entries that hold the gripper relative to the
+  object (``--offset``: their indices in the context; by default its last three, Lift's
+  ``gripper_to_cube_pos``; PickPlaceCan's ``Can_to_robot0_eef_pos`` comes first in its object
+  state, ``--offset 50 51 52``) vary there across demos (cm, std per axis)?
 
 A cloned joint-space option can be precise only if the first is small; the second says how
 precise the demonstrations are where it matters (docs/hier_ddpg.md, option goals).
@@ -50,12 +51,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--demos", type=Path, required=True, help="a recorder file (recipes/collect_demos.py)")
     parser.add_argument("--folds", type=int, default=10)
     parser.add_argument("--ridge", type=float, default=1.0)
+    parser.add_argument("--offset", type=int, nargs="+", default=None,
+                        help="context indices of the gripper-to-object offset (default: the last three)")
     args = parser.parse_args(argv)
     source = read_robosuite_recording(str(args.demos))
     demos = source.trajectories
     if any(d.skill_id is None or d.context is None for d in demos):
         raise SystemExit(f"{args.demos}: every demo needs per-step skill ids and a task context")
-    offset = slice(demos[0].context.shape[1] - 3, None)  # object_state's last three: gripper to object
+    width = demos[0].context.shape[1]
+    offset = args.offset or list(range(width - 3, width))
+    if not all(0 <= i < width for i in offset):
+        raise SystemExit(f"--offset {offset}: the context has {width} entries")
     features = np.stack([np.r_[d.observation[0], d.context[0]] for d in demos])
     phases = sorted(set(np.concatenate([d.skill_id for d in demos]).tolist()))
     names = source.info.get("skill_names") or []
