@@ -82,14 +82,14 @@ class OptionGoals(nn.Module):
         if neighbours < 2:
             raise ValueError(f"OptionGoals needs neighbours >= 2, got {neighbours}")
         obs, ctx = observation.double(), context.double()
-        first, last, c0, c1, moves, changes, owner = [], [], [], [], [], [], []
+        first, last, c1, moves, changes, owner = [], [], [], [], [], []
         for n in range(obs.shape[0]):
             length = int(mask[n].sum())
             begin = [int(t) for t in starts[n, :length].nonzero().flatten()] or [0]
             for a, b in zip(begin, begin[1:] + [length - 1]):
                 if b <= a:
                     continue
-                first.append(obs[n, a]), last.append(obs[n, b, :arm_dims]), c0.append(ctx[n, a]), c1.append(ctx[n, b])
+                first.append(obs[n, a]), last.append(obs[n, b, :arm_dims]), c1.append(ctx[n, b])
                 moves.append(obs[n, a + 1 : b + 1, :arm_dims] - obs[n, a:b, :arm_dims])
                 changes.append(ctx[n, a + 1 : b + 1] - ctx[n, a:b])
                 owner.append(torch.full((b - a,), len(first) - 1))
@@ -150,5 +150,5 @@ class OptionGoals(nn.Module):
         remaining = (end - state)[..., : self.arm_dims]
         predicted = context + torch.einsum("ba,bac->bc", remaining, self.sensitivity[i])
         shift = torch.einsum("bac,bc->ba", self.gain[i], self.goal[i] - predicted)
-        shift = torch.maximum(torch.minimum(shift, self.limit[i]), -self.limit[i])
+        shift = shift.clamp(-self.limit[i], self.limit[i])
         return torch.cat([shift, torch.zeros_like(state[..., self.arm_dims :])], -1)
