@@ -69,13 +69,6 @@ def test_the_reach_is_weighted_on_the_object_offset_and_the_object_which_the_arm
     assert (goals.goal[lift, 6:] + OFFSET + torch.tensor([0.0, 0.0, 0.1])).abs().max() < 3e-3
 
 
-def test_the_reach_has_arrived_at_the_demos_ends_and_not_at_their_starts(fitted):
-    m, goals, (obs, ctx, *_rest) = fitted
-    starts = obs[:, 0].float()
-    assert goals.reached(starts, ctx[:, REACH].float()).float().mean() >= 0.85  # within their own 90 % quantile
-    assert not goals.reached(starts, ctx[:, 0].float()).any()
-
-
 def test_the_correction_moves_a_plan_that_ignores_the_object_onto_it(fitted):
     m, goals, (obs, *_rest) = fitted
     pinv = torch.linalg.pinv(m)

@@ -162,22 +162,6 @@ def test_planned_termination_ends_each_option_at_the_length_its_code_plans():
         SegmentalActor(eta, pi, joint_map, planned_termination=True)
 
 
-@pytest.mark.parametrize("reached", [False, True])
-def test_with_goals_an_option_outlasts_its_plan_until_its_goal_is_reached(reached: bool):
-    goals = linear_goals()
-    goals.tolerance.fill_(float("inf") if reached else -1.0)  # every context has, or none has, arrived
-    actor = tiny_actor(planned_termination=True, goals=goals)
-    steps = play(actor, 30, lambda td: td.get("observation") + td.get(PI_DELTA))
-    starts = torch.stack([td.get(("option", "b")) for td in steps], 1)
-    codes = torch.stack([td.get(("option", "z")) for td in steps], 1)
-    planned = actor.tracker.decoder.planned_length(codes)
-    for row in range(starts.shape[0]):
-        idx = torch.nonzero(starts[row]).squeeze(-1).tolist()
-        for a, b in zip(idx[:-1], idx[1:]):  # the plan's length when arrived, else the longest option
-            assert b - a == (int(planned[row, a]) if reached else LENGTHS[1]), (row, a, b)
-    assert (planned < LENGTHS[1]).any()  # so the two cases differ
-
-
 def test_gripper_latch_follows_the_plans_direction_and_holds_it():
     joint_map = JointSpaceMap.identity(state_dim=STATE, control_freq=20, max_joint_velocity=1.0)
     latch = GripperLatch(joint_map, threshold=0.05, lookahead=2, settle=3)

@@ -231,33 +231,20 @@ class PlannedTermination(TensorDictModuleBase):
     (η's mean code for the observed state) starts exactly where the option in force, whose code is
     z_{t−1}, has lasted its planned length (``decoder.planned_length``), and nowhere else. This is
     the semi-Markov process q's MAP options come from: each option's duration is part of its code,
-    and η's own b head, trained on every step, need not agree with the code it drew. With ``goals``
-    (:class:`~tvirl.rl.OptionGoals`) an option also lasts until the observed context has reached its
-    goal (:meth:`~tvirl.rl.OptionGoals.reached`), at the longest option length at most: an arm that
-    lags its plan finishes the option before the next one (e.g. a grasp) begins."""
+    and η's own b head, trained on every step, need not agree with the code it drew."""
 
-    def __init__(self, eta: HighLevelPolicy, decoder: OptionDecoder, goals: OptionGoals | None = None,
-                 plan_key: NestedKey = PLAN, context_key: NestedKey = K.CONTEXT) -> None:
+    def __init__(self, eta: HighLevelPolicy, decoder: OptionDecoder) -> None:
         super().__init__()
         if not hasattr(decoder, "planned_length"):
             raise ValueError(f"{type(decoder).__name__}'s codes hold no option length: terminate options by η instead")
         self.planned_length = decoder.planned_length  # a bound method: the decoder stays the tracker's submodule
-        self.horizon, self.goals = decoder.horizon, goals
         self.in_keys = [eta.option_b_key, eta.z_loc_key, eta.option_steps_key, eta.prev_z_key]
-        if goals is not None:
-            self.in_keys += [plan_key, context_key]
         self.out_keys = [eta.option_b_key, eta.option_z_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        b, loc, steps, previous = (tensordict.get(k) for k in self.in_keys[:4])
+        b, loc, steps, previous = (tensordict.get(k) for k in self.in_keys)
         steps = steps.reshape(b.shape)
-        over = steps >= self.planned_length(previous).reshape(b.shape)
-        if self.goals is not None:  # and only once its goal is reached (at the longest option length at most)
-            plan, context = (tensordict.get(k) for k in self.in_keys[4:])
-            lead = b.shape
-            reached = self.goals.reached(plan.reshape(-1, *plan.shape[-2:])[:, 0], context.reshape(-1, context.shape[-1]))
-            over = (over & reached.reshape(lead)) | (steps >= self.horizon)
-        start = (steps == 0) | over
+        start = (steps == 0) | (steps >= self.planned_length(previous).reshape(b.shape))
         tensordict.set(self.out_keys[0], start.to(b.dtype))
         tensordict.set(self.out_keys[1], torch.where(start.unsqueeze(-1), loc, previous.to(loc)))
         return tensordict
@@ -298,7 +285,7 @@ class SegmentalActor(TensorDictSequential):
         carry = CarryOptionState(action_key=PI_DELTA, option_b_key=eta.option_b_key, option_z_key=eta.option_z_key,
                                  option_steps_key=eta.option_steps_key, prev_action_key=eta.core.input_keys[1],
                                  prev_b_key=eta.prev_b_key, prev_z_key=eta.prev_z_key)
-        replan = [PlannedTermination(eta, decoder, goals)] if planned_termination else []
+        replan = [PlannedTermination(eta, decoder)] if planned_termination else []
         replan += [ForcedReplan(eta, replan_every)] if replan_every else []
         super().__init__(eta, *replan, tracker, DeltaToCommand(joint_map, PI_DELTA, action_key), carry)
         self.delta_key, self.action_dim, self.state_dim = PI_DELTA, decoder.action_dim, state_dim
