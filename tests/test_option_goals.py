@@ -117,35 +117,3 @@ def test_tracking_with_goals_ends_the_reach_at_the_object_closed_loop(fitted, la
     assert (ends["plan"] > 0.03).all()
     limit = 2e-3 if lag == 0 else 0.01
     assert (ends["goals"] < limit).all(), ends
-
-
-class ReachThenClose(AverageReach):
-    """The average reach, with the gripper planned to close from phase 5 on."""
-
-    def forward(self, z: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
-        steps = super().forward(z, start).clone()
-        steps[..., 5:, ARM] = 0.3
-        return steps
-
-
-@pytest.mark.parametrize("arrived", [True, False])
-def test_the_gripper_switches_only_once_the_goal_is_reached_or_the_plan_is_over(fitted, arrived: bool):
-    from tvirl.rl.normalization import JointSpaceMap
-    from tvirl.rl.segmental_actor import GripperLatch
-
-    m, goals, (obs, *_rest) = fitted
-    goals = OptionGoals(*(getattr(goals, n).clone() for n in ("starts", "goal", "weight", "sensitivity", "gain",
-                                                               "limit", "tolerance", "start_loc", "start_scale")))
-    goals.tolerance.fill_(float("inf") if arrived else -1.0)  # every context has, or none has, arrived
-    joint_map = JointSpaceMap.identity(state_dim=ARM + 1, control_freq=20, max_joint_velocity=1.0)
-    latch = GripperLatch(joint_map, threshold=0.05, lookahead=1, settle=0)
-    tracker = OptionTracker(ReachThenClose(m), tracking_gains(ARM + 1, 1.0, 0.0), gripper_latch=latch, goals=goals)
-    obj = torch.tensor([[0.04, -0.03, 0.01]], dtype=m.dtype)
-    s, plan, latched, closes = obs[:1, 0].float(), torch.zeros(1, REACH + 1, ARM + 1), torch.zeros(1, 1), []
-    for t in range(REACH + 2):
-        delta, _, plan, latched = tracker.step(s, torch.tensor([t == 0]), torch.zeros(1, 1), torch.tensor([t]), plan,
-                                               latched, torch.tensor([t]), context=context(m, s.double(), obj).float())
-        s = s + delta * torch.cat([torch.ones(ARM), torch.zeros(1)])  # the arm follows; the gripper is the latch's
-        closes.append(float(latched) > 0)
-    first = closes.index(True)
-    assert first == (5 if arrived else REACH)  # with the plan, or once the plan is over

@@ -160,11 +160,8 @@ class OptionTracker(TensorDictModuleBase):
         latch = self.gripper_latch
         direction = latch(plan, k, latched, episode_steps)
         if self.goals is not None:  # the gripper switches once the arm is where the option takes it, or its plan is over
-            over = (k >= length).unsqueeze(-1)
-            net = (plan[:, -1, ARM_DOF:] - plan[:, 0, ARM_DOF:]) * latch.scale.to(plan)  # the option's own switch
-            pending = torch.where(net.abs() > latch.threshold, torch.sign(net), latched)
-            free = (self.goals.reached(plan[:, 0], context) | (latched == 0).all(-1)).unsqueeze(-1)
-            direction = torch.where(free, direction, torch.where(over, pending, latched))
+            free = self.goals.reached(plan[:, 0], context) | (k >= length) | (latched == 0).all(-1)
+            direction = torch.where(free.unsqueeze(-1), direction, latched)
         delta = torch.cat([delta[..., :ARM_DOF], direction / latch.gain.to(delta)], -1)
         return delta, error, plan, direction
 
