@@ -59,12 +59,10 @@ class OptionGoals(nn.Module):
     """
 
     def __init__(self, starts: torch.Tensor, goal: torch.Tensor, weight: torch.Tensor, sensitivity: torch.Tensor,
-                 gain: torch.Tensor, limit: torch.Tensor, tolerance: torch.Tensor, start_loc: torch.Tensor,
-                 start_scale: torch.Tensor) -> None:
+                 gain: torch.Tensor, limit: torch.Tensor, start_loc: torch.Tensor, start_scale: torch.Tensor) -> None:
         super().__init__()
         for name, value in (("starts", starts), ("goal", goal), ("weight", weight), ("sensitivity", sensitivity),
-                            ("gain", gain), ("limit", limit), ("tolerance", tolerance), ("start_loc", start_loc),
-                            ("start_scale", start_scale)):
+                            ("gain", gain), ("limit", limit), ("start_loc", start_loc), ("start_scale", start_scale)):
             self.register_buffer(name, value)
 
     @property
@@ -74,14 +72,13 @@ class OptionGoals(nn.Module):
     @classmethod
     def fit(cls, observation: torch.Tensor, context: torch.Tensor, starts: torch.Tensor, mask: torch.Tensor, *,
             neighbours: int, min_r2: float = 0.9, fallback: float = 0.05, trust: float = 3.0,
-            arrived: float = 0.9, arm_dims: int = ARM_DOF) -> OptionGoals:
+            arm_dims: int = ARM_DOF) -> OptionGoals:
         """From demos ``observation [N, T, D]``, ``context [N, T, C]``, option starts ``starts [N, T]``
         (bool) and ``mask [N, T]``: each option runs from its start to the next one's (or the demo's
         last state). ``fallback``: joint directions that N(i)'s steps excite less than this fraction
         of their mean excitation take the sensitivity fitted on all steps (a descent that only moves
         down says nothing about sideways motion); ``trust``: the correction is clipped per joint to
-        this many times N(i)'s end-state spread; ``arrived``: a context has reached option i's goal
-        when its weighted miss is within this quantile of N(i)'s own ends' misses (:meth:`reached`)."""
+        this many times N(i)'s end-state spread."""
         if neighbours < 2:
             raise ValueError(f"OptionGoals needs neighbours >= 2, got {neighbours}")
         obs, ctx = observation.double(), context.double()
@@ -105,7 +102,7 @@ class OptionGoals(nn.Module):
         floor = 1e-3 * ctx[mask.bool()].std(0).clamp_min(1e-9)    # no entry is known better than this
         joint_floor = 1e-3 * last.std(0).clamp_min(1e-9)
         overall = torch.linalg.lstsq(moves, changes).solution                              # one G for all steps
-        goals, weights, sens, gains, limits, tolerances = [], [], [], [], [], []
+        goals, weights, sens, gains, limits = [], [], [], [], []
         for group in near:
             steps = torch.isin(owner, group)
             x, y = moves[steps], changes[steps]
@@ -119,11 +116,10 @@ class OptionGoals(nn.Module):
             w = (r2 >= min_r2) / spread2
             joint_spread = _spread(last[group]) + joint_floor
             gains.append(torch.linalg.solve((g * w) @ g.T + torch.diag(joint_spread.pow(-2)), g * w))  # [A, C]
-            goal = c1[group].median(0).values
-            goals.append(goal), weights.append(w), sens.append(g), limits.append(trust * joint_spread)
-            tolerances.append(((c1[group] - goal).pow(2) * w).sum(-1).quantile(arrived))  # how far N(i) end from it
+            goals.append(c1[group].median(0).values), weights.append(w), sens.append(g)
+            limits.append(trust * joint_spread)
         dtype = torch.get_default_dtype()
-        tensors = (torch.stack(v).to(dtype) for v in (goals, weights, sens, gains, limits, tolerances))
+        tensors = (torch.stack(v).to(dtype) for v in (goals, weights, sens, gains, limits))
         return cls(((first - loc) / scale).to(dtype), *tensors, loc.to(dtype), scale.to(dtype))
 
     @classmethod
@@ -145,12 +141,6 @@ class OptionGoals(nn.Module):
     def match(self, start: torch.Tensor) -> torch.Tensor:
         """The training option ``[B]`` whose start state is nearest each of ``start [B, D]``."""
         return torch.cdist((start - self.start_loc) / self.start_scale, self.starts).argmin(-1)
-
-    def reached(self, start: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """``[B]`` bool: the observed ``context`` is as near the goal of the option started at ``start``
-        as the demos' own options of that kind end (Σ_c w_c (goal_c − c_c)² within their quantile)."""
-        i = self.match(start)
-        return ((self.goal[i] - context).pow(2) * self.weight[i]).sum(-1) <= self.tolerance[i]
 
     def correction(self, start: torch.Tensor, state: torch.Tensor, context: torch.Tensor,
                    end: torch.Tensor) -> torch.Tensor:

@@ -159,9 +159,6 @@ class OptionTracker(TensorDictModuleBase):
             return delta, error, plan
         latch = self.gripper_latch
         direction = latch(plan, k, latched, episode_steps)
-        if self.goals is not None:  # the gripper switches once the arm is where the option takes it, or its plan is over
-            free = self.goals.reached(plan[:, 0], context) | (k >= length) | (latched == 0).all(-1)
-            direction = torch.where(free.unsqueeze(-1), direction, latched)
         delta = torch.cat([delta[..., :ARM_DOF], direction / latch.gain.to(delta)], -1)
         return delta, error, plan, direction
 
