@@ -13,7 +13,9 @@ the difference between the plan's next state and the *observed* one (tracking), 
 (the gripper's own κ: robosuite's gripper driver only uses the command's sign, and a gripper
 closed on an object never reaches its planned value). ``reanchor=True`` instead re-draws the
 option's increments from the observed state at every step (same z, same phase);
-:class:`GripperLatch` commands the gripper by the plan's direction; :class:`ForcedReplan` starts
+:class:`GripperLatch` commands the gripper by the plan's direction; ``goals``
+(:class:`~tvirl.rl.OptionGoals`) move the plan's end, closed loop, to where the demonstrations'
+options end in the task context (e.g. the gripper relative to the object); :class:`ForcedReplan` starts
 a new option every k steps (η's code for the observed state); :class:`PlannedTermination` ends each
 option when the length its code plans is over (a mixture of primitives' code holds its length).
 
@@ -84,8 +86,9 @@ class OptionTracker(TensorDictModuleBase):
     """π of one option, closed loop: the plan drawn at option starts, the attractor command after.
 
     Reads the observed state, η's ``option_b``/``option_z``, the option counter and the carried
-    plan; writes the state difference ``delta_key``, the tracking error and the plan under
-    ``"next"``. ``gain``: κ per state dim (see the module doc).
+    plan (and, with ``goals``, the task context ``context_key``); writes the state difference
+    ``delta_key``, the tracking error and the plan under ``"next"``. ``gain``: κ per state dim (see
+    the module doc).
     """
 
     def __init__(
