@@ -233,7 +233,7 @@ def plot(shown: dict[str, dict], loc: torch.Tensor, scale: torch.Tensor, path: P
     plt.close(fig)
 
 
-def oracle(init, base, cfg, args) -> None:
+def oracle(init, base, cfg, args, goals: OptionGoals | None) -> None:
     """π alone: held-out demos from their seeds with q's MAP options (see the module doc)."""
     from tvirl.checkpoint import load_tvi
 
@@ -242,7 +242,7 @@ def oracle(init, base, cfg, args) -> None:
     path = init.dataset.metadata["request"]["path"]
     with h5py.File(path, "r") as f:
         seeds = [int(f["data"][name].attrs["seed"]) for name in demo_names(f, path)]
-    actor = make_actor(init, args.oracle_variant, goals_for(init, [args.oracle_variant]))
+    actor = make_actor(init, args.oracle_variant, goals)
     env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
     mask = batch.get(("collector", "mask"))
     phases, errors, lengths = [], [], []
@@ -312,10 +312,10 @@ def main() -> None:
         print(json.dumps({"refit_eta": {"updates": args.refit_eta, "loss": [round(losses[0], 3), round(losses[-1], 3)],
                                         "held_out_before": before, "held_out_after": eta_code_error(init.eta, batch)}}),
               flush=True)
+    goals = goals_for(init, args.variants + ([args.oracle_variant] if args.oracle_demos else []))  # fitted once
     if args.oracle_demos:
-        oracle(init, base, cfg, args)
+        oracle(init, base, cfg, args, goals)
     summary, shown = {}, {}
-    goals = goals_for(init, args.variants)
     for name in args.variants:
         actor = make_actor(init, name, goals)
         env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
