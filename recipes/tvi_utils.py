@@ -97,8 +97,9 @@ def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
 def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> list:
     """The exact estimator's annealing, both linear over a fraction of the joint epochs: the
     temperature ``loss.temperature`` → 1 over ``loss.temperature_until`` (deterministic annealing
-    of the posterior over segmentations), and, with primitives, the type mixing ε
-    ``loss.type_mixing`` → 0 over ``loss.type_mixing_until``."""
+    of the posterior over segmentations), with primitives the type mixing ε
+    ``loss.type_mixing`` → 0 over ``loss.type_mixing_until``, and the length curriculum: the longest
+    allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``."""
     def span(fraction) -> int:
         return max(1, round(float(fraction) * epochs))
 
@@ -110,6 +111,10 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
     if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_mixing"):
         schedules.append(SetCoefficient(decoder, "type_mixing", LinearSchedule(
             float(cfg.loss.type_mixing), 0.0, span(cfg.loss.type_mixing_until))))
+    posterior = joint.posterior
+    if cfg.loss.get("length_start") and float(cfg.loss.length_start) * posterior.min_length < posterior.max_length:
+        schedules.append(SetCoefficient(posterior, "length_limit", LinearSchedule(
+            float(cfg.loss.length_start) * posterior.min_length, float(posterior.max_length), span(cfg.loss.length_until))))
     return schedules
 
 

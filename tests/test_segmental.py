@@ -277,3 +277,33 @@ def test_temperature_flattens_the_posterior_the_gradient_weights_candidates_by()
     assert support(cold) < support(exact_w) < support(hot)
     with pytest.raises(ValueError, match="temperature must be > 0"):
         SegmentalTVILoss(posterior, temperature=0.0)
+
+
+def test_length_limit_bars_the_longer_candidates_and_keeps_every_row_tileable():
+    """A curriculum's ``length_limit``: candidates longer than it score NEG (the MAP options and the
+    posterior's marginals keep to it), the shorter ones are unchanged; it is clamped to
+    [2·min − 1, max], and ``None`` restores every length."""
+    torch.manual_seed(0)
+    posterior, _ = segmental((3, 12), action_rms=0.1, hidden_size=16, z_dim=4, basis_degree=3)
+    batch = batch_of(torch.randn(2, 25, 2).cumsum(1), [24, 17])
+    torch.manual_seed(1)
+    with torch.no_grad():
+        free = posterior.segment_scores(batch, sample=False)["score"]
+    posterior.length_limit = 7.4  # a schedule's float
+    assert posterior.length_limit == 7
+    with torch.no_grad():
+        barred = posterior.segment_scores(batch, sample=False)["score"]
+    torch.testing.assert_close(barred[..., :5], free[..., :5])  # lengths 3..7 as before
+    assert bool((barred[..., 5:] < -1e8).all())  # 8..12 barred
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = posterior(batch.clone())
+    lengths = out.get(("option", "length"))
+    b_prob = out.get(("option", "b_prob"))
+    assert int(lengths.max()) <= 7 and bool((b_prob <= 1 + 1e-4).all()) and bool((b_prob >= 0).all())
+    assert int(lengths.sum()) == 24 + 17  # both rows tiled
+    posterior.length_limit = 1
+    assert posterior.length_limit == 5  # 2·min − 1: every row of >= 3 steps stays tileable
+    posterior.length_limit = 99
+    assert posterior.length_limit == 12
+    posterior.length_limit = None
+    assert posterior.length_limit == 12

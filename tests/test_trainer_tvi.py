@@ -112,7 +112,8 @@ def test_exact_annealing_hooks_lower_the_temperature_to_one(data_root: Path, tmp
     trainer.schedules.append(lambda epoch: seen.append(trainer.joint_loss.temperature))
     trainer.fit()
     assert seen == [5.0, 3.0, 1.0, 1.0]
-    plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1", "loss.type_mixing=0")  # primitives mix types too
+    plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1", "loss.type_mixing=0",  # primitives mix types too
+                            "loss.length_start=null")  # and grow the longest option
     assert plain.schedules == [] and plain.joint_loss.temperature == 1.0
 
 
@@ -207,3 +208,22 @@ def test_recipe_without_held_out_data_names_clip_frames(data_root: Path, tmp_pat
     assert done.returncode != 0 and "(1 in all)" in done.stderr
     assert "data.params.clip_frames=N" in done.stderr and "data.split.test_fraction" in done.stderr
     assert "mocap-cmu_subject01-" in done.stdout and not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_length_curriculum_hook_grows_the_longest_option_to_the_bound(data_root: Path, tmp_path: Path) -> None:
+    """loss.length_start × the shortest option → the longest over loss.length_until of the joint
+    epochs, set on the posterior by the trainer's hooks (on by default); off (no hook) when
+    length_start is null."""
+    trainer, _ = tiny_trainer(tmp_path / "curriculum", "model.option_length=[3,15]", "loss.length_start=2",
+                              "loss.length_until=0.5", "train.joint_epochs=4")
+    posterior = trainer.joint_loss.posterior
+    seen = []
+    trainer.schedules.append(lambda epoch: seen.append(posterior.length_limit))
+    trainer.fit()
+    assert seen == [6, 10, 15, 15]  # 6 → 15 over 2 epochs (10.5 rounds to 10)
+    default, _ = tiny_trainer(tmp_path / "default", "model.option_length=[3,15]")
+    assert [hook.name for hook in default.schedules if hasattr(hook, "name")].count("length_limit") == 1
+    plain, _ = tiny_trainer(tmp_path / "plain", "model.option_length=[3,15]", "loss.length_start=null")
+    assert not any(getattr(hook, "name", None) == "length_limit" for hook in plain.schedules)
+    plain.fit()
+    assert plain.joint_loss.posterior.length_limit == 15

@@ -50,6 +50,10 @@ loss:
   # (1 - eps) * posterior + eps / K (the value stays exact), eps annealed linearly to 0, so no type dies early
   type_mixing: 0.5           # eps at the start (0: off)
   type_mixing_until: 0.3     # ... reaching 0 after this fraction of the joint epochs
+  # exact estimator: a length curriculum - the longest option allowed grows linearly from length_start x the
+  # shortest to the longest, so the model learns short motions before it may blur them into long options
+  length_start: 2.0          # null: off (every length from the start)
+  length_until: 0.3          # ... reaching the longest after this fraction of the joint epochs
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5

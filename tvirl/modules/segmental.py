@@ -35,7 +35,7 @@ from tvirl.modules.options import hold
 from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.primitives import PrimitiveMixture
 from tvirl.modules.recurrent import BidirectionalEncoder
-from tvirl.modules.semi_markov import check_feasible, segment_lengths, segment_marginals, viterbi
+from tvirl.modules.semi_markov import NEG, check_feasible, segment_lengths, segment_marginals, viterbi
 
 
 def mlp(inputs: int, hidden: int, outputs: int, layers: int = 2) -> nn.Sequential:
@@ -248,6 +248,12 @@ class SegmentalPosterior(TensorDictModuleBase):
             a description length).
         option_cost: extra nats per option (a prior on the number of options).
         learn_durations: learn the duration prior log p(L) (else uniform over the allowed lengths).
+
+    ``length_limit`` (settable, e.g. by a schedule; ``None``: ``max_length``) bars the candidates
+    longer than it: a length curriculum that lets training begin with short options, so that the
+    primitives first learn the short motions a long option could only blur, and adopt long options
+    only where the evidence prefers them (docs/method.md). It never goes below ``2 · min_length − 1``,
+    so every trajectory of ``min_length`` steps or more stays tileable.
     """
 
     def __init__(
@@ -292,6 +298,17 @@ class SegmentalPosterior(TensorDictModuleBase):
         self.out_keys = [option_b_key, option_z_key, ("option", "b_prob"), ("option", "length")]
         if encoder is None:
             self.out_keys.append(("option", "type"))
+        self._length_limit: int | None = None
+
+    @property
+    def length_limit(self) -> int:
+        """The longest option candidates may take now (``max_length`` unless a curriculum lowered it)."""
+        return self.max_length if self._length_limit is None else self._length_limit
+
+    @length_limit.setter
+    def length_limit(self, value: float | None) -> None:
+        self._length_limit = None if value is None else int(
+            min(self.max_length, max(2 * self.min_length - 1, round(float(value)))))
 
     @property
     def num_lengths(self) -> int:
@@ -319,6 +336,8 @@ class SegmentalPosterior(TensorDictModuleBase):
         padded = torch.cat([action * mask.unsqueeze(-1), action.new_zeros(B, self.decoder.horizon, action.shape[-1])], 1)
         windows = padded.unfold(1, self.decoder.horizon, 1)[:, :T].transpose(-1, -2)  # [B, T, horizon, D]
         prior = self.log_duration_prior - self.option_cost
+        if self.length_limit < self.max_length:  # the curriculum's barred lengths
+            prior = torch.where(lengths > self.length_limit, NEG, prior)
         if self.encoder is None:
             parts = self.decoder.segment_evidence(windows, observation, mask)
             return {"score": parts["evidence"] + prior, "log_likelihood": parts["evidence"], "rows": rows,
