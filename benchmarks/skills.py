@@ -84,26 +84,28 @@ CURVES = (("action_scale", "π's action scale σ"), ("kl_per_option", "KL per op
 
 
 def plot_curves(out: Path) -> Path | None:
-    """Per-epoch training curves of every run (the exact estimator's logged diagnostics)."""
+    """Per-epoch training curves of every run (the exact estimator's logged diagnostics); a
+    diagnostic no run logged (e.g. the KL per option of the exact primitives) gets no panel."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     runs = sorted(out.glob("*/seed*/logs/tvi_offline/scalars/epoch/joint"))
-    if not runs:
+    curves = [(key, title) for key, title in CURVES if any((run / f"{key}.csv").exists() for run in runs)]
+    if not curves:
         return None
-    fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.2))
+    fig, axes = plt.subplots(1, len(curves), figsize=(4 * len(curves), 3.2), squeeze=False)
     for run in runs:
         label = f"{run.parents[4].parent.name}/{run.parents[4].name}"
-        for ax, (key, title) in zip(axes, CURVES):
+        for ax, (key, title) in zip(axes[0], curves):
             path = run / f"{key}.csv"
             if path.exists():
                 values = np.loadtxt(path, delimiter=",", ndmin=2)
                 ax.plot(values[:, 0], values[:, 1], label=label)
                 ax.set_title(title, fontsize=9)
                 ax.set_xlabel("epoch")
-    axes[0].legend(fontsize=7)
+    axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "training_curves.png", dpi=110)
     plt.close(fig)
