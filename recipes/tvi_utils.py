@@ -25,7 +25,7 @@ from tvirl.modules import (
     model_config_from_hydra,
 )
 from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss
-from tvirl.trainers import DistributedTVITrainer, SetCoefficient, TVITrainer, World, init_world
+from tvirl.trainers import DistributedTVITrainer, SetCoefficient, TVITrainer, TypeSplitting, World, init_world
 
 
 def make_device(name: str) -> torch.device:
@@ -99,7 +99,9 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
     temperature ``loss.temperature`` → 1 over ``loss.temperature_until`` (deterministic annealing
     of the posterior over segmentations), with primitives the type mixing ε
     ``loss.type_mixing`` → 0 over ``loss.type_mixing_until``, and the length curriculum: the longest
-    allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``."""
+    allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``;
+    with primitives also the splitting of dead types over the epochs ``loss.type_splitting`` [from, until).
+    """
     def span(fraction) -> int:
         return max(1, round(float(fraction) * epochs))
 
@@ -115,6 +117,9 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
     if cfg.loss.get("length_start") and float(cfg.loss.length_start) * posterior.min_length < posterior.max_length:
         schedules.append(SetCoefficient(posterior, "length_limit", LinearSchedule(
             float(cfg.loss.length_start) * posterior.min_length, float(posterior.max_length), span(cfg.loss.length_until))))
+    if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_splitting"):
+        first, last = cfg.loss.type_splitting
+        schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs)))
     return schedules
 
 
@@ -157,4 +162,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         progress=main,
         **distributed,
     )
+    for hook in trainer.schedules:
+        if isinstance(hook, TypeSplitting):
+            hook.optimizer = trainer.optimizer
     return trainer, (q, pi, eta)

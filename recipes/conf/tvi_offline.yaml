@@ -54,6 +54,10 @@ loss:
   # shortest to the longest, so the model learns short motions before it may blur them into long options
   length_start: 2.0          # null: off (every length from the start)
   length_until: 0.3          # ... reaching the longest after this fraction of the joint epochs
+  # exact estimator with primitives only: a type whose prior falls below 1/(4K) is overwritten by a perturbed copy
+  # of the heaviest type, which then competes with it for its skills (LBG-style splitting), over these fractions
+  # of the joint epochs [from, until)
+  type_splitting: [0.3, 0.6]  # null: off
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5

@@ -148,6 +148,33 @@ class PrimitiveMixture(nn.Module):
         self.floor = float(floor)
         self.type_mixing = 0.0  # ε: the share of every option's gradient spread evenly over the types
 
+    @torch.no_grad()
+    def split_type(self, source: int, target: int, noise: float = 0.1, generator: torch.Generator | None = None,
+                   optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Overwrite type ``target`` with a perturbed copy of type ``source`` and share its prior
+        between the two (LBG-style splitting, docs/method.md): a type that explains several skills
+        at once becomes two that compete for them and specialise. ``noise`` scales the opposite
+        perturbations of the two copies' spans (relative to the source's RMS). With the ``optimizer``
+        (Adam), the target's moment estimates are copied from the source's too, so its first steps
+        are no larger than the source's."""
+        J, D = self.num_basis, self.action_dim
+        last = self.mean[-1]
+        rows = lambda k: slice(k * J * D, (k + 1) * J * D)  # noqa: E731 - the type's block of c's last layer
+        slices = [(self.spans, source, target), (last.weight, rows(source), rows(target)),
+                  (last.bias, rows(source), rows(target)), (self.type_logits, source, target)]
+        for param, src, dst in slices:
+            param[dst] = param[src]
+            state = optimizer.state.get(param, {}) if optimizer is not None else {}
+            for moment in ("exp_avg", "exp_avg_sq"):
+                if moment in state:
+                    state[moment][dst] = state[moment][src]
+        shared = self.type_logits[source] - math.log(2.0)
+        self.type_logits[source] = self.type_logits[target] = shared
+        kick = torch.randn(self.spans.shape[1:], generator=generator).to(self.spans) * noise
+        kick = kick * self.spans[source].pow(2).mean().sqrt()
+        self.spans[source] += kick
+        self.spans[target] -= kick
+
     @property
     def code_dim(self) -> int:
         """``[one-hot type | parameters | length fraction]`` or ``[path weights | length fraction]``."""

@@ -8,7 +8,7 @@ from tvirl.trainers.distributed import (
     loss_state_buffers,
     sampling_seed,
 )
-from tvirl.trainers.tvi import NonFiniteLossError, SetCoefficient, TVITrainer
+from tvirl.trainers.tvi import NonFiniteLossError, SetCoefficient, TVITrainer, TypeSplitting
 
 __all__ = ["DistributedTVITrainer", "NonFiniteLossError", "RankFailureError", "SetCoefficient", "TVITrainer",
-           "World", "init_world", "loss_state_buffers", "sampling_seed"]
+           "TypeSplitting", "World", "init_world", "loss_state_buffers", "sampling_seed"]
