@@ -119,7 +119,8 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
             float(cfg.loss.length_start) * posterior.min_length, float(posterior.max_length), span(cfg.loss.length_until))))
     if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_splitting"):
         first, last = cfg.loss.type_splitting
-        schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs)))
+        schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
+                                       noise=float(cfg.loss.get("type_split_noise", 0.1))))
     return schedules
 
 

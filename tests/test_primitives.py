@@ -273,3 +273,55 @@ def test_per_dim_units_come_from_the_data_s_std_with_a_floor():
     posterior = make_tvi_modules(TVIModelConfig(2, 3, action_rms=0.1, action_std=(0.2, 0.001, 0.05),
                                                 action_units="per_dim", segment_model="amortised"))[0]
     torch.testing.assert_close(posterior.decoder.unit, torch.tensor(config.action_unit(), dtype=torch.float32))
+
+
+def test_split_type_copies_the_source_shares_its_prior_and_its_adam_moments():
+    mix = make_mixture(3)
+    with torch.no_grad():
+        mix.type_logits.copy_(torch.tensor([2.0, -6.0, 0.0], dtype=torch.float64))
+    optim = torch.optim.Adam(mix.parameters(), lr=1e-2)
+    action = torch.randn(1, 8, 3, dtype=torch.float64) * 0.4
+    start = torch.randn(1, 8, 3, dtype=torch.float64)
+    mix.segment_evidence(windows_of(action, mix.horizon), start)["evidence"].sum().neg().backward()
+    optim.step()
+    prior = torch.softmax(mix.type_logits.detach(), 0)
+    source_spans, third = mix.spans.detach()[0].clone(), mix.spans.detach()[2].clone()
+    mix.split_type(0, 1, noise=0.1, generator=torch.Generator().manual_seed(0), optimizer=optim)
+    after = torch.softmax(mix.type_logits.detach(), 0)
+    torch.testing.assert_close(after[0], after[1])  # the two copies share the source's prior ...
+    # ... whose mass against the untouched type is unchanged (the dead type's own mass is dropped)
+    torch.testing.assert_close((after[0] + after[1]) / after[2], prior[0] / prior[2])
+    kick = mix.spans.detach()[0] - source_spans
+    torch.testing.assert_close(mix.spans.detach()[1] - source_spans, -kick)  # opposite perturbations
+    relative = float(kick.pow(2).mean().sqrt() / source_spans.pow(2).mean().sqrt())
+    assert 0.05 < relative < 0.2  # noise 0.1 of the source's RMS
+    J, D = mix.num_basis, mix.action_dim
+    last = mix.mean[-1]
+    torch.testing.assert_close(last.weight[J * D : 2 * J * D], last.weight[:J * D])  # c_1(s) = c_0(s)
+    torch.testing.assert_close(last.bias[J * D : 2 * J * D], last.bias[:J * D])
+    state = optim.state[mix.spans]
+    for moment in ("exp_avg", "exp_avg_sq"):
+        torch.testing.assert_close(state[moment][1], state[moment][0])
+    torch.testing.assert_close(mix.spans.detach()[2], third)  # the third type is untouched
+
+
+def test_type_splitting_refills_dead_types_from_the_heaviest_within_its_epochs():
+    from tvirl.trainers import TypeSplitting
+
+    mix = make_mixture(4, num_primitives=4)
+    with torch.no_grad():
+        mix.type_logits.copy_(torch.tensor([3.0, 1.5, -8.0, -8.0], dtype=torch.float64))
+    third = mix.spans.detach()[1].clone()
+    hook = TypeSplitting(mix, first=2, last=4)
+    hook(1)  # before its epochs: nothing happens
+    assert hook.splits == []
+    hook(2)
+    # type 0 is the heaviest: it fills type 2; then type 0 (half of e^3) is still the heaviest and fills type 3
+    assert hook.splits == [(2, 0, 2), (2, 0, 3)]
+    prior = torch.softmax(mix.type_logits.detach(), 0)
+    assert bool((prior > 0.25 / 4).all())  # no dead type is left
+    torch.testing.assert_close(prior[0], prior[3])
+    torch.testing.assert_close(prior[2], prior[0] * 2)  # type 2 kept the half of type 0 it took first
+    torch.testing.assert_close(mix.spans.detach()[1], third)
+    hook(4)  # after its epochs
+    assert len(hook.splits) == 2
