@@ -113,8 +113,20 @@ def test_exact_annealing_hooks_lower_the_temperature_to_one(data_root: Path, tmp
     trainer.fit()
     assert seen == [5.0, 3.0, 1.0, 1.0]
     plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1", "loss.type_mixing=0",  # primitives mix types too
-                            "loss.length_start=null")  # and grow the longest option
+                            "loss.length_start=null", "loss.type_splitting=null")  # grow options, split types
     assert plain.schedules == [] and plain.joint_loss.temperature == 1.0
+
+
+def test_type_splitting_hook_is_on_by_default_over_its_epochs_with_the_trainer_s_optimizer(
+        data_root: Path, tmp_path: Path) -> None:
+    from tvirl.trainers import TypeSplitting
+
+    trainer, _ = tiny_trainer(tmp_path / "split", "train.joint_epochs=10", "loss.type_split_noise=0.3")
+    hooks = [hook for hook in trainer.schedules if isinstance(hook, TypeSplitting)]
+    assert len(hooks) == 1
+    hook = hooks[0]
+    assert (hook.first, hook.last, hook.noise) == (3, 6, 0.3)  # [0.3, 0.6) of 10 joint epochs
+    assert hook.optimizer is trainer.optimizer and hook.decoder is trainer.joint_loss.posterior.decoder
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:
@@ -155,7 +167,7 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
     assert bounds["min"] <= metrics["mean_option_length"] <= bounds["max"]  # the option-length bounds hold
     by_tolerance = metrics["boundary_f1_by_tolerance"]
     assert by_tolerance["2"] == metrics["boundary_f1"] and by_tolerance["8"] >= by_tolerance["1"]
-    for png in ("option_embedding.png", "reconstructions.png"):
+    for png in ("option_embedding.png", "reconstructions.png", "skill_clusters.png"):
         assert (run_dir / png).read_bytes()[:4] == b"\x89PNG"
     # the first-run output: where it writes, the data, the tools to look closer, the table, the files
     out = done.stdout

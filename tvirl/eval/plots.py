@@ -1,4 +1,4 @@
-"""PNG figures of evaluation results: option embeddings and reconstruction overlays."""
+"""PNG figures of evaluation results: option embeddings, skill-cluster tables and reconstruction overlays."""
 
 from __future__ import annotations
 
@@ -47,6 +47,37 @@ def plot_option_embedding(
     ax.set_title(f"options' z ({'t-SNE' if len(z) >= 10 else 'PCA'}, {len(z)} options)")
     ax.set_xticks([])
     ax.set_yticks([])
+    return _save(fig, path)
+
+
+def plot_skill_clusters(
+    true_labels: np.ndarray,
+    clusters: np.ndarray,
+    path: str | Path,
+    label_names: Sequence[str] | None = None,
+    title: str = "",
+) -> Path:
+    """Heat map of the per-step contingency table: each true skill's steps (rows) shared among the
+    option clusters (columns; with primitives, the MAP types), as fractions of the row, the step
+    counts written in. What NMI and ARI summarise: a column holding several rows is a cluster that
+    merges skills, a row spread over columns a skill split among clusters."""
+    true_labels, clusters = np.asarray(true_labels).ravel(), np.asarray(clusters).ravel()
+    rows, cols = np.unique(true_labels), np.unique(clusters)
+    counts = np.array([[np.sum((true_labels == r) & (clusters == c)) for c in cols] for r in rows])
+    share = counts / np.maximum(counts.sum(1, keepdims=True), 1)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.6 * len(cols), 0.8 + 0.45 * len(rows)))
+    ax.imshow(share, cmap="Blues", vmin=0, vmax=1, aspect="auto")
+    for i in range(len(rows)):
+        for j in range(len(cols)):
+            if counts[i, j]:
+                ax.text(j, i, str(counts[i, j]), ha="center", va="center", fontsize=7,
+                        color="white" if share[i, j] > 0.6 else "black")
+    ax.set_xticks(range(len(cols)), [str(c) for c in cols], fontsize=8)
+    names = [label_names[r] if label_names is not None and r < len(label_names) else str(r) for r in rows]
+    ax.set_yticks(range(len(rows)), names, fontsize=8)
+    ax.set_xlabel("option cluster")
+    ax.set_ylabel("true skill")
+    ax.set_title(title or "steps of each true skill per option cluster", fontsize=9)
     return _save(fig, path)
 
 

@@ -12,7 +12,7 @@ from tvirl.data import contract as C
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.data.storage import DemonstrationDataset
 from tvirl.data.transforms import actions_are_state_differences
-from tvirl.eval.plots import plot_boundary_posterior, plot_option_embedding, plot_reconstructions
+from tvirl.eval.plots import plot_boundary_posterior, plot_option_embedding, plot_reconstructions, plot_skill_clusters
 from tvirl.eval.reconstruction import infer_options, reconstruct_states, reconstruction_errors
 from tvirl.eval.segmentation import (
     boundaries_from_flags,
@@ -135,6 +135,9 @@ def evaluate(
             clusters = cluster_segments(pred_bounds, codes, lengths, min(num_skills, sum(len(c) for c in codes)), seed)
             metrics["clustered_on"] = f"k-means({num_skills}) of the codes"
         metrics.update(cluster_scores(clusters, true_ids).as_dict())
+        plot_skill_clusters(np.concatenate(true_ids), np.concatenate(clusters), out_dir / "skill_clusters.png",
+                            skill_names, f"held-out steps per true skill and {metrics['clustered_on']} "
+                            f"(NMI {metrics['nmi']:.3f}, ARI {metrics['ari']:.3f})")
         starts = [np.concatenate([[0], p]).astype(int) for p in pred_bounds]
         option_labels = np.concatenate([ids[s] for ids, s in zip(true_ids, starts)])
     plot_option_embedding(np.concatenate(codes), option_labels, out_dir / "option_embedding.png",

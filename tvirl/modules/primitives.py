@@ -150,7 +150,7 @@ class PrimitiveMixture(nn.Module):
 
     @torch.no_grad()
     def split_type(self, source: int, target: int, noise: float = 0.1, generator: torch.Generator | None = None,
-                   optimizer: torch.optim.Optimizer | None = None) -> None:
+                   optimizer: torch.optim.Optimizer | None = None, divide: bool = False) -> None:
         """Overwrite type ``target`` with a perturbed copy of type ``source`` and share its prior
         between the two (LBG-style splitting, docs/method.md): a type that explains several skills
         at once becomes two that compete for them and specialise. ``noise`` scales the opposite
@@ -172,6 +172,11 @@ class PrimitiveMixture(nn.Module):
         self.type_logits[source] = self.type_logits[target] = shared
         kick = torch.randn(self.spans.shape[1:], generator=generator).to(self.spans) * noise
         kick = kick * self.spans[source].pow(2).mean().sqrt()
+        if divide:  # the copies take alternate singular directions of the source's span (1st, 3rd, ... | 2nd, ...)
+            u, singular, vh = torch.linalg.svd(self.spans[source].reshape(J * D, -1), full_matrices=False)
+            for param, ranks in ((self.spans, slice(0, None, 2)), (None, slice(1, None, 2))):
+                part = (u[:, ranks] * singular[ranks]) @ vh[ranks]
+                self.spans[source if param is not None else target] = part.view_as(self.spans[source])
         self.spans[source] += kick
         self.spans[target] -= kick
 

@@ -59,8 +59,9 @@ class TypeSplitting:
     epoch and the type, so data-parallel ranks make the same splits. ``optimizer`` (set by whoever
     builds the trainer) lets the copy take the source's Adam moments."""
 
-    def __init__(self, decoder, first: int, last: int, threshold: float = 0.25, noise: float = 0.1) -> None:
-        self.decoder, self.first, self.last = decoder, int(first), int(last)
+    def __init__(self, decoder, first: int, last: int, threshold: float = 0.25, noise: float = 0.1,
+                 divide: bool = False) -> None:
+        self.decoder, self.first, self.last, self.divide = decoder, int(first), int(last), bool(divide)
         self.threshold, self.noise = float(threshold), float(noise)
         self.optimizer: torch.optim.Optimizer | None = None
         self.splits: list[tuple[int, int, int]] = []  # (epoch, source, target), for the logs
@@ -72,7 +73,7 @@ class TypeSplitting:
         for target in (prior < self.threshold / prior.numel()).nonzero().flatten().tolist():
             source = int(prior.argmax())
             generator = torch.Generator().manual_seed(epoch * prior.numel() + target)
-            self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
+            self.decoder.split_type(source, target, self.noise, generator, self.optimizer, self.divide)
             self.splits.append((epoch, source, target))
             print(f"type splitting: epoch {epoch}, type {target} (prior {float(prior[target]):.3f}) is now a copy of type {source}")
             prior = torch.softmax(self.decoder.type_logits.detach(), 0)
