@@ -59,6 +59,7 @@ loss:
   # of the joint epochs [from, until)
   type_splitting: [0.3, 0.6]  # null: off
   type_split_noise: 0.1      # the copies' opposite perturbations of their spans, relative to the source's RMS
+  type_split_divide: false   # true: the copies take alternate singular directions of the source's span
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5
