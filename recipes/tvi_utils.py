@@ -120,8 +120,7 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
     if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_splitting"):
         first, last = cfg.loss.type_splitting
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
-                                       noise=float(cfg.loss.get("type_split_noise", 0.1)),
-                                       divide=bool(cfg.loss.get("type_split_divide", False))))
+                                       noise=float(cfg.loss.get("type_split_noise", 0.1))))
     return schedules
 
 

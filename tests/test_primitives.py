@@ -275,8 +275,8 @@ def test_per_dim_units_come_from_the_data_s_std_with_a_floor():
     torch.testing.assert_close(posterior.decoder.unit, torch.tensor(config.action_unit(), dtype=torch.float32))
 
 
-def test_split_type_copies_the_source_shares_its_prior_and_its_adam_moments():
-    mix = make_mixture(3)
+def test_split_type_divides_the_source_s_span_directions_and_shares_its_prior_and_adam_moments():
+    mix = make_mixture(3, parameter_dim=3)
     with torch.no_grad():
         mix.type_logits.copy_(torch.tensor([2.0, -6.0, 0.0], dtype=torch.float64))
     optim = torch.optim.Adam(mix.parameters(), lr=1e-2)
@@ -285,16 +285,18 @@ def test_split_type_copies_the_source_shares_its_prior_and_its_adam_moments():
     mix.segment_evidence(windows_of(action, mix.horizon), start)["evidence"].sum().neg().backward()
     optim.step()
     prior = torch.softmax(mix.type_logits.detach(), 0)
-    source_spans, third = mix.spans.detach()[0].clone(), mix.spans.detach()[2].clone()
-    mix.split_type(0, 1, noise=0.1, generator=torch.Generator().manual_seed(0), optimizer=optim)
+    source, third = mix.spans.detach()[0].clone(), mix.spans.detach()[2].clone()
+    singular = torch.linalg.svdvals(source.reshape(-1, 3))
+    mix.split_type(0, 1, noise=0.0, optimizer=optim)
     after = torch.softmax(mix.type_logits.detach(), 0)
-    torch.testing.assert_close(after[0], after[1])  # the two copies share the source's prior ...
+    torch.testing.assert_close(after[0], after[1])  # the two halves share the source's prior ...
     # ... whose mass against the untouched type is unchanged (the dead type's own mass is dropped)
     torch.testing.assert_close((after[0] + after[1]) / after[2], prior[0] / prior[2])
-    kick = mix.spans.detach()[0] - source_spans
-    torch.testing.assert_close(mix.spans.detach()[1] - source_spans, -kick)  # opposite perturbations
-    relative = float(kick.pow(2).mean().sqrt() / source_spans.pow(2).mean().sqrt())
-    assert 0.05 < relative < 0.2  # noise 0.1 of the source's RMS
+    kept, moved = (mix.spans.detach()[k].reshape(-1, 3) for k in (0, 1))
+    torch.testing.assert_close(kept + moved, source.reshape(-1, 3))  # the spans sum to the source's
+    torch.testing.assert_close(torch.linalg.svdvals(kept)[:2], singular[[0, 2]])  # 1st and 3rd directions stay
+    torch.testing.assert_close(torch.linalg.svdvals(moved)[0], singular[1])  # the 2nd moves
+    assert float((kept.T @ moved).abs().max()) < 1e-9  # orthogonal halves
     J, D = mix.num_basis, mix.action_dim
     last = mix.mean[-1]
     torch.testing.assert_close(last.weight[J * D : 2 * J * D], last.weight[:J * D])  # c_1(s) = c_0(s)
@@ -303,6 +305,11 @@ def test_split_type_copies_the_source_shares_its_prior_and_its_adam_moments():
     for moment in ("exp_avg", "exp_avg_sq"):
         torch.testing.assert_close(state[moment][1], state[moment][0])
     torch.testing.assert_close(mix.spans.detach()[2], third)  # the third type is untouched
+    before = mix.spans.detach()[0].clone()
+    mix.split_type(0, 1, noise=0.5, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(mix.spans.detach()[:2].sum(0), before)  # opposite perturbations: the sum stays
+    assert not torch.allclose(mix.spans.detach()[1].reshape(-1, 3) @ mix.spans.detach()[0].reshape(-1, 3).T,
+                              torch.zeros(()).double())  # ... but the halves are no longer orthogonal
 
 
 def test_type_splitting_refills_dead_types_from_the_heaviest_within_its_epochs():

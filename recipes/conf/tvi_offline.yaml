@@ -54,12 +54,11 @@ loss:
   # shortest to the longest, so the model learns short motions before it may blur them into long options
   length_start: 2.0          # null: off (every length from the start)
   length_until: 0.3          # ... reaching the longest after this fraction of the joint epochs
-  # exact estimator with primitives only: a type whose prior falls below 1/(4K) is overwritten by a perturbed copy
-  # of the heaviest type, which then competes with it for its skills (LBG-style splitting), over these fractions
-  # of the joint epochs [from, until)
+  # exact estimator with primitives only: a type whose prior falls below 1/(4K) takes half of the heaviest type - the
+  # two keep its mean motion and divide its span's singular directions, then compete for its skills - over these
+  # fractions of the joint epochs [from, until)
   type_splitting: [0.3, 0.6]  # null: off
-  type_split_noise: 0.1      # the copies' opposite perturbations of their spans, relative to the source's RMS
-  type_split_divide: false   # true: the copies take alternate singular directions of the source's span
+  type_split_noise: 0.1      # the halves' opposite perturbations of their spans, relative to the span's RMS
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5

@@ -150,13 +150,16 @@ class PrimitiveMixture(nn.Module):
 
     @torch.no_grad()
     def split_type(self, source: int, target: int, noise: float = 0.1, generator: torch.Generator | None = None,
-                   optimizer: torch.optim.Optimizer | None = None, divide: bool = False) -> None:
-        """Overwrite type ``target`` with a perturbed copy of type ``source`` and share its prior
-        between the two (LBG-style splitting, docs/method.md): a type that explains several skills
-        at once becomes two that compete for them and specialise. ``noise`` scales the opposite
-        perturbations of the two copies' spans (relative to the source's RMS). With the ``optimizer``
-        (Adam), the target's moment estimates are copied from the source's too, so its first steps
-        are no larger than the source's."""
+                   optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Divide type ``source`` into itself and type ``target`` (whose old parameters are dropped):
+        both keep the source's mean motion c(s) and share its prior, and they take alternate singular
+        directions of its span A (the 1st, 3rd, … stay, the 2nd, 4th, … move to the target), so their
+        spans sum to the source's. A type that draws several skills along different directions (the
+        gripper moves along one, ``sweep`` along another, ``hold`` along none) becomes two that each
+        draw some of them more cheaply, and they specialise (docs/method.md). ``noise`` adds opposite
+        random perturbations (relative to the span's RMS; the sum is unchanged) against ties. With the
+        ``optimizer`` (Adam) the target's moment estimates are copied from the source's, so its first
+        steps are no larger than the source's."""
         J, D = self.num_basis, self.action_dim
         last = self.mean[-1]
         rows = lambda k: slice(k * J * D, (k + 1) * J * D)  # noqa: E731 - the type's block of c's last layer
@@ -170,15 +173,11 @@ class PrimitiveMixture(nn.Module):
                     state[moment][dst] = state[moment][src]
         shared = self.type_logits[source] - math.log(2.0)
         self.type_logits[source] = self.type_logits[target] = shared
-        kick = torch.randn(self.spans.shape[1:], generator=generator).to(self.spans) * noise
-        kick = kick * self.spans[source].pow(2).mean().sqrt()
-        if divide:  # the copies take alternate singular directions of the source's span (1st, 3rd, ... | 2nd, ...)
-            u, singular, vh = torch.linalg.svd(self.spans[source].reshape(J * D, -1), full_matrices=False)
-            for param, ranks in ((self.spans, slice(0, None, 2)), (None, slice(1, None, 2))):
-                part = (u[:, ranks] * singular[ranks]) @ vh[ranks]
-                self.spans[source if param is not None else target] = part.view_as(self.spans[source])
-        self.spans[source] += kick
-        self.spans[target] -= kick
+        span = self.spans[source].reshape(J * D, -1)
+        u, singular, vh = torch.linalg.svd(span, full_matrices=False)
+        kick = torch.randn(span.shape, generator=generator).to(span) * noise * span.pow(2).mean().sqrt()
+        for k, ranks, sign in ((source, slice(0, None, 2), 1.0), (target, slice(1, None, 2), -1.0)):
+            self.spans[k] = ((u[:, ranks] * singular[ranks]) @ vh[ranks] + sign * kick).view_as(self.spans[k])
 
     @property
     def code_dim(self) -> int:

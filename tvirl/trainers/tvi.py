@@ -51,17 +51,16 @@ class SetCoefficient:
 
 class TypeSplitting:
     """A schedule hook against dead primitive types: from joint epoch ``first`` until ``last``
-    (exclusive), every type whose prior has fallen below ``threshold`` / K is overwritten by a
-    perturbed copy of the heaviest type (:meth:`~tvirl.modules.PrimitiveMixture.split_type`), the
+    (exclusive), every type whose prior has fallen below ``threshold`` / K takes half of the heaviest
+    type (:meth:`~tvirl.modules.PrimitiveMixture.split_type`: the two divide its span's directions), the
     heaviest recomputed after each split. A mixture fitted by gradient otherwise keeps one broad
     type for several skills (the gripper moves, ``hold`` and ``sweep`` on the synthetic benchmark)
     while the rest die (docs/method.md). The perturbation is drawn from a generator seeded by the
     epoch and the type, so data-parallel ranks make the same splits. ``optimizer`` (set by whoever
-    builds the trainer) lets the copy take the source's Adam moments."""
+    builds the trainer) lets the new half take the source's Adam moments."""
 
-    def __init__(self, decoder, first: int, last: int, threshold: float = 0.25, noise: float = 0.1,
-                 divide: bool = False) -> None:
-        self.decoder, self.first, self.last, self.divide = decoder, int(first), int(last), bool(divide)
+    def __init__(self, decoder, first: int, last: int, threshold: float = 0.25, noise: float = 0.1) -> None:
+        self.decoder, self.first, self.last = decoder, int(first), int(last)
         self.threshold, self.noise = float(threshold), float(noise)
         self.optimizer: torch.optim.Optimizer | None = None
         self.splits: list[tuple[int, int, int]] = []  # (epoch, source, target), for the logs
@@ -73,9 +72,9 @@ class TypeSplitting:
         for target in (prior < self.threshold / prior.numel()).nonzero().flatten().tolist():
             source = int(prior.argmax())
             generator = torch.Generator().manual_seed(epoch * prior.numel() + target)
-            self.decoder.split_type(source, target, self.noise, generator, self.optimizer, self.divide)
+            self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
             self.splits.append((epoch, source, target))
-            print(f"type splitting: epoch {epoch}, type {target} (prior {float(prior[target]):.3f}) is now a copy of type {source}")
+            print(f"type splitting: epoch {epoch}, type {target} (prior {float(prior[target]):.3f}) takes half of type {source}")
             prior = torch.softmax(self.decoder.type_logits.detach(), 0)
 
 
