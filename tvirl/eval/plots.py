@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -77,7 +78,7 @@ def plot_skill_clusters(
     ax.set_yticks(range(len(rows)), names, fontsize=8)
     ax.set_xlabel("option cluster")
     ax.set_ylabel("true skill")
-    ax.set_title(title or "steps of each true skill per option cluster", fontsize=9)
+    ax.set_title(textwrap.fill(title or "steps of each true skill per option cluster", 60), fontsize=9)
     return _save(fig, path)
 
 

@@ -22,7 +22,10 @@ Mixtures fit by gradient keep the types they start with: a type that explains li
 gradient and never recovers, and one broad type takes every skill it can draw. ``type_mixing``
 (ε, annealed to 0 by the recipe) shares every option's gradient among the types as
 (1 − ε)·posterior + ε/K — the value, and so the posterior over boundaries, stays exact — so
-that every type keeps learning until the types have split the skills between them.
+that every type keeps learning. Uniform shares teach every weak type the same average motion,
+though, so some types still die while one draws several skills; :meth:`PrimitiveMixture.split_type`
+(called by the recipe's ``TypeSplitting`` hook) then gives a dead type half of the heaviest one,
+the two dividing its span's directions, and they specialise.
 
 A MAP option is summarised by its **code**, which is what η clones and what
 :meth:`PrimitiveMixture.forward` plays back: ``code="type"`` ``[one-hot type (K) | z's posterior mean
