@@ -94,15 +94,13 @@ def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
     return max(int(cfg.train.joint_epochs), math.ceil(int(cfg.train.get("min_updates") or 0) / max(per_epoch, 1)))
 
 
-def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int, dataset: DemonstrationDataset,
-                    device: torch.device) -> list:
+def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> list:
     """The exact estimator's annealing, both linear over a fraction of the joint epochs: the
     temperature ``loss.temperature`` → 1 over ``loss.temperature_until`` (deterministic annealing
     of the posterior over segmentations), with primitives the type mixing ε
     ``loss.type_mixing`` → 0 over ``loss.type_mixing_until``, and the length curriculum: the longest
     allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``;
-    with primitives also the splitting of unused types over the epochs ``loss.type_splitting`` [from, until),
-    their use measured on the first 64 training trajectories.
+    with primitives also the splitting of dead types over the epochs ``loss.type_splitting`` [from, until).
     """
     def span(fraction) -> int:
         return max(1, round(float(fraction) * epochs))
@@ -121,10 +119,8 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int, datas
             float(cfg.loss.length_start) * posterior.min_length, float(posterior.max_length), span(cfg.loss.length_until))))
     if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_splitting"):
         first, last = cfg.loss.type_splitting
-        probe = next(iter(TrajectoryBatcher(dataset, "train", 64, cfg.train.max_length, shuffle=False, device=device)))
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
-                                       shares=lambda: posterior.type_shares(probe), rounds=int(cfg.loss.type_split_rounds),
-                                       noise=float(cfg.loss.type_split_noise)))
+                                       noise=float(cfg.loss.get("type_split_noise", 0.1))))
     return schedules
 
 
@@ -153,7 +149,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         joint_epochs=joint_epochs(cfg, batcher),
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
-        schedules=exact_schedules(cfg, joint, joint_epochs(cfg, batcher), dataset, device) if exact else [
+        schedules=exact_schedules(cfg, joint, joint_epochs(cfg, batcher)) if exact else [
             SetCoefficient(q, "epsilon", EpsilonSchedule(cfg.exploration.start, cfg.exploration.end,
                                                          cfg.exploration.epochs)),
             SetCoefficient(joint, "option_weight", WarmupSchedule(*cfg.loss.option_weight,

@@ -332,19 +332,3 @@ def test_type_splitting_refills_dead_types_from_the_heaviest_within_its_epochs()
     torch.testing.assert_close(mix.spans.detach()[1], third)
     hook(4)  # after its epochs
     assert len(hook.splits) == 2
-
-
-def test_type_splitting_reads_the_shares_it_is_given_and_acts_in_evenly_spaced_rounds():
-    from tvirl.trainers import TypeSplitting
-
-    mix = make_mixture(5, num_primitives=4)
-    shares = torch.tensor([0.7, 0.28, 0.02, 0.0])  # e.g. the MAP types' shares of the steps: types 2 and 3 unused
-    hook = TypeSplitting(mix, first=0, last=9, shares=lambda: shares, rounds=3)
-    acted = []
-    for epoch in range(12):
-        before = len(hook.splits)
-        hook(epoch)
-        acted += [epoch] if len(hook.splits) > before else []
-    assert acted == [0, 3, 6]  # three rounds, 3 epochs apart, none after the window
-    # each round: type 2 takes half of type 0 (0.7 -> 0.35), then type 3 half of type 0 again (0.35 > 0.28)
-    assert hook.splits[:2] == [(0, 0, 2), (0, 0, 3)]

@@ -127,9 +127,6 @@ def test_type_splitting_hook_is_on_by_default_over_its_epochs_with_the_trainer_s
     hook = hooks[0]
     assert (hook.first, hook.last, hook.noise) == (3, 6, 0.3)  # [0.3, 0.6) of 10 joint epochs
     assert hook.optimizer is trainer.optimizer and hook.decoder is trainer.joint_loss.posterior.decoder
-    shares = hook.shares()  # the MAP types' shares of the steps of the first 64 training trajectories
-    assert shares.shape == (hook.decoder.num_primitives,) and abs(float(shares.sum()) - 1.0) < 1e-6
-    assert hook.every == 1  # 3 rounds over epochs 3, 4, 5
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:

@@ -54,11 +54,10 @@ loss:
   # shortest to the longest, so the model learns short motions before it may blur them into long options
   length_start: 2.0          # null: off (every length from the start)
   length_until: 0.3          # ... reaching the longest after this fraction of the joint epochs
-  # exact estimator with primitives only: type splitting - a type that draws under 1/(4K) of the steps (MAP types on the
-  # first 64 training trajectories) takes half of the type that draws the most: the two keep its mean motion, divide its
-  # span's singular directions and compete for its skills
-  type_splitting: [0.3, 0.6]  # over these fractions of the joint epochs [from, until) (null: off) ...
-  type_split_rounds: 3       # ... in this many evenly spaced epochs
+  # exact estimator with primitives only: a type whose prior falls below 1/(4K) takes half of the heaviest type - the
+  # two keep its mean motion and divide its span's singular directions, then compete for its skills - over these
+  # fractions of the joint epochs [from, until)
+  type_splitting: [0.3, 0.6]  # null: off
   type_split_noise: 0.1      # the halves' opposite perturbations of their spans, relative to the span's RMS
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up

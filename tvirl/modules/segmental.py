@@ -360,16 +360,6 @@ class SegmentalPosterior(TensorDictModuleBase):
         z = (parts["z"] if sample else parts["loc"]).detach()
         return z.gather(2, index.view(*index.shape, 1, 1).expand(-1, -1, 1, z.shape[-1])).squeeze(2)
 
-    def type_shares(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """The share ``[K]`` of the valid steps of ``tensordict`` that each primitive type draws in the
-        MAP segmentation: which types the data uses (``TypeSplitting`` refills the unused ones)."""
-        if self.encoder is not None:
-            raise TypeError("type_shares needs primitives (a PrimitiveMixture decoder): the amortised model has no types")
-        options = self(tensordict.select(self.observation_key, self.action_key, self.mask_key))
-        mask = options.get(self.mask_key).bool()
-        kind = options.get(("option", "type"))[mask]
-        return torch.bincount(kind, minlength=self.decoder.num_primitives).float() / max(kind.numel(), 1)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the MAP options and the posterior start marginals (no gradient)."""
         with torch.no_grad():

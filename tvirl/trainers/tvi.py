@@ -50,40 +50,32 @@ class SetCoefficient:
 
 
 class TypeSplitting:
-    """A schedule hook against unused primitive types. In ``rounds`` evenly spaced joint epochs from
-    ``first`` (before ``last``), every type that draws less than ``threshold`` / K of the steps
-    (``shares()``: e.g. :meth:`~tvirl.modules.SegmentalPosterior.type_shares` on a fixed set of
-    training trajectories; default: the type prior) takes half of the type that draws the most
-    (:meth:`~tvirl.modules.PrimitiveMixture.split_type`: the two divide its span's directions),
-    the largest share halved after each split. A mixture fitted by gradient otherwise keeps one
-    broad type for several skills (the gripper moves, ``hold`` and ``sweep`` on the synthetic
-    benchmark) while the rest go unused (docs/method.md). Between rounds the halves have time to
-    specialise; a half that has won nothing by the next round is split again. The perturbation is
-    drawn from a generator seeded by the epoch and the type, so data-parallel ranks (which see the
-    same ``shares``) make the same splits. ``optimizer`` (set by whoever builds the trainer) lets
-    the new half take the source's Adam moments."""
+    """A schedule hook against dead primitive types: from joint epoch ``first`` until ``last``
+    (exclusive), every type whose prior has fallen below ``threshold`` / K takes half of the heaviest
+    type (:meth:`~tvirl.modules.PrimitiveMixture.split_type`: the two divide its span's directions), the
+    heaviest recomputed after each split. A mixture fitted by gradient otherwise keeps one broad
+    type for several skills (the gripper moves, ``hold`` and ``sweep`` on the synthetic benchmark)
+    while the rest die (docs/method.md). The perturbation is drawn from a generator seeded by the
+    epoch and the type, so data-parallel ranks make the same splits. ``optimizer`` (set by whoever
+    builds the trainer) lets the new half take the source's Adam moments."""
 
-    def __init__(self, decoder, first: int, last: int, shares: Callable[[], torch.Tensor] | None = None,
-                 rounds: int = 3, threshold: float = 0.25, noise: float = 0.1) -> None:
+    def __init__(self, decoder, first: int, last: int, threshold: float = 0.25, noise: float = 0.1) -> None:
         self.decoder, self.first, self.last = decoder, int(first), int(last)
-        self.every = max(1, (self.last - self.first) // max(int(rounds), 1))
-        self.shares = shares or (lambda: torch.softmax(decoder.type_logits.detach(), 0))
         self.threshold, self.noise = float(threshold), float(noise)
         self.optimizer: torch.optim.Optimizer | None = None
         self.splits: list[tuple[int, int, int]] = []  # (epoch, source, target), for the logs
 
     def __call__(self, epoch: int) -> None:
-        if not self.first <= epoch < self.last or (epoch - self.first) % self.every:
+        if not self.first <= epoch < self.last:
             return
-        shares = self.shares().detach().cpu().clone()
-        for target in (shares < self.threshold / shares.numel()).nonzero().flatten().tolist():
-            source = int(shares.argmax())
-            generator = torch.Generator().manual_seed(epoch * shares.numel() + target)
+        prior = torch.softmax(self.decoder.type_logits.detach(), 0)
+        for target in (prior < self.threshold / prior.numel()).nonzero().flatten().tolist():
+            source = int(prior.argmax())
+            generator = torch.Generator().manual_seed(epoch * prior.numel() + target)
             self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
             self.splits.append((epoch, source, target))
-            print(f"type splitting: epoch {epoch}, type {target} (share {float(shares[target]):.3f}) "
-                  f"takes half of type {source} (share {float(shares[source]):.3f})")
-            shares[source] = shares[target] = shares[source] / 2
+            print(f"type splitting: epoch {epoch}, type {target} (prior {float(prior[target]):.3f}) takes half of type {source}")
+            prior = torch.softmax(self.decoder.type_logits.detach(), 0)
 
 
 class TVITrainer:
