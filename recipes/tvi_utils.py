@@ -118,7 +118,11 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
         schedules.append(SetCoefficient(posterior, "length_limit", LinearSchedule(
             float(cfg.loss.length_start) * posterior.min_length, float(posterior.max_length), span(cfg.loss.length_until))))
     if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_splitting"):
-        first, last = cfg.loss.type_splitting
+        window = list(cfg.loss.type_splitting)
+        if len(window) != 2 or not 0.0 <= float(window[0]) < float(window[1]) <= 1.0:
+            raise ValueError(f"loss.type_splitting must be [from, until], fractions of the joint epochs with "
+                             f"0 <= from < until <= 1 (or null: off); got {window}")
+        first, last = window
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
                                        noise=float(cfg.loss.get("type_split_noise", 0.1))))
     return schedules

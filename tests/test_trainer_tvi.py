@@ -127,6 +127,9 @@ def test_type_splitting_hook_is_on_by_default_over_its_epochs_with_the_trainer_s
     hook = hooks[0]
     assert (hook.first, hook.last, hook.noise) == (3, 6, 0.3)  # [0.3, 0.6) of 10 joint epochs
     assert hook.optimizer is trainer.optimizer and hook.decoder is trainer.joint_loss.posterior.decoder
+    for bad in ("[0.6,0.3]", "[0.5]", "[0.2,1.5]"):
+        with pytest.raises(ValueError, match=r"loss.type_splitting must be \[from, until\]"):
+            tiny_trainer(tmp_path / "bad", f"loss.type_splitting={bad}")
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:
