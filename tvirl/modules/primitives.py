@@ -165,9 +165,9 @@ class PrimitiveMixture(nn.Module):
         steps are no larger than the source's."""
         J, D = self.num_basis, self.action_dim
         last = self.mean[-1]
-        rows = lambda k: slice(k * J * D, (k + 1) * J * D)  # noqa: E731 - the type's block of c's last layer
-        slices = [(self.spans, source, target), (last.weight, rows(source), rows(target)),
-                  (last.bias, rows(source), rows(target)), (self.type_logits, source, target)]
+        src_rows, dst_rows = (slice(k * J * D, (k + 1) * J * D) for k in (source, target))  # c's last-layer blocks
+        slices = [(self.spans, source, target), (last.weight, src_rows, dst_rows),
+                  (last.bias, src_rows, dst_rows), (self.type_logits, source, target)]
         for param, src, dst in slices:
             param[dst] = param[src]
             state = optimizer.state.get(param, {}) if optimizer is not None else {}

@@ -5,7 +5,8 @@ scripted expert's reach ends is not a function of the cube's pose (a ridge map f
 context has a held-out error of 0.25–1.04 of the spread per joint, median 0.89,
 ``benchmarks/phase_endpoints.py``: the arm is redundant and the state it ends in depends on the
 path), yet the gripper-to-cube offset there varies by 0.1–0.2 cm across demos. So a cloned code
-sends the arm a few cm from the object, and no joint-space target can be precise about it; the demonstrations agree on where an option ends *relative to the object*.
+sends the arm a few cm from the object, and no joint-space target can be precise about it; the
+demonstrations agree on where an option ends *relative to the object*.
 
 :class:`OptionGoals` learns that from q's MAP options of the demonstrations. Per training option i,
 from its neighbours N(i) (the options whose start states are nearest, standardised):

@@ -74,7 +74,8 @@ class TypeSplitting:
             generator = torch.Generator().manual_seed(epoch * prior.numel() + target)
             self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
             self.splits.append((epoch, source, target))
-            print(f"type splitting: epoch {epoch}, type {target} (prior {float(prior[target]):.3f}) takes half of type {source}")
+            tqdm.write(f"type splitting: epoch {epoch}, type {target} (prior {float(prior[target]):.3f}) "
+                       f"takes half of type {source}")  # above the progress bar, not through it
             prior = torch.softmax(self.decoder.type_logits.detach(), 0)
 
 
