@@ -121,6 +121,56 @@ def test_the_code_holds_the_map_type_its_parameters_posterior_mean_and_the_lengt
     assert not plan[length:].any()
 
 
+def test_the_amplitude_is_summed_out_exactly_and_its_posterior_mean_is_in_the_code():
+    """α ~ N(1, τ_k²) scaling c_k(s): the evidence is the Gaussian with τ_k² Ψc cᵀΨᵀ added to the
+    covariance; the code holds the joint posterior mean of (z, α), and playback draws α c + A z."""
+    mix = make_mixture(4, amplitude_scale=0.7)
+    with torch.no_grad():
+        mix.log_amplitude_scale.copy_(torch.tensor([0.7, 0.2, 1.5], dtype=torch.float64).log())
+    assert mix.code_dim == 3 + 2 + 1 + 1
+    n = mix.num_basis
+    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
+    start = torch.randn(2, 9, 3, dtype=torch.float64)
+    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
+    sigma2 = float(mix.scale.detach()) ** 2
+    log_type = torch.log_softmax(mix.type_logits, 0)
+    tau = mix.log_amplitude_scale.exp()
+    for b, i, length in ((0, 0, 3), (1, 2, 6), (0, 5, 4)):
+        psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
+        target = action[b, i : i + length].reshape(-1)
+        means = mix.mean(start[b, i]).view(3, n * 3)
+        terms, joint_means = [], []
+        for k in range(3):
+            loading = torch.cat([psi @ mix.spans[k].reshape(n * 3, 2), (psi @ means[k]).unsqueeze(-1)], 1)
+            prior_std = torch.cat([torch.ones(2, dtype=torch.float64), tau[k : k + 1]])
+            loading = loading * prior_std  # (z, α − 1) in units of their prior std
+            cov = sigma2 * torch.eye(3 * length, dtype=torch.float64) + loading @ loading.T
+            terms.append(log_type[k] + MultivariateNormal(psi @ means[k], cov).log_prob(target))
+            white = torch.linalg.solve(sigma2 * torch.eye(3, dtype=torch.float64) + loading.T @ loading,
+                                       loading.T @ (target - psi @ means[k]))
+            joint_means.append((white * prior_std).detach() + torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+        expected = torch.logsumexp(torch.stack(terms), 0)
+        assert torch.allclose(parts["evidence"][b, i, length - 3], expected, atol=1e-6)
+        code = mix.codes(parts, torch.full((2, 9, 1), length - 3))[b, i, 0]
+        k = int(code[:3].argmax())
+        assert k == int(torch.stack(terms).argmax())
+        torch.testing.assert_close(code[3:6], joint_means[k], atol=1e-6, rtol=1e-6)
+        plan = mix(code, start[b, i])
+        drawn = psi @ (code[5] * means[k] + mix.spans[k].reshape(n * 3, 2) @ code[3:5])
+        torch.testing.assert_close(plan[:length].reshape(-1), drawn.detach(), atol=1e-6, rtol=1e-6)
+    # a held motion (zero actions) from a state where the type moves: α → 0 makes it likely
+    still = torch.zeros(1, 6, 3, dtype=torch.float64)
+    begin = torch.randn(1, 6, 3, dtype=torch.float64)
+    off = make_mixture(4)
+    off.load_state_dict({k: v for k, v in mix.state_dict().items() if k != "log_amplitude_scale"})
+    held = mix.segment_evidence(windows_of(still, 6), begin)["evidence"][0, 0, 3]
+    fixed = off.segment_evidence(windows_of(still, 6), begin)["evidence"][0, 0, 3]
+    assert held > fixed + 1.0
+    assert make_mixture(amplitude_scale=0.0).log_amplitude_scale is None  # 0: off, α = 1
+    with pytest.raises(ValueError, match="amplitude_scale must be >= 0"):
+        make_mixture(amplitude_scale=-1.0)
+
+
 def test_starts_outside_the_mask_are_not_scored_and_the_rest_are_unchanged():
     mix = make_mixture(2)
     mask = torch.arange(9)[None] < torch.tensor([[5], [9]])  # the padded row first: positions shift

@@ -74,6 +74,10 @@ class TVIModelConfig:
         option_code: with ``primitives``, what each MAP option's code (η's target) holds, one of
             :data:`OPTION_CODES`: ``type`` (one-hot type, parameters, length) or
             ``path`` (the path's basis weights and length: one target per motion, whichever type drew it).
+        amplitude_scale: with ``primitives``, the prior std τ at which each type's amplitude
+            α ~ N(1, τ²) on its mean motion c(s) starts (learned per type; 0: α = 1, the model
+            before 2026-12-22, which no type could use to draw a held arm from a moving state:
+            :class:`~tvirl.modules.primitives.PrimitiveMixture`).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
             coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features
             (off by default: it raised the likelihood on the synthetic data but moved the Lift
@@ -108,6 +112,7 @@ class TVIModelConfig:
     basis_degree: int | None = None
     basis_harmonics: int = 0
     option_code: str = "type"
+    amplitude_scale: float = 1.0
     fit_features: bool = False
     kl_weight: float = 1.0
     option_cost: float = 0.0
@@ -156,6 +161,8 @@ class TVIModelConfig:
             raise ValueError(f"TVIModelConfig.option_code={self.option_code} needs segment_model=primitives "
                              f"(the {self.segment_model} model's code is q's z)")
         _check_int("num_primitives", self.num_primitives, minimum=1)
+        if not (isinstance(self.amplitude_scale, (int, float)) and self.amplitude_scale >= 0):
+            raise ValueError(f"TVIModelConfig.amplitude_scale must be a number >= 0 (0: off), got {self.amplitude_scale!r}")
         if self.primitive_dim is not None:
             _check_int("primitive_dim", self.primitive_dim, minimum=1)
         for name in ("high_level_hidden_size", "high_level_num_layers"):

@@ -111,6 +111,11 @@ class PrimitiveMixture(nn.Module):
         action_unit: each action dim's unit (default all 1): the evidence is that of a / unit, with
             its Jacobian; played-back actions are in the data's units.
         code: what a MAP option's code holds, one of :data:`~tvirl.modules.config.OPTION_CODES` (module docstring).
+        amplitude_scale: each option scales its type's mean motion by an amplitude α ~ N(1, τ_k²),
+            summed out exactly like z, τ_k learned per type from this start (0: α = 1). With
+            it a type can also draw its motion slowed to a stop or held (α ≈ 0) from states where
+            it usually moves: without it no type drew PickPlaceCan's release, whose arm is still
+            where every type's c(s) predicts a motion (docs/method.md).
     """
 
     def __init__(
@@ -129,6 +134,7 @@ class PrimitiveMixture(nn.Module):
         floor: float = 1e-3,
         action_unit: Sequence[float] | None = None,
         code: str = "type",
+        amplitude_scale: float = 0.0,
     ) -> None:
         super().__init__()
         if code not in OPTION_CODES:
@@ -147,6 +153,10 @@ class PrimitiveMixture(nn.Module):
         self.spans = nn.Parameter(torch.randn(K, self.num_basis, action_dim, Z) * init_scale)
         self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale)))
         self.type_logits = nn.Parameter(torch.zeros(K))
+        if not amplitude_scale >= 0:
+            raise ValueError(f"PrimitiveMixture: amplitude_scale must be >= 0 (0: off), got {amplitude_scale}")
+        self.log_amplitude_scale = (nn.Parameter(torch.full((K,), math.log(amplitude_scale)))
+                                    if amplitude_scale > 0 else None)
         self.register_buffer("basis", phase_basis(min_length, max_length, self.degree, self.harmonics))
         self.floor = float(floor)
         self.type_mixing = 0.0  # ε: the share of every option's gradient spread evenly over the types
@@ -168,6 +178,8 @@ class PrimitiveMixture(nn.Module):
         src_rows, dst_rows = (slice(k * J * D, (k + 1) * J * D) for k in (source, target))  # c's last-layer blocks
         slices = [(self.spans, source, target), (last.weight, src_rows, dst_rows),
                   (last.bias, src_rows, dst_rows), (self.type_logits, source, target)]
+        if self.log_amplitude_scale is not None:
+            slices.append((self.log_amplitude_scale, source, target))
         for param, src, dst in slices:
             param[dst] = param[src]
             state = optimizer.state.get(param, {}) if optimizer is not None else {}
@@ -184,10 +196,10 @@ class PrimitiveMixture(nn.Module):
 
     @property
     def code_dim(self) -> int:
-        """``[one-hot type | parameters | length fraction]`` or ``[path weights | length fraction]``."""
+        """``[one-hot type | parameters | (amplitude) | length fraction]`` or ``[path weights | length fraction]``."""
         if self.code == "path":
             return self.num_basis * self.action_dim + 1
-        return self.num_primitives + self.parameter_dim + 1
+        return self.num_primitives + self.parameter_dim + (self.log_amplitude_scale is not None) + 1
 
     @property
     def scale(self) -> torch.Tensor:
@@ -259,8 +271,12 @@ class PrimitiveMixture(nn.Module):
         # (the small factors carry the minus signs: the big products' backward passes stay one product each)
         minus_hidden = -torch.einsum("lkjy,kjh->lhky", gram_w, last.weight.view(K, J * D, -1)).reshape(nL, -1, K * Z)
         minus_bias = -torch.einsum("lkjy,kj->lky", gram_w, last.bias.view(K, J * D)).reshape(nL, 1, K * Z)
-        whitened = torch.bmm(projected, w).baddbmm_(hidden.expand(nL, BT, -1), minus_hidden)
-        whitened = whitened.add_(minus_bias).view(nL, BT, K, Z)
+        if self.log_amplitude_scale is None:
+            whitened = torch.bmm(projected, w).baddbmm_(hidden.expand(nL, BT, -1), minus_hidden)
+            whitened = whitened.add_(minus_bias).view(nL, BT, K, Z)
+        else:  # the mean's whitened projection (G W)ᵀ c is needed on its own for the amplitude
+            minus_mean_w = torch.baddbmm(minus_bias, hidden.expand(nL, BT, -1), minus_hidden).view(nL, BT, K, Z)
+            whitened = torch.bmm(projected, w).view(nL, BT, K, Z) + minus_mean_w
         explained = _squared_norm(whitened)  # [nL, BT, K]
         mean = last(hidden).view(BT, K, J * D)  # c_k(s_i)
         cross = torch.einsum("bkj,lbj->lbk", mean, projected)
@@ -269,8 +285,22 @@ class PrimitiveMixture(nn.Module):
         residual_energy = energy.unsqueeze(-1) - 2 * cross + quadratic  # |a − Ψ c|² [nL, BT, K]
         values = (torch.arange(self.min_length, self.horizon + 1, device=spans.device) * D).to(variance.dtype)
         values = values.view(nL, 1, 1)
-        log_evidence = -0.5 * ((residual_energy - explained).clamp_min(0.0) / variance
-                               + (values - Z) * variance.log() + logdet.unsqueeze(1) + values * math.log(2 * math.pi)
+        unexplained = (residual_energy - explained).clamp_min(0.0)  # σ² rᵀ Σ⁻¹ r with α = 1
+        amplitude = None
+        if self.log_amplitude_scale is not None:  # α = 1 + δ, δ ~ N(0, τ²): one more Gaussian integral
+            tau2 = self.log_amplitude_scale.mul(2).exp()  # [K]
+            mean_unexplained = (quadratic - _squared_norm(minus_mean_w)).clamp_min(0.0)  # σ² (Ψc)ᵀ Σ⁻¹ Ψc
+            mean_residual = (cross - quadratic) + (minus_mean_w * whitened).sum(-1)  # σ² (Ψc)ᵀ Σ⁻¹ r
+            precision = mean_unexplained + variance / tau2
+            shift = mean_residual / precision  # δ's posterior mean
+            unexplained = (unexplained - mean_residual * shift).clamp_min(0.0)
+            logdet = logdet.unsqueeze(1) + torch.log1p(tau2 * mean_unexplained / variance)
+            amplitude = 1.0 + shift.detach()
+            whitened = (whitened + shift.unsqueeze(-1) * minus_mean_w).detach()  # z's posterior mean given E[α]
+        else:
+            logdet = logdet.unsqueeze(1)
+        log_evidence = -0.5 * (unexplained / variance
+                               + (values - Z) * variance.log() + logdet + values * math.log(2 * math.pi)
                                + 2 * values / D * self.unit.log().sum())
         joint = torch.log_softmax(self.type_logits, 0) + log_evidence.transpose(0, 1)  # [BT, nL, K]
         evidence = torch.logsumexp(joint, -1)
@@ -287,9 +317,12 @@ class PrimitiveMixture(nn.Module):
                 return per_start.view(B, T, *rest)
             return per_start.new_zeros(B * T, *rest).index_copy(0, scored, per_start).view(B, T, *rest)
 
-        return {"evidence": unpack(evidence), "type_log_posterior": unpack(type_log_posterior),
-                "whitened": whitened.detach(), "whiten": whiten.detach(), "position": position.view(B, T),
-                "mean": mean.detach()}
+        parts = {"evidence": unpack(evidence), "type_log_posterior": unpack(type_log_posterior),
+                 "whitened": whitened.detach(), "whiten": whiten.detach(), "position": position.view(B, T),
+                 "mean": mean.detach()}
+        if amplitude is not None:
+            parts["amplitude"] = amplitude  # [nL, BT, K]
+        return parts
 
     @torch.no_grad()
     def types(self, parts: dict[str, torch.Tensor], index: torch.Tensor) -> torch.Tensor:
@@ -313,11 +346,18 @@ class PrimitiveMixture(nn.Module):
         unwhiten = whiten.reshape(-1, Z, Z)[(index * K + best).flatten()]
         parameters = torch.einsum("ny,nyz->nz", projection, unwhiten).view(*index.shape, Z)
         fraction = ((index + self.min_length).to(parameters.dtype) / self.horizon).unsqueeze(-1)
+        amplitude = None
+        if "amplitude" in parts:
+            amplitude = parts["amplitude"].reshape(-1)[((index * scored + at) * K + best).flatten()]
+            amplitude = amplitude.view(*index.shape, 1)
         if self.code == "path":
             mean = parts["mean"].view(scored * K, -1)[(at * K + best).flatten()].view(*index.shape, -1)
+            if amplitude is not None:
+                mean = mean * amplitude
             spans = self.spans.flatten(1, 2)[best]  # [B, T, n, num_basis · D, Z]
             return torch.cat([mean + torch.einsum("...jz,...z->...j", spans, parameters), fraction], -1)
-        return torch.cat([nn.functional.one_hot(best, K).to(parameters.dtype), parameters, fraction], -1)
+        entries = [nn.functional.one_hot(best, K).to(parameters.dtype), parameters]
+        return torch.cat(entries + ([amplitude] if amplitude is not None else []) + [fraction], -1)
 
     def planned_length(self, code: torch.Tensor) -> torch.Tensor:
         """The option length ``[...]`` (int64) a code plays: its rounded length fraction, within the bounds."""
@@ -335,7 +375,9 @@ class PrimitiveMixture(nn.Module):
             kind = code[..., :K].argmax(-1)
             parameters = code[..., K : K + Z]
             means = self.mean(start).unflatten(-1, (K, J, D))
-            means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, J, D))
-            weights = means.squeeze(-3) + torch.einsum("...jdz,...z->...jd", self.spans[kind], parameters)
+            means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, J, D)).squeeze(-3)
+            if self.log_amplitude_scale is not None:
+                means = means * code[..., K + Z, None, None]
+            weights = means + torch.einsum("...jdz,...z->...jd", self.spans[kind], parameters)
         basis = self.basis[self.planned_length(code) - self.min_length]  # [..., horizon, num_basis]
         return torch.einsum("...kj,...jd->...kd", basis, weights) * self.unit

@@ -439,7 +439,7 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
                                    num_primitives=c.num_primitives, parameter_dim=c.primitive_dim,
                                    degree=c.degree, harmonics=c.basis_harmonics, hidden_size=c.hidden_size,
                                    init_scale=c.action_rms, floor=1e-3 * c.action_rms, action_unit=c.action_unit(),
-                                   code=c.option_code)
+                                   code=c.option_code, amplitude_scale=c.amplitude_scale)
         code_dim = decoder.code_dim
     else:
         encoder = SpanEncoder(c.state_dim, c.action_dim, c.z_dim, hidden_size=c.hidden_size,
