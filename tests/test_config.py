@@ -58,6 +58,7 @@ def test_defaults_are_the_recipes_exact_estimator():
     ({"segment_model": "lstm"}, "segment_model must be one of"),
     ({"num_primitives": 0}, "num_primitives must be an int >= 1"),
     ({"option_code": "weights"}, "option_code must be one of"),
+    ({"amplitude_scale": -0.5}, "amplitude_scale must be a number >= 0"),
 ])
 def test_from_dict_rejects_bad_values_by_name(change, message):
     with pytest.raises((ValueError, TypeError), match=message):

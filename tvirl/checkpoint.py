@@ -61,8 +61,6 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 LEGACY_MODEL_NAMES = {"hidden": "hidden_size", "layers": "num_layers"}  # old make_tvi_modules kwargs
-# TVIModelConfig fields added after checkpoints were written, with the value that rebuilds their model
-ADDED_MODEL_FIELDS = {"amplitude_scale": 0.0}
 
 
 def model_config(state: dict, path: str | Path = "checkpoint") -> TVIModelConfig:
@@ -78,8 +76,6 @@ def model_config(state: dict, path: str | Path = "checkpoint") -> TVIModelConfig
     legacy = "option_lengths" not in model
     if legacy:
         model = convert_legacy_model(model)
-    for name, value in ADDED_MODEL_FIELDS.items():
-        model.setdefault(name, value)
     try:
         return TVIModelConfig.from_dict(model)
     except (TypeError, ValueError) as err:

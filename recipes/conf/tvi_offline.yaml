@@ -31,7 +31,7 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
   option_code: null          # primitives: eta's target per option, type (one-hot type | parameters | length, default)
                              # or path (the path's basis weights | length: one target per motion, whatever its type)
   amplitude_scale: null      # primitives: each option scales its type's mean motion by alpha ~ N(1, tau^2), summed out
-                             # exactly, tau learned per type from this start (default 1; 0: alpha = 1, off)
+                             # exactly, tau learned per type from this start (default 0: alpha = 1, off)
   fit_features: null         # amortised: q also reads each candidate's least-squares fit in that basis (default false)
   learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
   high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)

@@ -75,9 +75,9 @@ class TVIModelConfig:
             :data:`OPTION_CODES`: ``type`` (one-hot type, parameters, length) or
             ``path`` (the path's basis weights and length: one target per motion, whichever type drew it).
         amplitude_scale: with ``primitives``, the prior std τ at which each type's amplitude
-            α ~ N(1, τ²) on its mean motion c(s) starts (learned per type; 0: α = 1, the model
-            before 2026-12-22, which no type could use to draw a held arm from a moving state:
-            :class:`~tvirl.modules.primitives.PrimitiveMixture`).
+            α ~ N(1, τ²) on its mean motion c(s) starts (learned per type; 0, the default: α = 1).
+            It lets a type draw a held arm from a state where it usually moves, at 1.4× the
+            evidence's cost; it did not move PickPlaceCan's boundaries (docs/method.md).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
             coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features
             (off by default: it raised the likelihood on the synthetic data but moved the Lift
@@ -112,7 +112,7 @@ class TVIModelConfig:
     basis_degree: int | None = None
     basis_harmonics: int = 0
     option_code: str = "type"
-    amplitude_scale: float = 1.0
+    amplitude_scale: float = 0.0
     fit_features: bool = False
     kl_weight: float = 1.0
     option_cost: float = 0.0

@@ -94,6 +94,23 @@ def _squared_norm(v: torch.Tensor) -> torch.Tensor:
     return _SquaredNorm.apply(v)
 
 
+class _PairProducts(torch.autograd.Function):
+    """|u|², |m|² and u·m over the last dim in one pass, with a fused backward (the amplitude's
+    terms: the same tensor sizes as :class:`_SquaredNorm`'s, so the same reason to fuse)."""
+
+    @staticmethod
+    def forward(ctx, u: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        ctx.save_for_backward(u, m)
+        return torch.linalg.vecdot(u, u), torch.linalg.vecdot(m, m), torch.linalg.vecdot(u, m)
+
+    @staticmethod
+    def backward(ctx, g_uu: torch.Tensor, g_mm: torch.Tensor, g_um: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        u, m = ctx.saved_tensors
+        g_um = g_um.unsqueeze(-1)
+        return (torch.addcmul(m * g_um, u, (2 * g_uu).unsqueeze(-1)),
+                torch.addcmul(u * g_um, m, (2 * g_mm).unsqueeze(-1)))
+
+
 class PrimitiveMixture(nn.Module):
     """π for one option, and every candidate option's exact evidence (see the module docstring).
 
@@ -276,8 +293,11 @@ class PrimitiveMixture(nn.Module):
             whitened = whitened.add_(minus_bias).view(nL, BT, K, Z)
         else:  # the mean's whitened projection (G W)ᵀ c is needed on its own for the amplitude
             minus_mean_w = torch.baddbmm(minus_bias, hidden.expand(nL, BT, -1), minus_hidden).view(nL, BT, K, Z)
-            whitened = torch.bmm(projected, w).view(nL, BT, K, Z) + minus_mean_w
-        explained = _squared_norm(whitened)  # [nL, BT, K]
+            whitened = torch.bmm(projected, w).view(nL, BT, K, Z).add_(minus_mean_w)
+        if self.log_amplitude_scale is None:
+            explained = _squared_norm(whitened)  # [nL, BT, K]
+        else:
+            explained, mean_explained, mean_cross = _PairProducts.apply(whitened, minus_mean_w)
         mean = last(hidden).view(BT, K, J * D)  # c_k(s_i)
         cross = torch.einsum("bkj,lbj->lbk", mean, projected)
         outer = torch.bmm(mean.view(BT * K, J, D), mean.view(BT * K, J, D).transpose(1, 2))
@@ -289,14 +309,13 @@ class PrimitiveMixture(nn.Module):
         amplitude = None
         if self.log_amplitude_scale is not None:  # α = 1 + δ, δ ~ N(0, τ²): one more Gaussian integral
             tau2 = self.log_amplitude_scale.mul(2).exp()  # [K]
-            mean_unexplained = (quadratic - _squared_norm(minus_mean_w)).clamp_min(0.0)  # σ² (Ψc)ᵀ Σ⁻¹ Ψc
-            mean_residual = (cross - quadratic) + (minus_mean_w * whitened).sum(-1)  # σ² (Ψc)ᵀ Σ⁻¹ r
+            mean_unexplained = (quadratic - mean_explained).clamp_min(0.0)  # σ² (Ψc)ᵀ Σ⁻¹ Ψc
+            mean_residual = (cross - quadratic) + mean_cross  # σ² (Ψc)ᵀ Σ⁻¹ r
             precision = mean_unexplained + variance / tau2
             shift = mean_residual / precision  # δ's posterior mean
             unexplained = (unexplained - mean_residual * shift).clamp_min(0.0)
             logdet = logdet.unsqueeze(1) + torch.log1p(tau2 * mean_unexplained / variance)
-            amplitude = 1.0 + shift.detach()
-            whitened = (whitened + shift.unsqueeze(-1) * minus_mean_w).detach()  # z's posterior mean given E[α]
+            amplitude = (shift.detach(), minus_mean_w.detach())  # z's posterior mean moves by δ (GW)ᵀc
         else:
             logdet = logdet.unsqueeze(1)
         log_evidence = -0.5 * (unexplained / variance
@@ -321,7 +340,7 @@ class PrimitiveMixture(nn.Module):
                  "whitened": whitened.detach(), "whiten": whiten.detach(), "position": position.view(B, T),
                  "mean": mean.detach()}
         if amplitude is not None:
-            parts["amplitude"] = amplitude  # [nL, BT, K]
+            parts["amplitude_shift"], parts["mean_whitened"] = amplitude  # δ [nL, BT, K], −(GW)ᵀc [nL, BT, K, Z]
         return parts
 
     @torch.no_grad()
@@ -342,14 +361,16 @@ class PrimitiveMixture(nn.Module):
         K, Z, scored = self.num_primitives, self.parameter_dim, whitened.shape[1]
         best = self.types(parts, index)  # [B, T, n]
         at = parts["position"].unsqueeze(-1).expand_as(index)  # each start's row among the scored ones
-        projection = whitened.reshape(-1, Z)[((index * scored + at) * K + best).flatten()]
+        candidate = ((index * scored + at) * K + best).flatten()
+        projection = whitened.reshape(-1, Z)[candidate]
+        amplitude = None
+        if "amplitude_shift" in parts:  # E[α] = 1 + δ, and z's posterior mean given it
+            shift = parts["amplitude_shift"].reshape(-1)[candidate]
+            projection = projection + shift.unsqueeze(-1) * parts["mean_whitened"].reshape(-1, Z)[candidate]
+            amplitude = (1.0 + shift).view(*index.shape, 1)
         unwhiten = whiten.reshape(-1, Z, Z)[(index * K + best).flatten()]
         parameters = torch.einsum("ny,nyz->nz", projection, unwhiten).view(*index.shape, Z)
         fraction = ((index + self.min_length).to(parameters.dtype) / self.horizon).unsqueeze(-1)
-        amplitude = None
-        if "amplitude" in parts:
-            amplitude = parts["amplitude"].reshape(-1)[((index * scored + at) * K + best).flatten()]
-            amplitude = amplitude.view(*index.shape, 1)
         if self.code == "path":
             mean = parts["mean"].view(scored * K, -1)[(at * K + best).flatten()].view(*index.shape, -1)
             if amplitude is not None:
