@@ -124,6 +124,7 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
                              f"0 <= from < until <= 1 (or null: off); got {window}")
         first, last = window
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
+                                       threshold=float(cfg.loss.get("type_split_threshold", 0.25)),
                                        noise=float(cfg.loss.get("type_split_noise", 0.1))))
     return schedules
 

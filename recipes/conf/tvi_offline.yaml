@@ -60,6 +60,7 @@ loss:
   # two keep its mean motion and divide its span's singular directions, then compete for its skills - over these
   # fractions of the joint epochs [from, until)
   type_splitting: [0.3, 0.6]  # null: off
+  type_split_threshold: 0.25 # a type is dead below this / K of the prior
   type_split_noise: 0.1      # the halves' opposite perturbations of their spans, relative to the span's RMS
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up

@@ -14,5 +14,5 @@ preprocessing:             # applied in order; recorded in the dataset metadata
   - {name: normalize}
   - {name: state_difference_actions}
 split: {test_fraction: 0.1, seed: 0}
-max_length: 100            # batches hold whole trajectories, longer ones cut into windows
+max_length: 100            # window for model.option_length=auto (half of min(mean demo, this)); train=smoke cuts batches to it
 rebuild: false             # true: rebuild the stored dataset (atomically) if it differs
