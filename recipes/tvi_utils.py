@@ -129,6 +129,19 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
     return schedules
 
 
+def train_batch_size(cfg: DictConfig, dataset: DemonstrationDataset) -> int:
+    """Trajectories per batch. ``train.batch_size`` counts windows of ``data.max_length`` steps: with
+    whole trajectories (``train.max_length: null``) a batch takes that many windows' worth of them,
+    the median demonstration counting as the windows it would be cut into (PickPlaceCan's 165 steps
+    as 2), so an update holds about as many transitions, and costs about the same, however long the
+    demonstrations are."""
+    size, window = int(cfg.train.batch_size), cfg.data.get("max_length")
+    if cfg.train.max_length is not None or not window:
+        return size
+    lengths = dataset.episode_bounds[1][torch.as_tensor(dataset.split_ids("train"), dtype=torch.long)]
+    return max(1, size // math.ceil(float(lengths.median()) / int(window)))
+
+
 def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, device: torch.device,
                  world: World | None = None):
     """Modules on ``device``, their losses and the trainer; returns (trainer, (q, pi, eta)).
@@ -142,7 +155,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
     else:
         pretrain, joint = make_losses(cfg, q, pi, eta)
     shards = {} if world is None else {"num_shards": world.size, "shard": world.rank}
-    batcher = TrajectoryBatcher(dataset, "train", cfg.train.batch_size, cfg.train.max_length,
+    batcher = TrajectoryBatcher(dataset, "train", train_batch_size(cfg, dataset), cfg.train.max_length,
                                 seed=cfg.seed, device=device, **shards)
     trained_on = {**DatasetRef.of(dataset, cfg.data.root).to_dict(), "preprocessing": dataset.metadata["preprocessing"]}
     config = {"model": model.to_dict(), "recipe": OmegaConf.to_container(cfg, resolve=True), "dataset": trained_on}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 import json
 import os
 import subprocess
@@ -242,3 +243,28 @@ def test_length_curriculum_hook_grows_the_longest_option_to_the_bound(data_root:
     assert not any(getattr(hook, "name", None) == "length_limit" for hook in plain.schedules)
     plain.fit()
     assert plain.joint_loss.posterior.length_limit == 15
+
+
+def test_whole_trajectories_by_default_with_the_batch_counted_in_windows(data_root: Path, tmp_path: Path) -> None:
+    """train.max_length: null (the default) keeps every demonstration whole (a window's first step
+    would be a forced option start); the batch then takes batch_size windows' worth of them, the
+    median demonstration counting as the data.max_length windows it would be cut into."""
+    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
+        assert compose("tvi_offline").train.max_length is None
+    trainer, _ = tiny_trainer(tmp_path / "whole", "train.max_length=null", "train.batch_size=6", "data.max_length=30")
+    lengths = trainer.batcher._index.ge(0).sum(-1)
+    stored = make_dataset_lengths(tmp_path)
+    assert lengths.tolist() == stored.tolist()  # one row per whole training trajectory
+    per_window = math.ceil(float(stored.median()) / 30)
+    assert per_window >= 2 and trainer.batcher.batch_size == 6 // per_window
+    assert trainer.batcher._data.shape[0] == int(stored.sum())
+    windowed, _ = tiny_trainer(tmp_path / "cut", "train.max_length=30", "train.batch_size=6", "data.max_length=30")
+    assert windowed.batcher.batch_size == 6 and int(windowed.batcher._index.ge(0).sum(-1).max()) <= 30
+
+
+def make_dataset_lengths(tmp_path: Path) -> torch.Tensor:
+    """The training split's trajectory lengths of the tiny dataset, read from the store."""
+    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
+        cfg = compose("tvi_offline", overrides=[*TINY, f"run_dir={tmp_path / 'lengths'}"])
+    dataset = make_dataset(cfg)
+    return dataset.episode_bounds[1][torch.as_tensor(dataset.split_ids("train"), dtype=torch.long)]
