@@ -76,7 +76,7 @@ class TVIModelConfig:
             ``path`` (the path's basis weights and length: one target per motion, whichever type drew it).
         amplitude_scale: with ``primitives``, the prior std τ at which each type's amplitude
             α ~ N(1, τ²) on its mean motion c(s) starts (learned per type; 0, the default: α = 1).
-            It lets a type draw a held arm from a state where it usually moves, at 1.4× the
+            It lets a type draw a held arm from a state where it usually moves, at 1.5× the
             evidence's cost; it did not move PickPlaceCan's boundaries (docs/method.md).
         fit_features: q also reads each candidate's least-squares fit in that basis (orthonormal
             coordinates: the sufficient statistics of its actions), besides the bi-LSTM's features
