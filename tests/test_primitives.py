@@ -29,6 +29,14 @@ def make_mixture(seed: int = 0, **kwargs) -> PrimitiveMixture:
     return PrimitiveMixture(3, 3, **args).double()
 
 
+def random_evidence(mix: PrimitiveMixture):
+    """Random actions and start states (B 2, T 9), their evidence, σ² and log p(type)."""
+    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
+    start = torch.randn(2, 9, 3, dtype=torch.float64)
+    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
+    return action, start, parts, float(mix.scale.detach()) ** 2, torch.log_softmax(mix.type_logits, 0)
+
+
 def test_each_length_s_basis_spans_the_option_s_whole_phase():
     basis = phase_basis(3, 7, 4).double()
     ends = legendre_values(torch.tensor([1.0, -1.0], dtype=torch.float64), 4)
@@ -65,11 +73,7 @@ def test_two_cycles_need_the_harmonics_at_degree_6():
 def test_the_closed_form_evidence_is_the_gaussian_with_z_and_the_type_summed_out(harmonics):
     mix = make_mixture(harmonics=harmonics)
     n = mix.num_basis
-    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
-    start = torch.randn(2, 9, 3, dtype=torch.float64)
-    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
-    sigma2 = float(mix.scale.detach()) ** 2
-    log_type = torch.log_softmax(mix.type_logits, 0)
+    action, start, parts, sigma2, log_type = random_evidence(mix)
     for b, i, length in ((0, 0, 3), (1, 2, 6), (0, 5, 4)):
         psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))  # [(L·D), (deg·D)]
         target = action[b, i : i + length].reshape(-1)
@@ -129,11 +133,7 @@ def test_the_amplitude_is_summed_out_exactly_and_its_posterior_mean_is_in_the_co
         mix.log_amplitude_scale.copy_(torch.tensor([0.7, 0.2, 1.5], dtype=torch.float64).log())
     assert mix.code_dim == 3 + 2 + 1 + 1
     n = mix.num_basis
-    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
-    start = torch.randn(2, 9, 3, dtype=torch.float64)
-    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
-    sigma2 = float(mix.scale.detach()) ** 2
-    log_type = torch.log_softmax(mix.type_logits, 0)
+    action, start, parts, sigma2, log_type = random_evidence(mix)
     tau = mix.log_amplitude_scale.exp()
     for b, i, length in ((0, 0, 3), (1, 2, 6), (0, 5, 4)):
         psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
@@ -289,11 +289,7 @@ def test_per_dim_units_score_each_dim_in_its_own_unit_and_play_back_in_the_data_
     unit-free path."""
     unit = torch.tensor([0.5, 2.0, 1.0], dtype=torch.float64)
     mix, plain = make_mixture(action_unit=unit.tolist()), make_mixture()
-    action = torch.randn(2, 9, 3, dtype=torch.float64) * 0.4
-    start = torch.randn(2, 9, 3, dtype=torch.float64)
-    parts = mix.segment_evidence(windows_of(action, mix.horizon), start)
-    sigma2 = float(mix.scale.detach()) ** 2
-    log_type = torch.log_softmax(mix.type_logits, 0)
+    action, start, parts, sigma2, log_type = random_evidence(mix)
     b, i, length = 1, 2, 5
     psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
     scale = torch.diag(unit.repeat(length))
