@@ -29,7 +29,7 @@ the two dividing its span's directions, and they specialise.
 
 A MAP option is summarised by its **code**, which is what η clones and what
 :meth:`PrimitiveMixture.forward` plays back: ``code="type"`` ``[one-hot type (K) | z's posterior mean
-(Z) | L / L_max]``, or ``code="path"`` ``[the path's basis weights c_k(s_i) + A_k E[z] (num_basis · D) |
+(Z) | (with ``amplitude_scale``, E[α]) | L / L_max]``, or ``code="path"`` ``[the path's basis weights c_k(s_i) + A_k E[z] (num_basis · D) |
 L / L_max]``, the motion itself, whichever type drew it: types that split one skill between them
 across demonstrations give one target to clone, not several (docs/method.md).
 """
@@ -291,12 +291,10 @@ class PrimitiveMixture(nn.Module):
         if self.log_amplitude_scale is None:
             whitened = torch.bmm(projected, w).baddbmm_(hidden.expand(nL, BT, -1), minus_hidden)
             whitened = whitened.add_(minus_bias).view(nL, BT, K, Z)
+            explained = _squared_norm(whitened)  # [nL, BT, K]
         else:  # the mean's whitened projection (G W)ᵀ c is needed on its own for the amplitude
             minus_mean_w = torch.baddbmm(minus_bias, hidden.expand(nL, BT, -1), minus_hidden).view(nL, BT, K, Z)
             whitened = torch.bmm(projected, w).view(nL, BT, K, Z).add_(minus_mean_w)
-        if self.log_amplitude_scale is None:
-            explained = _squared_norm(whitened)  # [nL, BT, K]
-        else:
             explained, mean_explained, mean_cross = _PairProducts.apply(whitened, minus_mean_w)
         mean = last(hidden).view(BT, K, J * D)  # c_k(s_i)
         cross = torch.einsum("bkj,lbj->lbk", mean, projected)
