@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from reconstruction import compose_config  # noqa: E402
-from tvi_utils import make_dataset  # noqa: E402
+from tvi_utils import make_dataset, train_batch_size  # noqa: E402
 
 from tvirl.data import contract as C  # noqa: E402
 from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
@@ -72,7 +72,7 @@ def train(cfg, dataset, mode: str, args, seed: int):
     torch.manual_seed(seed)
     posterior, _ = make_segmental_modules(model_config_from_hydra(cfg, dataset.metadata))
     opt = torch.optim.Adam(posterior.parameters(), lr=cfg.optim.lr)
-    batcher = TrajectoryBatcher(dataset, "train", cfg.train.batch_size, cfg.train.max_length, seed=seed)
+    batcher = TrajectoryBatcher(dataset, "train", train_batch_size(cfg, dataset), cfg.train.max_length, seed=seed)
     lo, hi = posterior.min_length, posterior.max_length
     done, bar = 0, tqdm(total=args.updates, desc=f"{mode} seed {seed}", leave=False)
     while done < args.updates:
