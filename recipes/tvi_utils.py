@@ -123,8 +123,11 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
             raise ValueError(f"loss.type_splitting must be [from, until], fractions of the joint epochs with "
                              f"0 <= from < until <= 1 (or null: off); got {window}")
         first, last = window
+        threshold = float(cfg.loss.get("type_split_threshold", 0.25))
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"loss.type_split_threshold must be in (0, 1) (a type is dead below it / K); got {threshold}")
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
-                                       threshold=float(cfg.loss.get("type_split_threshold", 0.25)),
+                                       threshold=threshold,
                                        noise=float(cfg.loss.get("type_split_noise", 0.1))))
     return schedules
 

@@ -122,11 +122,15 @@ def test_type_splitting_hook_is_on_by_default_over_its_epochs_with_the_trainer_s
         data_root: Path, tmp_path: Path) -> None:
     from tvirl.trainers import TypeSplitting
 
-    trainer, _ = tiny_trainer(tmp_path / "split", "train.joint_epochs=10", "loss.type_split_noise=0.3")
+    trainer, _ = tiny_trainer(tmp_path / "split", "train.joint_epochs=10", "loss.type_split_noise=0.3",
+                              "loss.type_split_threshold=0.5")
     hooks = [hook for hook in trainer.schedules if isinstance(hook, TypeSplitting)]
     assert len(hooks) == 1
     hook = hooks[0]
-    assert (hook.first, hook.last, hook.noise) == (3, 6, 0.3)  # [0.3, 0.6) of 10 joint epochs
+    assert (hook.first, hook.last, hook.noise, hook.threshold) == (3, 6, 0.3, 0.5)  # [0.3, 0.6) of 10 joint epochs
+    for bad in ("0", "1.5"):
+        with pytest.raises(ValueError, match=r"loss.type_split_threshold must be in \(0, 1\)"):
+            tiny_trainer(tmp_path / "bad", f"loss.type_split_threshold={bad}")
     assert hook.optimizer is trainer.optimizer and hook.decoder is trainer.joint_loss.posterior.decoder
     for bad in ("[0.6,0.3]", "[0.5]", "[0.2,1.5]"):
         with pytest.raises(ValueError, match=r"loss.type_splitting must be \[from, until\]"):
