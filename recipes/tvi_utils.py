@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import shutil
 import signal
@@ -94,13 +95,16 @@ def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
     return max(int(cfg.train.joint_epochs), math.ceil(int(cfg.train.get("min_updates") or 0) / max(per_epoch, 1)))
 
 
-def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> list:
+def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
+                    probe: list | None = None) -> list:
     """The exact estimator's annealing, both linear over a fraction of the joint epochs: the
     temperature ``loss.temperature`` → 1 over ``loss.temperature_until`` (deterministic annealing
     of the posterior over segmentations), with primitives the type mixing ε
     ``loss.type_mixing`` → 0 over ``loss.type_mixing_until``, and the length curriculum: the longest
     allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``;
-    with primitives also the splitting of dead types over the epochs ``loss.type_splitting`` [from, until).
+    with primitives also the splitting of dead types over the epochs ``loss.type_splitting`` [from, until),
+    a type dead by its share of q's MAP options on ``probe``'s batches (``loss.type_split_on: options``)
+    or by its prior (``prior``).
     """
     def span(fraction) -> int:
         return max(1, round(float(fraction) * epochs))
@@ -126,10 +130,33 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int) -> li
         threshold = float(cfg.loss.get("type_split_threshold", 0.25))
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"loss.type_split_threshold must be in (0, 1) (a type is dead below it / K); got {threshold}")
+        split_on = cfg.loss.get("type_split_on", "options")
+        if split_on not in ("options", "prior"):
+            raise ValueError(f"loss.type_split_on must be 'options' (a type's share of q's MAP options) or 'prior'; "
+                             f"got {split_on!r}")
+        usage = None
+        if split_on == "options":
+            if probe is None:
+                raise ValueError("loss.type_split_on: options needs a probe of training batches")
+            usage = functools.partial(_type_usage, posterior, probe)
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
                                        threshold=threshold,
-                                       noise=float(cfg.loss.get("type_split_noise", 0.1))))
+                                       noise=float(cfg.loss.get("type_split_noise", 0.1)), usage=usage))
     return schedules
+
+
+def _type_usage(posterior, probe: list) -> torch.Tensor:
+    """MAP options per primitive type over the probe's batches."""
+    return sum(posterior.type_counts(batch) for batch in probe)
+
+
+def type_split_probe(batcher: TrajectoryBatcher, trajectories: int = 128) -> list:
+    """A fixed probe of the training data for the type-splitting rule: the batcher's first
+    ``trajectories`` windows (whole trajectories by default), in training-sized batches, the same
+    on every rank."""
+    count = min(batcher.num_windows, int(trajectories))
+    return [batcher.batch(torch.arange(k, min(k + batcher.batch_size, count)))
+            for k in range(0, count, batcher.batch_size)]
 
 
 def train_batch_size(cfg: DictConfig, dataset: DemonstrationDataset) -> int:
@@ -170,7 +197,8 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         joint_epochs=joint_epochs(cfg, batcher),
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
-        schedules=exact_schedules(cfg, joint, joint_epochs(cfg, batcher)) if exact else [
+        schedules=exact_schedules(cfg, joint, joint_epochs(cfg, batcher), probe=type_split_probe(batcher))
+        if exact else [
             SetCoefficient(q, "epsilon", EpsilonSchedule(cfg.exploration.start, cfg.exploration.end,
                                                          cfg.exploration.epochs)),
             SetCoefficient(joint, "option_weight", WarmupSchedule(*cfg.loss.option_weight,

@@ -379,6 +379,23 @@ class SegmentalPosterior(TensorDictModuleBase):
                 tensordict.set(("option", "type"), hold(kind, starts).squeeze(-1))
         return tensordict
 
+    def type_counts(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """How many of the MAP options of ``tensordict``'s trajectories each primitive type draws
+        ``[K]`` (evaluation mode, no gradient; the module's mode is restored). The usage of a type
+        as the data's segmentation sees it, which the prior softmax(type_logits) only follows slowly."""
+        if self.encoder is not None:
+            raise ValueError("type_counts needs primitive types (a PrimitiveMixture decoder)")
+        training = self.training
+        self.eval()
+        try:
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                out = self(tensordict.copy())
+        finally:
+            self.train(training)
+        starts = out.get(self.option_b_key).bool() & out.get(self.mask_key).bool()
+        kind = out.get(("option", "type"))[starts]
+        return torch.bincount(kind.flatten(), minlength=self.decoder.num_primitives).to(torch.get_default_dtype())
+
 
 class OptionPlayer:
     """Plays options open loop: at an option start π draws the whole option from the current
