@@ -256,6 +256,12 @@ def test_exact_inference_with_primitives_finds_a_toy_segmentation_and_its_types(
     agree = (types == kinds).float().mean()
     assert max(agree, 1 - agree) > 0.95  # the two types are the two kinds (up to their order)
     assert float(posterior.decoder.scale) < 0.3 * config.action_rms  # sharper than the data's spread
+    # the types' usage, as the splitting rule reads it: MAP options per type, the module's mode kept
+    posterior.train()
+    counts = posterior.type_counts(td)
+    assert posterior.training and counts.shape == (2,)
+    assert float(counts.sum()) == float(starts.sum()) and float(counts[1]) == float((types[starts] == 1).sum())
+    assert float(counts.min()) > 0.3 * float(counts.max())  # both kinds are drawn
 
 
 def test_type_mixing_shares_the_gradient_among_the_types_and_keeps_the_value():
@@ -378,3 +384,27 @@ def test_type_splitting_refills_dead_types_from_the_heaviest_within_its_epochs()
     torch.testing.assert_close(mix.spans.detach()[1], third)
     hook(4)  # after its epochs
     assert len(hook.splits) == 2
+
+
+def test_type_splitting_on_the_options_share_refills_each_dead_type_once_and_keeps_the_count():
+    """With ``usage`` a type is dead by its share of the options, whatever its prior; a type refilled
+    once is not refilled again (its count is a buffer of the decoder, kept in checkpoints)."""
+    from tvirl.trainers import TypeSplitting
+
+    mix = make_mixture(5, num_primitives=4)  # uniform prior: no type is dead by it
+    usage = torch.tensor([60.0, 38.0, 2.0, 0.0])
+    hook = TypeSplitting(mix, first=0, last=10, usage=lambda: usage)
+    hook(0)
+    # shares 0.60 / 0.38 / 0.02 / 0: types 2 and 3 are below 0.25 / 4; type 0 fills 2, then type 1
+    # (0.38 against type 0's remaining 0.30) fills 3
+    assert hook.splits == [(0, 0, 2), (0, 1, 3)]
+    assert mix.refills.tolist() == [0, 0, 1, 1]
+    hook(1)  # the same usage: the refilled halves died again; they are not refilled a second time
+    assert len(hook.splits) == 2
+    state = mix.state_dict()
+    assert state["refills"].tolist() == [0, 0, 1, 1]
+    fresh = make_mixture(6, num_primitives=4)
+    fresh.load_state_dict({k: v for k, v in state.items() if k != "refills"})  # a checkpoint from before the count
+    assert fresh.refills.tolist() == [0, 0, 0, 0]
+    fresh.load_state_dict(state)
+    assert fresh.refills.tolist() == [0, 0, 1, 1]

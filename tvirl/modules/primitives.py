@@ -170,6 +170,7 @@ class PrimitiveMixture(nn.Module):
         self.spans = nn.Parameter(torch.randn(K, self.num_basis, action_dim, Z) * init_scale)
         self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale)))
         self.type_logits = nn.Parameter(torch.zeros(K))
+        self.register_buffer("refills", torch.zeros(K, dtype=torch.long))  # times each type took half of another
         if not amplitude_scale >= 0:
             raise ValueError(f"PrimitiveMixture: amplitude_scale must be >= 0 (0: off), got {amplitude_scale}")
         self.log_amplitude_scale = (nn.Parameter(torch.full((K,), math.log(amplitude_scale)))
@@ -205,11 +206,16 @@ class PrimitiveMixture(nn.Module):
                     state[moment][dst] = state[moment][src]
         shared = self.type_logits[source] - math.log(2.0)
         self.type_logits[source] = self.type_logits[target] = shared
+        self.refills[target] += 1
         span = self.spans[source].reshape(J * D, -1)
         u, singular, vh = torch.linalg.svd(span, full_matrices=False)
         kick = torch.randn(span.shape, generator=generator).to(span) * noise * span.pow(2).mean().sqrt()
         for k, ranks, sign in ((source, slice(0, None, 2), 1.0), (target, slice(1, None, 2), -1.0)):
             self.spans[k] = ((u[:, ranks] * singular[ranks]) @ vh[ranks] + sign * kick).view_as(self.spans[k])
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        state_dict.setdefault(prefix + "refills", torch.zeros_like(self.refills))  # checkpoints from before it
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def code_dim(self) -> int:

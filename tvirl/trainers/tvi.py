@@ -57,6 +57,10 @@ class TypeSplitting:
     one broad type for several skills (the gripper moves, ``hold`` and ``sweep`` on the synthetic
     benchmark) while the rest die (docs/method.md).
 
+    Each type is refilled at most ``max_refills`` times (the decoder's ``refills`` count, kept in its
+    checkpoint): a half that dies again says its source holds one skill, and refilling it every epoch
+    would halve the source's prior every epoch.
+
     The share is ``usage()`` (per type, e.g. MAP option counts from
     :meth:`~tvirl.modules.SegmentalPosterior.type_counts` on a fixed probe of the training data), or
     the prior softmax(type_logits) without it. The prior lags the usage: a type no option has drawn
@@ -66,9 +70,10 @@ class TypeSplitting:
     builds the trainer) lets the new half take the source's Adam moments."""
 
     def __init__(self, decoder, first: int, last: int, threshold: float = 0.25, noise: float = 0.1,
-                 usage: Callable[[], torch.Tensor] | None = None) -> None:
+                 usage: Callable[[], torch.Tensor] | None = None, max_refills: int = 1) -> None:
         self.decoder, self.first, self.last = decoder, int(first), int(last)
         self.threshold, self.noise, self.usage = float(threshold), float(noise), usage
+        self.max_refills = int(max_refills)
         self.optimizer: torch.optim.Optimizer | None = None
         self.splits: list[tuple[int, int, int]] = []  # (epoch, source, target), for the logs
 
@@ -83,7 +88,8 @@ class TypeSplitting:
         if not self.first <= epoch < self.last:
             return
         share = self.shares()
-        for target in (share < self.threshold / share.numel()).nonzero().flatten().tolist():
+        dead = (share < self.threshold / share.numel()) & (self.decoder.refills.cpu() < self.max_refills)
+        for target in dead.nonzero().flatten().tolist():
             source = int(share.argmax())
             generator = torch.Generator().manual_seed(epoch * share.numel() + target)
             self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
