@@ -64,12 +64,10 @@ VARIANTS = {  # name: SegmentalActor keywords
     "replan5": {"arm_gain": 1.0, "gripper_latch": 0.05, "replan_every": 5},  # + a new option every 5 steps
     "planned": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True},  # latch + options end at
     "goals": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True,      # their planned length;
-              "goals": "context"},                  # + each option's end moved to its goal in the context, the
-    "goals_by_state": {"arm_gain": 1.0, "gripper_latch": 0.05,  # neighbours by start state and start context;
-                       "planned_termination": True, "goals": "state"},  # neighbours by start state alone
+              "goals": True},                                   # + each option's end moved to its goal in the context
 }
 KEYS = {"arm_gain": float, "gripper_gain": float, "reanchor": lambda v: v in ("1", "true"), "replan_every": int,
-        "gripper_latch": float, "planned_termination": lambda v: v in ("1", "true"), "goals": lambda v: {"1": "context", "true": "context", "0": None, "false": None}.get(v, v)}
+        "gripper_latch": float, "planned_termination": lambda v: v in ("1", "true"), "goals": lambda v: v in ("1", "true")}
 
 
 def parse_variant(name: str) -> dict:
@@ -235,7 +233,7 @@ def plot(shown: dict[str, dict], loc: torch.Tensor, scale: torch.Tensor, path: P
     plt.close(fig)
 
 
-def oracle(init, base, cfg, args, goals: dict[str, OptionGoals]) -> None:
+def oracle(init, base, cfg, args, goals: OptionGoals | None) -> None:
     """π alone: held-out demos from their seeds with q's MAP options (see the module doc)."""
     from tvirl.checkpoint import load_tvi
 
@@ -263,27 +261,23 @@ def oracle(init, base, cfg, args, goals: dict[str, OptionGoals]) -> None:
                       **eta_code_error(init.eta, batch)}), flush=True)
 
 
-def goals_for(init, variants: list[str]) -> dict[str, OptionGoals]:
-    """The option goals of q's MAP options of the train demos, by how neighbours are chosen
-    ("context": start state and start context, "state": start state alone), for those the
-    variants ask for (printed summary)."""
-    out = {}
-    for kind in sorted({parse_variant(name).get("goals") for name in variants} - {None, False}):
-        if kind not in ("context", "state"):
-            raise SystemExit(f"goals={kind!r}: expected context (true) or state")
-        goals = out[kind] = OptionGoals.from_demonstrations(init.q, init.dataset, by_context=kind == "context")
-        influence = goals.weight * goals.sensitivity.pow(2).sum(-2)  # per option and context entry: w_c |G_c|²
-        print(json.dumps({"option_goals": {"neighbours_by": kind, "options": len(influence),
-                                           "neighbours_of_each": "a tenth of the train demos",
-                                           "most_weighted_context_dims": influence.median(0).values.topk(6).indices.tolist(),
-                                           "modelled_context_dims_median": float((goals.weight > 0).sum(-1).float().median())}}),
-              flush=True)
-    return out
+def goals_for(init, variants: list[str]) -> OptionGoals | None:
+    """The option goals of q's MAP options of the train demos, if a variant asks for them (printed summary)."""
+    if not any(parse_variant(name).get("goals") for name in variants):
+        return None
+    goals = OptionGoals.from_demonstrations(init.q, init.dataset)
+    influence = goals.weight * goals.sensitivity.pow(2).sum(-2)  # per option and context entry: w_c |G_c|²
+    print(json.dumps({"option_goals": {"options": len(influence), "neighbours_of_each": "a tenth of the train demos",
+                                       "most_weighted_context_dims": influence.median(0).values.topk(6).indices.tolist(),
+                                       "modelled_context_dims_median": float((goals.weight > 0).sum(-1).float().median())}}),
+          flush=True)
+    return goals
 
 
-def make_actor(init, variant: str, goals: dict[str, OptionGoals]) -> SegmentalActor:
+def make_actor(init, variant: str, goals: OptionGoals | None) -> SegmentalActor:
     keywords = parse_variant(variant)
-    return SegmentalActor(init.eta, init.pi, init.joint_map, **{**keywords, "goals": goals.get(keywords.get("goals"))})
+    return SegmentalActor(init.eta, init.pi, init.joint_map,
+                          **{**keywords, "goals": goals if keywords.get("goals") else None})
 
 
 def main() -> None:

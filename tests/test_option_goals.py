@@ -57,21 +57,14 @@ def fitted() -> tuple[torch.Tensor, OptionGoals, tuple]:
     return m, OptionGoals.fit(*data, neighbours=8), data
 
 
-@pytest.mark.parametrize("by_context", [False, True])
-def test_the_reach_is_weighted_on_the_object_offset_and_the_object_which_the_arm_cannot_move_not_at_all(
-        by_context: bool):
-    m = arm()
-    obs, ctx, *rest = demos(m)
-    goals = OptionGoals.fit(obs, ctx, *rest, neighbours=8, by_context=by_context)
-    reach, lift = (goals.match(obs[:, t].float(), ctx[:, t].float() if by_context else None) for t in (0, REACH))
+def test_the_reach_is_weighted_on_the_object_offset_and_the_object_which_the_arm_cannot_move_not_at_all(fitted):
+    _, goals, (obs, *_rest) = fitted
+    reach, lift = goals.match(obs[:, 0].float()), goals.match(obs[:, REACH].float())
     assert torch.equal(reach, torch.arange(0, 2 * len(obs), 2)) and torch.equal(lift, reach + 1)  # each its own
     w = goals.weight[reach]
     assert (w[:, 3:6] == 0).all()  # the object: the arm does not move it
-    ratio = w[:, 6:].amin(-1) / w[:, :3].amax(-1)  # the offset, more than where the arm is in the world
-    if by_context:  # those neighbours also agree on where the gripper ends in the world, but less
-        assert ratio.median() > 10 and (ratio > 1).float().mean() >= 0.9
-    else:
-        assert ratio.median() > 100 and ratio.min() > 5
+    ratio = w[:, 6:].amin(-1) / w[:, :3].amax(-1)  # the offset, not where the arm is in the world
+    assert ratio.median() > 100 and ratio.min() > 5
     assert (goals.goal[reach, 6:] + OFFSET).abs().max() < 3e-3  # object − eef = −OFFSET (demo noise 1e-3)
     assert (goals.goal[lift, 6:] + OFFSET + torch.tensor([0.0, 0.0, 0.1])).abs().max() < 3e-3
 
@@ -83,34 +76,11 @@ def test_the_correction_moves_a_plan_that_ignores_the_object_onto_it(fitted):
     q0 = obs[0, 0]
     end = q0.clone()
     end[:ARM] += pinv @ (OFFSET - m @ q0[:ARM])  # the average reach: to an object at the origin
-    here = context(m, q0, obj)[None].float()
-    shift = goals.correction(q0[None].float(), q0[None].float(), here, end[None].float(), here)
+    shift = goals.correction(q0[None].float(), q0[None].float(), context(m, q0, obj)[None].float(), end[None].float())
     assert (shift[0, ARM:] == 0).all()  # the gripper is left to the plan
     miss_before = (m @ end[:ARM] - obj) - OFFSET
     miss_after = (m @ (end + shift[0].double())[:ARM] - obj) - OFFSET
     assert miss_before.norm() > 0.04 and miss_after.norm() < 2e-3
-
-
-def test_from_one_start_pose_the_options_are_told_apart_by_where_the_object_is():
-    """Every demo starts from the same pose (as on PickPlaceCan): neighbours by start state alone are
-    demos with the object anywhere, so the goal of where the gripper ends in the world is their median;
-    by the start context too they are the demos with the object nearby."""
-    m = arm()
-    obs, ctx, starts, mask = demos(m)
-    obs[:, :REACH + 1, :ARM] -= obs[:, :1, :ARM] - obs[:1, :1, :ARM]  # one start pose; the paths shift with it
-    ctx = torch.stack([context(m, obs[n], ctx[n, 0, 3:6]) for n in range(len(obs))])
-    own_end = ctx[:, REACH, :3]  # the eef where each reach ends (object + OFFSET + noise)
-    misses = {}
-    for by_context in (False, True):
-        goals = OptionGoals.fit(obs, ctx, starts, mask, neighbours=4, by_context=by_context)
-        reach = goals.match(obs[:, 0].float(), ctx[:, 0].float() if by_context else None)
-        misses[by_context] = (goals.goal[reach, :3] - own_end.float()).norm(dim=-1).median()
-        if by_context:
-            assert torch.equal(reach, torch.arange(0, 2 * len(obs), 2))  # each demo's own reach
-            with pytest.raises(ValueError, match="start_context"):
-                goals.match(obs[:, 0].float())
-    assert misses[False] > 0.04  # the objects' spread (uniform over 0.1)
-    assert misses[True] < 0.5 * misses[False], misses
 
 
 class AverageReach(nn.Module):
@@ -140,9 +110,8 @@ def test_tracking_with_goals_ends_the_reach_at_the_object_closed_loop(fitted, la
         for t in range(REACH):
             start = torch.full((2,), t == 0)
             steps = torch.full((2,), t)
-            out = tracker.step(s, start, torch.zeros(2, 1), steps, plan, context=context(m, s.double(), obj).float(),
-                               start_context=None if t == 0 else out.get("start_context"))
-            delta, plan = out["delta"], out["plan"]
+            delta, _, plan = tracker.step(s, start, torch.zeros(2, 1), steps, plan,
+                                          context=context(m, s.double(), obj).float())
             s = s + (1 - lag) * delta  # an env that realises only part of each command
         ends[name] = ((s[:, :ARM].double() @ m.T - obj) - OFFSET).norm(dim=-1)
     assert (ends["plan"] > 0.03).all()

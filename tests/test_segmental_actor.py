@@ -202,8 +202,7 @@ def test_recurrent_mode_replays_the_step_by_step_rollout_from_its_stored_state_w
         assert (bare.get(PI_DELTA)[:, 1:, :7] - torch.stack(steps, 1).get(PI_DELTA)[:, 1:, :7]).abs().amax() > 1e-3
     inputs = record.select("observation", "prev_action", "context", "is_init", strict=False).clone()
     inputs.update(record.select(("option", "prev_z"), ("option", "prev_b"), ("option", "steps"), PLAN,
-                                ("option", "gripper"), ("option", "episode_steps"), ("option", "start_context"),
-                                "recurrent_state", strict=False))  # the start context: with goals only
+                                ("option", "gripper"), ("option", "episode_steps"), "recurrent_state"))
     with set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
         out = actor(inputs)
     assert torch.allclose(out.get(PI_DELTA), record.get(PI_DELTA), atol=1e-5)

@@ -9,9 +9,7 @@ sends the arm a few cm from the object, and no joint-space target can be precise
 demonstrations agree on where an option ends *relative to the object*.
 
 :class:`OptionGoals` learns that from q's MAP options of the demonstrations. Per training option i,
-from its neighbours N(i) (of the options whose start states are nearest, those whose start contexts
-are nearest, both standardised; where every demo starts from the same pose, the start context is
-what tells them apart):
+from its neighbours N(i) (the options whose start states are nearest, standardised):
 
 - a local linear model of how the arm moves the context, Δc ≈ Δs_arm · G, fitted on N(i)'s steps;
   the context entries it explains (R² ≥ ``min_r2``) are the ones the arm can correct;
@@ -23,7 +21,7 @@ what tells them apart):
   make it run away.
 
 At run time (:meth:`OptionGoals.correction`) the option in force is matched to the training option
-whose start (state and context, the latter carried from the option's start) is nearest its own, and the plan's end is moved by the Δq that maximises
+whose start is nearest its plan's start, and the plan's end is moved by the Δq that maximises
 N(goal, spread²) of the predicted end context c_t + (p_L + Δq − s_t) · G under N(0, prior²) on Δq:
 a weighted, damped least squares in which the entries the demonstrations agree on (the gripper
 relative to the object) dominate and those they do not (where the arm is in the world) hardly
@@ -47,21 +45,6 @@ from tvirl.rl.normalization import ARM_DOF
 MAD_TO_STD = 1.4826  # a Gaussian's std per median absolute deviation
 
 
-POOL_RADIUS = 2.0  # by context: the pool is every option within this × the k-th nearest start state
-
-
-def _nearest(by_state: torch.Tensor, by_context: torch.Tensor | None, k: int, pool: int) -> torch.Tensor:
-    """The ``k`` nearest options ``[B, k]`` by start state or, with start-context distances, the ``k``
-    nearest by context among the options whose start state is within ``POOL_RADIUS`` × the distance
-    to the ``pool``-th nearest: the state says which kind of option it is (a reach, a lift), the
-    context where the object is (one sum of the two would let the object's position outweigh the
-    kind). Where every demo starts from the same pose, every first option is in the pool."""
-    if by_context is None:
-        return by_state.topk(k, largest=False).indices
-    radius = by_state.topk(pool, largest=False).values[..., -1:]
-    return by_context.masked_fill(by_state > POOL_RADIUS * radius, float("inf")).topk(k, largest=False).indices
-
-
 def _spread(values: torch.Tensor) -> torch.Tensor:
     """Robust std per column (scaled median absolute deviation)."""
     return MAD_TO_STD * (values - values.median(0).values).abs().median(0).values
@@ -77,18 +60,11 @@ class OptionGoals(nn.Module):
     """
 
     def __init__(self, starts: torch.Tensor, goal: torch.Tensor, weight: torch.Tensor, sensitivity: torch.Tensor,
-                 gain: torch.Tensor, limit: torch.Tensor, start_loc: torch.Tensor, start_scale: torch.Tensor,
-                 start_contexts: torch.Tensor | None = None, context_loc: torch.Tensor | None = None,
-                 context_scale: torch.Tensor | None = None, neighbours: int = 1) -> None:
+                 gain: torch.Tensor, limit: torch.Tensor, start_loc: torch.Tensor, start_scale: torch.Tensor) -> None:
         super().__init__()
-        self.neighbours = int(neighbours)  # |N(i)|: the run-time match's pool is as wide as the fit's
         for name, value in (("starts", starts), ("goal", goal), ("weight", weight), ("sensitivity", sensitivity),
                             ("gain", gain), ("limit", limit), ("start_loc", start_loc), ("start_scale", start_scale)):
             self.register_buffer(name, value)
-        # options are matched by their start context too where it is given (standardised)
-        self.register_buffer("start_contexts", start_contexts)
-        self.register_buffer("context_loc", context_loc)
-        self.register_buffer("context_scale", context_scale)
 
     @property
     def arm_dims(self) -> int:
@@ -97,43 +73,33 @@ class OptionGoals(nn.Module):
     @classmethod
     def fit(cls, observation: torch.Tensor, context: torch.Tensor, starts: torch.Tensor, mask: torch.Tensor, *,
             neighbours: int, min_r2: float = 0.9, fallback: float = 0.05, trust: float = 3.0,
-            arm_dims: int = ARM_DOF, by_context: bool = True) -> OptionGoals:
+            arm_dims: int = ARM_DOF) -> OptionGoals:
         """From demos ``observation [N, T, D]``, ``context [N, T, C]``, option starts ``starts [N, T]``
         (bool) and ``mask [N, T]``: each option runs from its start to the next one's (or the demo's
         last state). ``fallback``: joint directions that N(i)'s steps excite less than this fraction
         of their mean excitation take the sensitivity fitted on all steps (a descent that only moves
         down says nothing about sideways motion); ``trust``: the correction is clipped per joint to
-        this many times N(i)'s end-state spread; ``by_context``: N(i), and the option matched at run
-        time, are the nearest by start state *and* start context (where the object is), else by start
-        state alone: where every demo starts from the same pose (PickPlaceCan), neighbours by state are
-        demos with the object elsewhere, whose goal misses the option's own end by several of its stated
-        spreads."""
+        this many times N(i)'s end-state spread."""
         if neighbours < 2:
             raise ValueError(f"OptionGoals needs neighbours >= 2, got {neighbours}")
         obs, ctx = observation.double(), context.double()
-        first, c0, last, c1, moves, changes, owner = [], [], [], [], [], [], []
+        first, last, c1, moves, changes, owner = [], [], [], [], [], []
         for n in range(obs.shape[0]):
             length = int(mask[n].sum())
             begin = [int(t) for t in starts[n, :length].nonzero().flatten()] or [0]
             for a, b in zip(begin, begin[1:] + [length - 1]):
                 if b <= a:
                     continue
-                first.append(obs[n, a]), c0.append(ctx[n, a]), last.append(obs[n, b, :arm_dims]), c1.append(ctx[n, b])
+                first.append(obs[n, a]), last.append(obs[n, b, :arm_dims]), c1.append(ctx[n, b])
                 moves.append(obs[n, a + 1 : b + 1, :arm_dims] - obs[n, a:b, :arm_dims])
                 changes.append(ctx[n, a + 1 : b + 1] - ctx[n, a:b])
                 owner.append(torch.full((b - a,), len(first) - 1))
         if len(first) < neighbours:
             raise ValueError(f"OptionGoals: {len(first)} options in the demonstrations, fewer than {neighbours} neighbours")
-        first, c0, last, c1 = torch.stack(first), torch.stack(c0), torch.stack(last), torch.stack(c1)
+        first, last, c1 = torch.stack(first), torch.stack(last), torch.stack(c1)
         moves, changes, owner = torch.cat(moves), torch.cat(changes), torch.cat(owner)
         loc, scale = first.mean(0), first.std(0).clamp_min(1e-6)
-        where = None
-        if by_context:
-            c_loc, c_scale = c0.mean(0), c0.std(0).clamp_min(1e-6)
-            where = ((c0 - c_loc) / c_scale, c_loc, c_scale)
-        states = (first - loc) / scale
-        near = _nearest(torch.cdist(states, states), None if where is None else torch.cdist(where[0], where[0]),
-                        neighbours, pool=neighbours)
+        near = torch.cdist((first - loc) / scale, (first - loc) / scale).topk(neighbours, largest=False).indices
         floor = 1e-3 * ctx[mask.bool()].std(0).clamp_min(1e-9)    # no entry is known better than this
         joint_floor = 1e-3 * last.std(0).clamp_min(1e-9)
         overall = torch.linalg.lstsq(moves, changes).solution                              # one G for all steps
@@ -155,8 +121,7 @@ class OptionGoals(nn.Module):
             limits.append(trust * joint_spread)
         dtype = torch.get_default_dtype()
         tensors = (torch.stack(v).to(dtype) for v in (goals, weights, sens, gains, limits))
-        return cls(((first - loc) / scale).to(dtype), *tensors, loc.to(dtype), scale.to(dtype),
-                   *((None,) * 3 if where is None else (x.to(dtype) for x in where)), neighbours=neighbours)
+        return cls(((first - loc) / scale).to(dtype), *tensors, loc.to(dtype), scale.to(dtype))
 
     @classmethod
     def from_demonstrations(cls, posterior: SegmentalPosterior, dataset, *, split: str = "train",
@@ -174,26 +139,15 @@ class OptionGoals(nn.Module):
         return cls.fit(batch.get(K.OBSERVATION), batch.get(context_key), batch.get(posterior.option_b_key).bool(),
                        batch.get(MASK), **kwargs)
 
-    @property
-    def by_context(self) -> bool:
-        return self.start_contexts is not None
-
-    def match(self, start: torch.Tensor, start_context: torch.Tensor | None = None) -> torch.Tensor:
-        """The training option ``[B]`` whose start is nearest each of ``start [B, D]`` (and, for goals
-        fitted ``by_context``, ``start_context [B, C]``, the context observed at the option's start)."""
-        if self.by_context and start_context is None:
-            raise ValueError("these option goals match options by their start context: pass start_context")
-        by_state = torch.cdist((start - self.start_loc) / self.start_scale, self.starts)
-        by_context = None if not self.by_context else torch.cdist(
-            (start_context - self.context_loc) / self.context_scale, self.start_contexts)
-        return _nearest(by_state, by_context, 1, pool=self.neighbours).squeeze(-1)
+    def match(self, start: torch.Tensor) -> torch.Tensor:
+        """The training option ``[B]`` whose start state is nearest each of ``start [B, D]``."""
+        return torch.cdist((start - self.start_loc) / self.start_scale, self.starts).argmin(-1)
 
     def correction(self, start: torch.Tensor, state: torch.Tensor, context: torch.Tensor,
-                   end: torch.Tensor, start_context: torch.Tensor | None = None) -> torch.Tensor:
+                   end: torch.Tensor) -> torch.Tensor:
         """The arm's end-of-plan shift ``[B, D]`` (zero past ``arm_dims``) for plans from ``start`` ending
-        at ``end``, observed at ``state`` with ``context``; ``start_context``: the context at the
-        option's start (needed by goals fitted ``by_context``; see the module doc)."""
-        i = self.match(start, start_context)
+        at ``end``, observed at ``state`` with ``context`` (see the module doc)."""
+        i = self.match(start)
         remaining = (end - state)[..., : self.arm_dims]
         predicted = context + torch.einsum("ba,bac->bc", remaining, self.sensitivity[i])
         shift = torch.einsum("bac,bc->ba", self.gain[i], self.goal[i] - predicted)

@@ -51,7 +51,6 @@ PLAN = ("option", "plan")  # the current option's planned states p_0 … p_H ([H
 TRACKING_ERROR = ("option", "tracking_error")  # p_k − s_t: how far the observed state is from the plan
 GRIPPER_LATCH = ("option", "gripper")  # the gripper's latched direction (+1 close, −1 open; 0 before the first)
 EPISODE_STEPS = ("option", "episode_steps")  # steps since the episode began (the latch ignores the first ones)
-START_CONTEXT = ("option", "start_context")  # the task context observed at the current option's start (goals)
 
 
 class GripperLatch:
@@ -87,9 +86,9 @@ class OptionTracker(TensorDictModuleBase):
     """π of one option, closed loop: the plan drawn at option starts, the attractor command after.
 
     Reads the observed state, η's ``option_b``/``option_z``, the option counter and the carried
-    plan (and, with ``goals``, the task context ``context_key`` and the one carried from the option's
-    start); writes the state difference ``delta_key``, the tracking error and the plan (and that
-    start context) under ``"next"``. ``gain``: κ per state dim (see the module doc).
+    plan (and, with ``goals``, the task context ``context_key``); writes the state difference
+    ``delta_key``, the tracking error and the plan under ``"next"``. ``gain``: κ per state dim (see
+    the module doc).
     """
 
     def __init__(
@@ -120,8 +119,7 @@ class OptionTracker(TensorDictModuleBase):
             self.out_keys += [("next", *GRIPPER_LATCH), ("next", *EPISODE_STEPS)]
         self.context_key = context_key
         if goals is not None:
-            self.in_keys += [context_key, START_CONTEXT]
-            self.out_keys.append(("next", *START_CONTEXT))
+            self.in_keys.append(context_key)
 
     @property
     def horizon(self) -> int:
@@ -134,13 +132,10 @@ class OptionTracker(TensorDictModuleBase):
 
     def step(self, state: torch.Tensor, start: torch.Tensor, z: torch.Tensor, steps: torch.Tensor,
              plan: torch.Tensor, latched: torch.Tensor | None = None, episode_steps: torch.Tensor | None = None,
-             context: torch.Tensor | None = None, start_context: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """One step on ``[B]`` rows: ``delta`` (δ_t), ``error`` (p_k − s_t), ``plan`` (the plan now in
-        force) and, with the latch, ``latched`` (the gripper direction), with ``goals``
-        ``start_context`` (the context at the option's start: ``context`` where an option starts).
-        With ``goals`` the plan followed is the carried one with its end moved by the goals' correction
-        for the option's start state and start context, ramped in over the option's phase (the
-        carried plan itself is not changed)."""
+             context: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        """One step on ``[B]`` rows: (δ_t, p_k − s_t, the plan now in force[, the gripper latch]); with
+        ``goals``, the plan followed is the carried one with its end moved by the goals' correction,
+        ramped in over the option's phase (the carried plan itself is not changed)."""
         if bool(start.any()):
             rows = start.nonzero().squeeze(-1)
             fresh = plan.clone()
@@ -151,68 +146,65 @@ class OptionTracker(TensorDictModuleBase):
         index = k.view(-1, 1, 1).expand(-1, 1, plan.shape[-1])
         here = plan.gather(-2, index).squeeze(-2)
         ahead = plan.gather(-2, (index + 1).clamp_max(self.horizon)).squeeze(-2)
-        out = {}
         if self.goals is not None:
-            start_context = context if start_context is None else torch.where(start.unsqueeze(-1), context, start_context)
             moving = (plan[:, 1:] != plan[:, :-1]).any(-1)              # the plan holds its end after its length
             length = (moving * torch.arange(1, self.horizon + 1, device=plan.device)).amax(-1).clamp_min(1)
-            shift = self.goals.correction(plan[:, 0], state, context, plan[:, -1], start_context)
+            shift = self.goals.correction(plan[:, 0], state, context, plan[:, -1])
             ramp = lambda j: (j.clamp_max(length) / length).to(plan.dtype).unsqueeze(-1)  # noqa: E731
             here, ahead = here + ramp(k) * shift, ahead + ramp(k + 1) * shift
-            out["start_context"] = start_context
         increment = ahead - here
         if self.reanchor:  # the same option's increment at phase k, redrawn from the observed state
             redrawn = self.decoder(z, state)
             increment = redrawn.gather(-2, index.clamp_max(self.horizon - 1)).squeeze(-2)
         error = here - state
         delta = increment + self.gain * error
-        if self.gripper_latch is not None:
-            latch = self.gripper_latch
-            out["latched"] = latch(plan, k, latched, episode_steps)
-            delta = torch.cat([delta[..., :ARM_DOF], out["latched"] / latch.gain.to(delta)], -1)
-        return {"delta": delta, "error": error, "plan": plan, **out}
+        if self.gripper_latch is None:
+            return delta, error, plan
+        latch = self.gripper_latch
+        direction = latch(plan, k, latched, episode_steps)
+        delta = torch.cat([delta[..., :ARM_DOF], direction / latch.gain.to(delta)], -1)
+        return delta, error, plan, direction
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         state, start, z, steps = (tensordict.get(k) for k in self.in_keys[:4])
         start = start.bool().reshape(steps.shape)
         plan = tensordict.get(self.plan_key, None)
-        per_step = {"state": state, "start": start, "z": z, "steps": steps}
-        episode_steps = None
-        carried = {"plan": state.new_zeros(*state.shape[:-1], self.horizon + 1, state.shape[-1]) if plan is None else plan}
+        if plan is None:
+            plan = state.new_zeros(*state.shape[:-1], self.horizon + 1, state.shape[-1])
+        inputs = [state, start, z, steps, plan]
         if self.gripper_latch is not None:
-            latched, episode_steps = tensordict.get(GRIPPER_LATCH, None), tensordict.get(EPISODE_STEPS, None)
-            carried["latched"] = (state.new_zeros(*state.shape[:-1], state.shape[-1] - ARM_DOF)
-                                  if latched is None else latched)
-            episode_steps = torch.zeros_like(steps) if episode_steps is None else episode_steps.reshape(steps.shape)
-            per_step["episode_steps"] = episode_steps
-        if self.goals is not None:
-            per_step["context"] = tensordict.get(self.context_key)
-            start_context = tensordict.get(START_CONTEXT, None)
-            carried["start_context"] = torch.zeros_like(per_step["context"]) if start_context is None else start_context
-        if recurrent_mode():  # [N, T]: from the carried plan (latch, start context) of each slice's first step
+            latched = tensordict.get(GRIPPER_LATCH, None)
+            episode_steps = tensordict.get(EPISODE_STEPS, None)
+            inputs += [state.new_zeros(*state.shape[:-1], state.shape[-1] - ARM_DOF) if latched is None else latched,
+                       torch.zeros_like(steps) if episode_steps is None else episode_steps.reshape(steps.shape)]
+        context = tensordict.get(self.context_key) if self.goals is not None else None
+        carried = {4} | ({5} if self.gripper_latch is not None else set())  # plan, latch: carried within a slice
+        if recurrent_mode():  # [N, T]: from the plan (and latch) stored at each slice's first step
             lead = state.shape[:-2]
-            flat = lambda x: x.reshape(-1, *x.shape[len(lead):])  # noqa: E731
-            per_step, current = {n: flat(x) for n, x in per_step.items()}, {n: flat(x)[:, 0] for n, x in carried.items()}
+            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in inputs]
+            flat_context = None if context is None else context.reshape(-1, *context.shape[len(lead):])
+            current = {i: flat[i][:, 0] for i in carried}
             outs = []
-            for t in range(per_step["state"].shape[1]):
-                out = self.step(**{n: x[:, t] for n, x in per_step.items()}, **current)
-                current = {n: out[n] for n in carried}
+            for t in range(flat[0].shape[1]):
+                step = [current[i] if i in carried else x[:, t] for i, x in enumerate(flat)]
+                out = self.step(*step, context=None if flat_context is None else flat_context[:, t])
+                current[4] = out[2]
+                if 5 in carried:
+                    current[5] = out[3]
                 outs.append(out)
-            outs = {n: torch.stack([o[n] for o in outs], 1) for n in outs[0]}
-            outs = {n: v.reshape(*lead, *v.shape[1:]) for n, v in outs.items()}
+            outs = [torch.stack(v, 1) for v in zip(*outs)]
+            outs = [v.reshape(*lead, *v.shape[1:]) for v in outs]
         else:
             lead = state.shape[:-1]
-            flat = lambda x: x.reshape(-1, *x.shape[len(lead):])  # noqa: E731
-            out = self.step(**{n: flat(x) for n, x in {**per_step, **carried}.items()})
-            outs = {n: v.reshape(*lead, *v.shape[1:]) for n, v in out.items()}
-        tensordict.set(self.delta_key, outs["delta"])
-        tensordict.set(TRACKING_ERROR, outs["error"])
-        tensordict.set(self.out_keys[2], outs["plan"])
+            flat = [x.reshape(-1, *x.shape[len(lead):]) for x in inputs]
+            flat_context = None if context is None else context.reshape(-1, context.shape[-1])
+            outs = [v.reshape(*lead, *v.shape[1:]) for v in self.step(*flat, context=flat_context)]
+        tensordict.set(self.delta_key, outs[0])
+        tensordict.set(TRACKING_ERROR, outs[1])
+        tensordict.set(self.out_keys[2], outs[2])
         if self.gripper_latch is not None:
-            tensordict.set(self.out_keys[3], outs["latched"])
-            tensordict.set(self.out_keys[4], episode_steps + 1)
-        if self.goals is not None:
-            tensordict.set(("next", *START_CONTEXT), outs["start_context"])
+            tensordict.set(self.out_keys[3], outs[3])
+            tensordict.set(self.out_keys[4], inputs[6] + 1)
         return tensordict
 
 
@@ -314,8 +306,7 @@ class SegmentalActor(TensorDictSequential):
         return self.high_level.option_lengths
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
-        """η's LSTM state, the option state and the plan, with the goals the option's start context
-        (all reset to 0: a new option at t = 0)."""
+        """η's LSTM state, the option state and the plan (all reset to 0: a new option at t = 0)."""
         eta, core = self.high_level, self.high_level.core
         shape = (core.lstm.num_layers, core.lstm.hidden_size)
         specs = {key: Unbounded(shape=shape) for key in core.hidden_keys}
@@ -326,8 +317,6 @@ class SegmentalActor(TensorDictSequential):
         if self.tracker.gripper_latch is not None:
             specs[GRIPPER_LATCH] = Unbounded(shape=(self.state_dim - ARM_DOF,))
             specs[EPISODE_STEPS] = Unbounded(shape=(), dtype=torch.int64)
-        if self.tracker.goals is not None:
-            specs[START_CONTEXT] = Unbounded(shape=(self.tracker.goals.goal.shape[-1],))
         return TensorDictPrimer(specs, expand_specs=True)
 
 
