@@ -103,8 +103,8 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
     ``loss.type_mixing`` → 0 over ``loss.type_mixing_until``, and the length curriculum: the longest
     allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``;
     with primitives also the splitting of dead types over the epochs ``loss.type_splitting`` [from, until),
-    a type dead by its share of q's MAP options on ``probe``'s batches (``loss.type_split_on: options``)
-    or by its prior (``prior``).
+    a type dead by its prior (``loss.type_split_on: prior``) or by its share of q's MAP options on
+    ``probe``'s batches (``options``).
     """
     def span(fraction) -> int:
         return max(1, round(float(fraction) * epochs))
@@ -130,7 +130,7 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
         threshold = float(cfg.loss.get("type_split_threshold", 0.25))
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"loss.type_split_threshold must be in (0, 1) (a type is dead below it / K); got {threshold}")
-        split_on = cfg.loss.get("type_split_on", "options")
+        split_on = cfg.loss.get("type_split_on", "prior")
         if split_on not in ("options", "prior"):
             raise ValueError(f"loss.type_split_on must be 'options' (a type's share of q's MAP options) or 'prior'; "
                              f"got {split_on!r}")

@@ -132,14 +132,16 @@ def test_type_splitting_hook_is_on_by_default_over_its_epochs_with_the_trainer_s
         with pytest.raises(ValueError, match=r"loss.type_split_threshold must be in \(0, 1\)"):
             tiny_trainer(tmp_path / "bad", f"loss.type_split_threshold={bad}")
     assert hook.optimizer is trainer.optimizer and hook.decoder is trainer.joint_loss.posterior.decoder
-    # by default a type is dead by its share of q's MAP options on a fixed probe of training batches
-    share = hook.shares()
-    assert hook.usage is not None and share.shape == (hook.decoder.num_primitives,)
+    # by default a type is dead by its prior; with type_split_on=options by its share of q's MAP options
+    # on a fixed probe of training batches
+    assert hook.usage is None
+    torch.testing.assert_close(hook.shares(), torch.softmax(hook.decoder.type_logits.detach(), 0))
+    on_options = [h for h in tiny_trainer(tmp_path / "options", "loss.type_split_on=options")[0].schedules
+                  if isinstance(h, TypeSplitting)][0]
+    share = on_options.shares()
+    assert on_options.usage is not None and share.shape == (on_options.decoder.num_primitives,)
     torch.testing.assert_close(share.sum(), torch.tensor(1.0, dtype=share.dtype))
-    torch.testing.assert_close(hook.shares(), share)  # the same probe every call
-    on_prior = [h for h in tiny_trainer(tmp_path / "prior", "loss.type_split_on=prior")[0].schedules
-                if isinstance(h, TypeSplitting)][0]
-    assert on_prior.usage is None
+    torch.testing.assert_close(on_options.shares(), share)  # the same probe every call
     with pytest.raises(ValueError, match=r"loss.type_split_on must be 'options'"):
         tiny_trainer(tmp_path / "bad", "loss.type_split_on=steps")
     for bad in ("[0.6,0.3]", "[0.5]", "[0.2,1.5]"):

@@ -56,12 +56,13 @@ loss:
   # shortest to the longest, so the model learns short motions before it may blur them into long options
   length_start: 2.0          # null: off (every length from the start)
   length_until: 0.3          # ... reaching the longest after this fraction of the joint epochs
-  # exact estimator with primitives only: a type whose share of q's MAP options (on the first 128 training
-  # trajectories) falls below 1/(4K) takes half of the heaviest type - the two keep its mean motion and divide its
-  # span's singular directions, then compete for its skills - every epoch in these fractions of the joint epochs
+  # exact estimator with primitives only: a type whose prior falls below 1/(4K) takes half of the heaviest type - the
+  # two keep its mean motion and divide its span's singular directions, then compete for its skills - every epoch in
+  # these fractions of the joint epochs; each type is refilled once at most
   type_splitting: [0.3, 0.6]  # null: off
-  type_split_threshold: 0.25 # a type is dead below this / K of the options
-  type_split_on: options     # options: its share of the MAP options | prior: softmax(type_logits), which lags
+  type_split_threshold: 0.25 # a type is dead below this / K of the prior (or of the options)
+  type_split_on: prior       # prior: softmax(type_logits) | options: its share of q's MAP options on the first 128
+                             # training trajectories (splits more: synthetic better, Lift worse, docs/method.md)
   type_split_noise: 0.1      # the halves' opposite perturbations of their spans, relative to the span's RMS
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
