@@ -17,12 +17,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.data.contract import MASK
-from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.modules import keys as K
 from tvirl.modules.segmental import SegmentalPosterior
+from tvirl.rl.demo_options import demo_map_options
 
 POOL_RADIUS = 2.0  # the pool: every option within this × the k-th nearest start state
 
@@ -67,14 +66,7 @@ class NearestCodes(TensorDictModuleBase):
                             **keys: NestedKey) -> NearestCodes:
         """:meth:`fit` on q's MAP options (their mean codes) of the ``split`` demos; the pool: a tenth
         of the demos (≥ 2)."""
-        batch = next(iter(TrajectoryBatcher(dataset, split, 100_000, None, shuffle=False)))
-        if K.CONTEXT not in batch.keys():
-            raise ValueError(f"NearestCodes needs the demos' task context ('{K.CONTEXT}'); the dataset has none")
-        if posterior.action_key not in batch.keys(True):  # q rebuilt for the env reads π's state difference key
-            batch.set(posterior.action_key, batch.get(K.ACTION))
-        posterior.eval()
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            posterior(batch)
+        batch = demo_map_options(posterior, dataset, split, needs="NearestCodes")
         return cls.fit(batch.get(K.OBSERVATION), batch.get(K.CONTEXT), batch.get(posterior.option_b_key),
                        batch.get(posterior.option_z_key), batch.get(MASK),
                        neighbours=max(2, round(batch.shape[0] / 10)), **keys)
