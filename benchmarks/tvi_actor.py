@@ -49,7 +49,7 @@ from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
 from tvirl.modules.hierarchical import PreviousStepInputs  # noqa: E402
 
 from tvirl.envs import RobosuiteEnv  # noqa: E402
-from tvirl.rl import PLAN, NearestCodes, OptionGoals, SegmentalActor, load_tvi_init  # noqa: E402
+from tvirl.rl import PLAN, OptionGoals, SegmentalActor, load_tvi_init  # noqa: E402
 from tvirl.rl.high_level_refit import refit_high_level  # noqa: E402
 from tvirl.rl.normalization import ARM_DOF  # noqa: E402
 from tvirl.rl.segmental_actor import TRACKING_ERROR  # noqa: E402
@@ -65,11 +65,9 @@ VARIANTS = {  # name: SegmentalActor keywords
     "planned": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True},  # latch + options end at
     "goals": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True,      # their planned length;
               "goals": True},                                   # + each option's end moved to its goal in the context
-    "nearest": {"arm_gain": 1.0, "gripper_latch": 0.05, "planned_termination": True,    # planned, each option's
-                "codes": True},                     # code the nearest demonstrated option's (NearestCodes), not η's
 }
 KEYS = {"arm_gain": float, "gripper_gain": float, "reanchor": lambda v: v in ("1", "true"), "replan_every": int,
-        "gripper_latch": float, "planned_termination": lambda v: v in ("1", "true"), "goals": lambda v: v in ("1", "true"), "codes": lambda v: v in ("1", "true")}
+        "gripper_latch": float, "planned_termination": lambda v: v in ("1", "true"), "goals": lambda v: v in ("1", "true")}
 
 
 def parse_variant(name: str) -> dict:
@@ -276,10 +274,10 @@ def goals_for(init, variants: list[str]) -> OptionGoals | None:
     return goals
 
 
-def make_actor(init, variant: str, goals: OptionGoals | None, codes: NearestCodes | None = None) -> SegmentalActor:
+def make_actor(init, variant: str, goals: OptionGoals | None) -> SegmentalActor:
     keywords = parse_variant(variant)
-    return SegmentalActor(init.eta, init.pi, init.joint_map, **{**keywords, "goals": goals if keywords.get("goals") else None,
-                                                                "codes": codes if keywords.get("codes") else None})
+    return SegmentalActor(init.eta, init.pi, init.joint_map,
+                          **{**keywords, "goals": goals if keywords.get("goals") else None})
 
 
 def main() -> None:
@@ -315,13 +313,11 @@ def main() -> None:
                                         "held_out_before": before, "held_out_after": eta_code_error(init.eta, batch)}}),
               flush=True)
     goals = goals_for(init, args.variants + ([args.oracle_variant] if args.oracle_demos else []))  # fitted once
-    codes = (NearestCodes.from_demonstrations(init.q, init.dataset)
-             if any(parse_variant(name).get("codes") for name in args.variants) else None)
     if args.oracle_demos:
         oracle(init, base, cfg, args, goals)
     summary, shown = {}, {}
     for name in args.variants:
-        actor = make_actor(init, name, goals, codes)
+        actor = make_actor(init, name, goals)
         env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
         rates = []
         for seed in args.eval_seeds:

@@ -25,7 +25,6 @@ from tvirl.rl.critics import make_critic
 from tvirl.rl.evaluation import Evaluator, saturated_fraction
 from tvirl.rl.loss import SequenceDDPGLoss
 from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
-from tvirl.rl.nearest_codes import NearestCodes
 from tvirl.rl.option_goals import OptionGoals
 from tvirl.rl.segmental_actor import PLAN, OptionTracker, SegmentalActor, tracking_gains
 from tvirl.rl.transforms import PreviousStateDifference
@@ -39,7 +38,7 @@ from tvirl.rl.tvi_init import (
 
 __all__ = [
     "ARM_DOF", "CollectorWorkerError", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "ExpertTargets",
-    "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "NearestCodes", "OptionGoals", "OptionTracker", "PLAN",
+    "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "OptionGoals", "OptionTracker", "PLAN",
     "PreviousStateDifference", "SegmentalActor",
     "SequenceDDPGLoss", "TVIInit",
     "add_input_noise", "batches", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "has_expert_actions", "input_noise_scales",

@@ -34,11 +34,12 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tvirl.data.contract import MASK
+from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.modules import keys as K
 from tvirl.modules.segmental import SegmentalPosterior
-from tvirl.rl.demo_options import demo_map_options
 from tvirl.rl.normalization import ARM_DOF
 
 MAD_TO_STD = 1.4826  # a Gaussian's std per median absolute deviation
@@ -126,7 +127,14 @@ class OptionGoals(nn.Module):
     def from_demonstrations(cls, posterior: SegmentalPosterior, dataset, *, split: str = "train",
                             context_key: str = K.CONTEXT, **kwargs) -> OptionGoals:
         """:meth:`fit` on q's MAP options of the ``split`` demos; neighbours: a tenth of them (≥ 2)."""
-        batch = demo_map_options(posterior, dataset, split, needs="OptionGoals", context_key=context_key)
+        batch = next(iter(TrajectoryBatcher(dataset, split, 100_000, None, shuffle=False)))
+        if context_key not in batch.keys():
+            raise ValueError(f"OptionGoals needs the demos' task context ('{context_key}'); the dataset has none")
+        if posterior.action_key not in batch.keys(True):  # q rebuilt for the env reads π's state difference key
+            batch.set(posterior.action_key, batch.get(K.ACTION))
+        posterior.eval()
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            posterior(batch)
         kwargs.setdefault("neighbours", max(2, round(batch.shape[0] / 10)))
         return cls.fit(batch.get(K.OBSERVATION), batch.get(context_key), batch.get(posterior.option_b_key).bool(),
                        batch.get(MASK), **kwargs)

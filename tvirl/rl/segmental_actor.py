@@ -45,7 +45,6 @@ from tvirl.modules.options import OptionLengths
 from tvirl.modules.segmental import OptionDecoder
 from tvirl.rl.actors import PI_DELTA
 from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
-from tvirl.rl.nearest_codes import NearestCodes
 from tvirl.rl.option_goals import OptionGoals
 
 PLAN = ("option", "plan")  # the current option's planned states p_0 … p_H ([H + 1, D], normalised units)
@@ -266,9 +265,7 @@ class SegmentalActor(TensorDictSequential):
 
     ``eta`` must read the option's age (``read_option_steps``, as the exact estimator builds
     it) and have π's code size; ``planned_termination``: options end at their code's planned length
-    (:class:`PlannedTermination`) instead of by η's termination head; ``codes``: each option's code
-    from the nearest demonstrated option (:class:`~tvirl.rl.NearestCodes`) instead of η's;
-    its ``prev_action`` is the realised state difference the env
+    (:class:`PlannedTermination`) instead of by η's termination head; its ``prev_action`` is the realised state difference the env
     writes (:class:`~tvirl.rl.transforms.PreviousStateDifference`). Writes the env command
     ``action_key`` and, under ``"next"``, η's LSTM state, z_{t−1}, b_{t−1}, the counter and the plan.
     """
@@ -277,7 +274,7 @@ class SegmentalActor(TensorDictSequential):
                  arm_gain: float = 1.0, gripper_gain: float = 0.0, reanchor: bool = False,
                  replan_every: int | None = None, gripper_latch: float | None = None,
                  planned_termination: bool = False, goals: OptionGoals | None = None,
-                 codes: NearestCodes | None = None, action_key: NestedKey = K.ACTION) -> None:
+                 action_key: NestedKey = K.ACTION) -> None:
         code = getattr(decoder, "code_dim", None) or decoder.from_code.in_features
         if eta.z_dim != code:
             raise ValueError(f"η's codes have {eta.z_dim} dims, π's option model reads {code}")
@@ -293,7 +290,6 @@ class SegmentalActor(TensorDictSequential):
                                  prev_b_key=eta.prev_b_key, prev_z_key=eta.prev_z_key)
         replan = [PlannedTermination(eta, decoder)] if planned_termination else []
         replan += [ForcedReplan(eta, replan_every)] if replan_every else []
-        replan += [codes] if codes is not None else []
         super().__init__(eta, *replan, tracker, DeltaToCommand(joint_map, PI_DELTA, action_key), carry)
         self.delta_key, self.action_dim, self.state_dim = PI_DELTA, decoder.action_dim, state_dim
 
