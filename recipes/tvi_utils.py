@@ -96,7 +96,7 @@ def joint_epochs(cfg: DictConfig, batcher: TrajectoryBatcher) -> int:
 
 
 def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
-                    probe: list | None = None) -> list:
+                    batcher: TrajectoryBatcher | None = None) -> list:
     """The exact estimator's annealing, both linear over a fraction of the joint epochs: the
     temperature ``loss.temperature`` → 1 over ``loss.temperature_until`` (deterministic annealing
     of the posterior over segmentations), with primitives the type mixing ε
@@ -104,7 +104,7 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
     allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``;
     with primitives also the splitting of dead types over the epochs ``loss.type_splitting`` [from, until),
     a type dead by its prior (``loss.type_split_on: prior``) or by its share of q's MAP options on
-    ``probe``'s batches (``options``).
+    a fixed probe of the ``batcher``'s training data (``options``, :func:`type_split_probe`).
     """
     def span(fraction) -> int:
         return max(1, round(float(fraction) * epochs))
@@ -136,9 +136,9 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
                              f"got {split_on!r}")
         usage = None
         if split_on == "options":
-            if probe is None:
-                raise ValueError("loss.type_split_on: options needs a probe of training batches")
-            usage = functools.partial(_type_usage, posterior, probe)
+            if batcher is None:
+                raise ValueError("loss.type_split_on: options needs the training batcher (its probe)")
+            usage = functools.partial(_type_usage, posterior, type_split_probe(batcher))
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
                                        threshold=threshold,
                                        noise=float(cfg.loss.get("type_split_noise", 0.1)), usage=usage))
@@ -197,8 +197,7 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         joint_epochs=joint_epochs(cfg, batcher),
         lr=cfg.optim.lr,
         grad_clip=cfg.optim.grad_clip,
-        schedules=exact_schedules(cfg, joint, joint_epochs(cfg, batcher), probe=type_split_probe(batcher))
-        if exact else [
+        schedules=exact_schedules(cfg, joint, joint_epochs(cfg, batcher), batcher) if exact else [
             SetCoefficient(q, "epsilon", EpsilonSchedule(cfg.exploration.start, cfg.exploration.end,
                                                          cfg.exploration.epochs)),
             SetCoefficient(joint, "option_weight", WarmupSchedule(*cfg.loss.option_weight,

@@ -94,7 +94,8 @@ class TypeSplitting:
             generator = torch.Generator().manual_seed(epoch * share.numel() + target)
             self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
             self.splits.append((epoch, source, target))
-            tqdm.write(f"type splitting: epoch {epoch}, type {target} (share {float(share[target]):.3f}) "
+            gauge = "prior" if self.usage is None else "share of the options"
+            tqdm.write(f"type splitting: epoch {epoch}, type {target} ({gauge} {float(share[target]):.3f}) "
                        f"takes half of type {source}")  # above the progress bar, not through it
             if self.usage is None:
                 share = self.shares()
