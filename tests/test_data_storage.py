@@ -86,7 +86,7 @@ def test_failed_build_keeps_previous_dataset(data_root: Path, monkeypatch: pytes
     with pytest.raises(RuntimeError, match="disk full"):
         DemonstrationDataset.build("syn", other, overwrite=True)
     assert tree_digest(data_root / "syn") == before
-    assert sorted(p.name for p in data_root.iterdir()) == ["syn"]
+    assert sorted(p.name for p in data_root.iterdir() if not p.name.startswith(".lock-")) == ["syn"]
 
 
 KILL_SCRIPT = """
@@ -115,7 +115,39 @@ def test_killed_build_leaves_nothing_readable(data_root: Path) -> None:
     assert any(p.name.startswith(".building-syn") for p in data_root.iterdir())
     ds = DemonstrationDataset.build("syn", REQUEST)  # the next build succeeds and cleans up
     assert ds.metadata["num_trajectories"] == 40
-    assert sorted(p.name for p in data_root.iterdir()) == ["syn"]
+    assert sorted(p.name for p in data_root.iterdir() if not p.name.startswith(".lock-")) == ["syn"]
+
+
+SLOW_SCRIPT = """
+import json, sys, time
+import tvirl.data.storage as storage
+real_dump = storage.json.dump
+def slow_dump(*args, **kwargs):
+    print("WRITING", flush=True)
+    time.sleep(2)
+    real_dump(*args, **kwargs)
+storage.json.dump = slow_dump
+storage.load_dataset(json.loads(sys.argv[1]))
+print("BUILT", flush=True)
+"""
+
+
+def test_two_processes_opening_a_dataset_not_yet_built_both_get_one_build(data_root: Path) -> None:
+    """Two seeds launched at once: the second waits for the first's build and opens it, rather than
+    deleting its temporary folder or failing because the dataset appeared meanwhile."""
+    import json
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SLOW_SCRIPT, json.dumps(SYNTHETIC_SMALL)],
+        stdout=subprocess.PIPE, env={**os.environ, "TVIRL_DATA_ROOT": str(data_root)},
+    )
+    assert proc.stdout.readline().strip() == b"WRITING"  # the first build holds the lock, half written
+    ds = load_dataset(dict(SYNTHETIC_SMALL))  # waits for it, then opens it
+    assert proc.stdout.readline().strip() == b"BUILT" and proc.wait() == 0
+    assert ds.metadata["num_trajectories"] == 40
+    name = SYNTHETIC_SMALL["name"]
+    assert ds.metadata == DemonstrationDataset(name).metadata
+    assert [p.name for p in data_root.iterdir() if not p.name.startswith(".lock-")] == [name]
 
 
 def test_open_or_build_checks_the_request(data_root: Path) -> None:

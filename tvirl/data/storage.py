@@ -14,13 +14,14 @@ The dataset *is* a :class:`~torchrl.data.TensorDictReplayBuffer` over single tra
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import re
 import shutil
 import uuid
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,11 @@ from tvirl.data.contract import SourceData, Trajectory, validate_trajectory
 from tvirl.data.sources import read_source
 from tvirl.data.split import split_trajectories
 from tvirl.data.transforms import apply_preprocessing
+
+try:
+    import fcntl
+except ImportError:  # Windows: builds are not serialised
+    fcntl = None
 
 FORMAT_VERSION = 1
 METADATA_FILE = "metadata.json"
@@ -176,15 +182,38 @@ def _prepare(source: SourceData, preprocessing: Sequence[dict], split: dict) -> 
     return trajectories, meta
 
 
+@contextlib.contextmanager
+def _build_lock(target: Path) -> Iterator[None]:
+    """One build of ``target`` at a time across processes: an exclusive ``flock`` on
+    ``.lock-<name>`` beside it (two seeds launched at once on a dataset not yet built would
+    otherwise both build it, and one would delete the other's temporary folder). Without
+    ``fcntl`` (Windows) builds are not serialised."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with open(target.parent / f".lock-{target.name}", "w") as handle:
+        if fcntl is not None:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            if fcntl is not None:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def write_dataset(target: Path, source: SourceData, request: dict, overwrite: bool = False) -> None:
-    """Build ``source`` into ``target`` atomically (temporary folder, then rename)."""
+    """Build ``source`` into ``target`` atomically (temporary folder, then rename), one build of a
+    target at a time; ``FileExistsError`` if it exists (also when another process built it while
+    this one waited) and not ``overwrite``."""
     target = Path(target)
-    if target.exists() and not overwrite:
-        raise FileExistsError(f"{target} already exists; pass overwrite=True to rebuild it")
+    with _build_lock(target):
+        if target.exists() and not overwrite:
+            raise FileExistsError(f"{target} already exists; pass overwrite=True to rebuild it")
+        _write_locked(target, source, request)
+
+
+def _write_locked(target: Path, source: SourceData, request: dict) -> None:
     request = normalise_request(request)
     trajectories, meta = _prepare(source, request.get("preprocessing", []), request.get("split", {}))
-    target.parent.mkdir(parents=True, exist_ok=True)
-    for stale in target.parent.glob(f".building-{target.name}-*"):
+    for stale in target.parent.glob(f".building-{target.name}-*"):  # left by a killed build (we hold the lock)
         shutil.rmtree(stale, ignore_errors=True)
     tmp = target.parent / f".building-{target.name}-{uuid.uuid4().hex[:8]}"
     try:
@@ -313,7 +342,10 @@ class DemonstrationDataset(BaseDatasetExperienceReplay):
         try:
             dataset = cls(name, root=root)
         except DatasetNotFoundError:
-            return cls.build(name, request, root=root)
+            try:
+                return cls.build(name, request, root=root)
+            except FileExistsError:  # another process built it while this one waited for the lock
+                dataset = cls(name, root=root)
         differences = _differences(dataset.metadata["request"], normalise_request(request))
         if not differences:
             return dataset
