@@ -146,4 +146,5 @@ def test_default_names_of_two_files_of_one_source(tmp_path, data_root):
     assert load_dataset(config("robomimic", a)).dataset_id == first.dataset_id  # reopened, same name
     named = load_dataset({**config("robomimic", a), "name": "mine"})
     assert named.dataset_id == "mine" and (data_root / "mine" / "metadata.json").is_file()
-    assert sorted(p.name for p in data_root.iterdir()) == sorted([first.dataset_id, second.dataset_id, "mine"])
+    stored = sorted(p.name for p in data_root.iterdir() if not p.name.startswith(".lock-"))  # not the build locks
+    assert stored == sorted([first.dataset_id, second.dataset_id, "mine"])
