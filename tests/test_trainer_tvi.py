@@ -183,6 +183,7 @@ def test_smoke_recipe_writes_metrics_and_plots(data_root: Path, tmp_path: Path, 
     assert metrics["split"] == "test" and metrics["num_trajectories"] == 20
     for key in ("reconstruction_mse", "boundary_f1", "nmi", "ari", "mean_option_length"):
         assert key in metrics and metrics[key] == metrics[key]  # present and not NaN
+    assert ("log_z_per_step" in metrics) == (preset in (None, "amortised"))  # the exact estimator's log Z
     bounds = load_checkpoint(run_dir)["config"]["model"]["option_lengths"]  # derived from the data (or a preset)
     assert bounds["min"] <= metrics["mean_option_length"] <= bounds["max"]  # the option-length bounds hold
     by_tolerance = metrics["boundary_f1_by_tolerance"]
@@ -284,3 +285,26 @@ def make_dataset_lengths(tmp_path: Path) -> torch.Tensor:
         cfg = compose("tvi_offline", overrides=[*TINY, f"run_dir={tmp_path / 'lengths'}"])
     dataset = make_dataset(cfg)
     return dataset.episode_bounds[1][torch.as_tensor(dataset.split_ids("train"), dtype=torch.long)]
+
+
+def test_held_out_log_z_per_step_is_the_log_likelihood_of_the_split_over_its_steps(data_root: Path,
+                                                                                   tmp_path: Path) -> None:
+    """``log_z_per_step``: log Z of every held-out trajectory (batched as the evaluation likes),
+    summed and divided by the held-out steps — the same whatever the batch size."""
+    from tvirl.data.sampler import TrajectoryBatcher
+    from tvirl.eval.tvi import evaluate
+    from tvirl.modules.semi_markov import log_partition
+
+    trainer, (q, pi, _) = tiny_trainer(tmp_path / "run", "model.estimator=exact", "train.joint_epochs=1")
+    trainer.fit()
+    with initialize_config_dir(config_dir=str(RECIPES / "conf"), version_base="1.3"):
+        dataset = make_dataset(compose("tvi_offline", overrides=[*TINY, f"run_dir={tmp_path / 'run'}"]))
+    metrics = [evaluate(q, pi, dataset, tmp_path / f"eval{b}", batch_size=b, num_plot=0)["log_z_per_step"]
+               for b in (3, 64)]
+    batch = next(iter(TrajectoryBatcher(dataset, "test", 10_000, None, shuffle=False)))
+    with torch.no_grad():
+        parts = q.segment_scores(batch, sample=False)
+        by_row = log_partition(parts["score"], parts["rows"], q.min_length)
+    expected = float(by_row.sum() / parts["rows"].sum())
+    assert metrics[0] == pytest.approx(expected, rel=1e-5) and metrics[1] == pytest.approx(expected, rel=1e-5)
+    assert by_row.shape[0] == json.loads((tmp_path / "eval64" / "metrics.json").read_text())["num_trajectories"]

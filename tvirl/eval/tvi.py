@@ -30,6 +30,7 @@ from tvirl.modules import (
     VariationalNetwork,
     high_level_rollout,
 )
+from tvirl.modules.semi_markov import log_partition
 
 
 def evaluate(
@@ -51,7 +52,10 @@ def evaluate(
     """Score q and π on ``split`` and write ``metrics.json`` and PNG plots into ``out_dir``.
 
     With ``high_level`` (η) and a segment decoder π, also score η's own rollouts
-    (``high_level_*``): η chooses every option from s_1 and its own history, open loop.
+    (``high_level_*``): η chooses every option from s_1 and its own history, open loop. With the
+    exact estimator, ``log_z_per_step`` is log Z over the split's steps: the log-likelihood of the
+    held-out demonstrations, every segmentation and type summed out (exact with primitives; with
+    the amortised encoder each option's ELBO at q's mean code).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -63,13 +67,17 @@ def evaluate(
     types: list[np.ndarray] = []  # per option, where π has primitive types (the code's discrete part)
     rollout_high_level = high_level is not None and integrate and not isinstance(low_level, LowLevelPolicy)
     eta_errors, eta_bounds, posterior_plots = [], [], []
-    seen = 0
+    log_z, seen = 0.0, 0
     for batch in batcher:
         if max_trajectories is not None and seen >= max_trajectories:
             break
         batch = batch[: max_trajectories - seen] if max_trajectories is not None else batch
         seen += batch.shape[0]
         options = infer_options(variational, batch)
+        if isinstance(variational, SegmentalPosterior):
+            with torch.no_grad():
+                parts = variational.segment_scores(batch, sample=False)
+                log_z += float(log_partition(parts["score"], parts["rows"], variational.min_length).sum())
         b, z = options.get(variational.option_b_key), options.get(variational.option_z_key)
         if integrate:
             predicted = reconstruct_states(low_level, batch.get(C.OBSERVATION)[:, 0], z, b)
@@ -105,6 +113,8 @@ def evaluate(
         "mean_option_length": float(np.sum(lengths) / sum(len(c) for c in codes)),
         "options_per_trajectory": float(np.mean([len(c) for c in codes])),
     }
+    if isinstance(variational, SegmentalPosterior):
+        metrics["log_z_per_step"] = log_z / float(np.sum(lengths))
     if integrate:
         per_trajectory = torch.cat(errors).numpy()
         metrics["reconstruction_mse"] = float(per_trajectory.mean())
