@@ -89,37 +89,6 @@ def test_the_closed_form_evidence_is_the_gaussian_with_z_and_the_type_summed_out
         assert torch.allclose(parts["type_log_posterior"][b, i, length - 3], posterior, atol=1e-6)
 
 
-def test_rhythmic_types_draw_the_periodic_paths_alone_and_the_others_the_legendre_ones():
-    """With ``rhythmic`` the evidence is the Gaussian of each type on its own family's paths: the
-    discrete types' harmonic weights and the rhythmic types' Legendre weights are zero, so a rhythmic
-    type's option ends where it began."""
-    mix = make_mixture(harmonics=1, rhythmic=1)  # types 0, 1 discrete (P_1..P_4), type 2 rhythmic (2 paths)
-    n = mix.num_basis
-    assert mix.family.tolist() == [0, 0, 1]
-    own = torch.tensor([[1.0] * 4 + [0.0] * 2, [1.0] * 4 + [0.0] * 2, [0.0] * 4 + [1.0] * 2], dtype=torch.float64)
-    action, start, parts, sigma2, log_type = random_evidence(mix)
-    for b, i, length in ((0, 0, 3), (1, 2, 6), (0, 5, 4)):
-        psi = torch.kron(mix.basis[length - 3, :length], torch.eye(3, dtype=torch.float64))
-        target = action[b, i : i + length].reshape(-1)
-        means = mix.mean(start[b, i]).view(3, n, 3) * own.unsqueeze(-1)
-        terms = []
-        for k in range(3):
-            A = (mix.spans[k] * own[k].view(n, 1, 1)).reshape(n * 3, 2)
-            cov = sigma2 * torch.eye(3 * length, dtype=torch.float64) + psi @ A @ A.T @ psi.T
-            terms.append(log_type[k] + MultivariateNormal(psi @ means[k].reshape(-1), cov).log_prob(target))
-        assert torch.allclose(parts["evidence"][b, i, length - 3], torch.logsumexp(torch.stack(terms), 0), atol=1e-6)
-    # playback: the rhythmic type returns to its start; a discrete one (here) does not
-    for k, returns in ((2, True), (0, False)):
-        code = torch.cat([torch.nn.functional.one_hot(torch.tensor(k), 3).double(), torch.randn(2, dtype=torch.float64),
-                          torch.tensor([5 / 6], dtype=torch.float64)])
-        net = mix(code, start[0, 0])[:5].sum(0)  # Σ a over the option: its net displacement
-        assert bool(net.abs().max() < 1e-6) == returns  # (the basis is stored in float32)
-    with pytest.raises(ValueError, match="rhythmic=1 types need harmonics >= 1"):
-        make_mixture(rhythmic=1)
-    with pytest.raises(ValueError, match="different families"):
-        mix.split_type(0, 2)
-
-
 def test_the_code_holds_the_map_type_its_parameters_posterior_mean_and_the_length():
     mix = make_mixture(1)
     action = torch.randn(1, 8, 3, dtype=torch.float64) * 0.4
@@ -439,17 +408,3 @@ def test_type_splitting_on_the_options_share_refills_each_dead_type_once_and_kee
     assert fresh.refills.tolist() == [0, 0, 0, 0]
     fresh.load_state_dict(state)
     assert fresh.refills.tolist() == [0, 0, 1, 1]
-
-
-def test_type_splitting_refills_a_dead_type_from_its_own_family_only():
-    from tvirl.trainers import TypeSplitting
-
-    mix = make_mixture(7, num_primitives=4, harmonics=1, rhythmic=2)  # 0, 1 discrete; 2, 3 rhythmic
-    usage = torch.tensor([70.0, 0.0, 30.0, 0.0])
-    hook = TypeSplitting(mix, first=0, last=10, usage=lambda: usage)
-    hook(0)
-    assert hook.splits == [(0, 0, 1), (0, 2, 3)]  # type 0 (the heaviest) fills 1; type 2, not 0, fills 3
-    mix = make_mixture(8, num_primitives=4, harmonics=1, rhythmic=2)
-    hook = TypeSplitting(mix, first=0, last=10, usage=lambda: torch.tensor([60.0, 40.0, 0.0, 0.0]))
-    hook(0)
-    assert hook.splits == []  # no rhythm in the data: the rhythmic family stays dead, the discrete one whole

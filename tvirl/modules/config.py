@@ -71,11 +71,6 @@ class TVIModelConfig:
         basis_harmonics: with ``primitives``, periodic paths per action dim besides the Legendre
             ones (m = 1 … basis_harmonics cycles per option, :func:`~tvirl.modules.primitives.harmonic_values`):
             rhythmic motions that degree 6 cannot draw (0: none).
-        rhythmic_primitives: with ``basis_harmonics``, how many of the ``num_primitives`` types are
-            rhythmic, a DMP library's second family: their paths are the periodic ones alone (they
-            return to the option's start), and the other types' the Legendre ones alone (0, the
-            default: every type has every path). A rhythmic type cannot draw a move to a goal, so it
-            cannot join two discrete phases into one option (docs/method.md).
         option_code: with ``primitives``, what each MAP option's code (η's target) holds, one of
             :data:`OPTION_CODES`: ``type`` (one-hot type, parameters, length) or
             ``path`` (the path's basis weights and length: one target per motion, whichever type drew it).
@@ -116,7 +111,6 @@ class TVIModelConfig:
     action_units: str = "shared"
     basis_degree: int | None = None
     basis_harmonics: int = 0
-    rhythmic_primitives: int = 0
     option_code: str = "type"
     amplitude_scale: float = 0.0
     fit_features: bool = False
@@ -161,11 +155,6 @@ class TVIModelConfig:
         if self.basis_harmonics and self.segment_model != "primitives":
             raise ValueError(f"TVIModelConfig.basis_harmonics={self.basis_harmonics} needs segment_model=primitives "
                              f"(the {self.segment_model} decoder has Legendre paths only)")
-        _check_int("rhythmic_primitives", self.rhythmic_primitives, minimum=0)
-        if self.rhythmic_primitives and not (self.basis_harmonics and self.rhythmic_primitives < self.num_primitives):
-            raise ValueError(f"TVIModelConfig.rhythmic_primitives={self.rhythmic_primitives} needs basis_harmonics >= 1 "
-                             f"(the periodic paths) and fewer than num_primitives={self.num_primitives} types "
-                             f"(got basis_harmonics={self.basis_harmonics})")
         if self.option_code not in OPTION_CODES:
             raise ValueError(f"TVIModelConfig.option_code must be one of {list(OPTION_CODES)}, got {self.option_code!r}")
         if self.option_code != "type" and self.segment_model != "primitives":

@@ -123,9 +123,6 @@ class PrimitiveMixture(nn.Module):
         degree: Legendre polynomials per action dim.
         harmonics: periodic paths per action dim (m = 1 … harmonics cycles per option, a sine and a
             cosine each): an oscillation of two cycles needs degree ≥ 8 without them.
-        rhythmic: with ``harmonics``, the last ``rhythmic`` types draw the periodic paths alone and
-            the others the Legendre ones alone (0: every type draws every path). A periodic path
-            ends where the option began, so a rhythmic type cannot join two moves into one option.
         hidden_size: the width of the start-state MLP c(s).
         init_scale: σ's initial value (the data's action RMS); ``floor``: σ's lower bound.
         action_unit: each action dim's unit (default all 1): the evidence is that of a / unit, with
@@ -149,7 +146,6 @@ class PrimitiveMixture(nn.Module):
         parameter_dim: int | None = None,
         degree: int = 6,
         harmonics: int = 0,
-        rhythmic: int = 0,
         hidden_size: int = 64,
         init_scale: float = 0.1,
         floor: float = 1e-3,
@@ -180,34 +176,8 @@ class PrimitiveMixture(nn.Module):
         self.log_amplitude_scale = (nn.Parameter(torch.full((K,), math.log(amplitude_scale)))
                                     if amplitude_scale > 0 else None)
         self.register_buffer("basis", phase_basis(min_length, max_length, self.degree, self.harmonics))
-        if rhythmic and not (self.harmonics and 0 < rhythmic < K):
-            raise ValueError(f"PrimitiveMixture: rhythmic={rhythmic} types need harmonics >= 1 and fewer than "
-                             f"num_primitives={K} (got harmonics={self.harmonics})")
-        self.register_buffer("family", (torch.arange(K) >= K - int(rhythmic)).long(), persistent=False)
-        # which basis functions each type draws [K, num_basis]: all, or its family's (None: all)
-        paths = torch.arange(self.num_basis) >= self.degree  # the periodic ones
-        self.register_buffer("paths", (paths == self.family.bool().unsqueeze(-1)).float() if rhythmic else None,
-                             persistent=False)
         self.floor = float(floor)
         self.type_mixing = 0.0  # ε: the share of every option's gradient spread evenly over the types
-
-    def type_spans(self) -> torch.Tensor:
-        """The spans A_k ``[K, num_basis, D, Z]``, each on its family's paths only."""
-        return self.spans if self.paths is None else self.spans * self.paths[:, :, None, None]
-
-    def _mean_layer(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """c(s)'s last layer (weight ``[K·J·D, H]``, bias), each type's rows on its family's paths only."""
-        last = self.mean[-1]
-        if self.paths is None:
-            return last.weight, last.bias
-        mask = self.paths.repeat_interleave(self.action_dim, 1).flatten()  # [K·J·D], the layer's row order
-        return last.weight * mask.unsqueeze(-1), last.bias * mask
-
-    def type_means(self, start: torch.Tensor) -> torch.Tensor:
-        """c_k(s) ``[..., K, num_basis, D]``."""
-        weight, bias = self._mean_layer()
-        hidden = self.mean[:-1](start)
-        return nn.functional.linear(hidden, weight, bias).unflatten(-1, (self.num_primitives, self.num_basis, self.action_dim))
 
     @torch.no_grad()
     def split_type(self, source: int, target: int, noise: float = 0.1, generator: torch.Generator | None = None,
@@ -220,9 +190,7 @@ class PrimitiveMixture(nn.Module):
         draw some of them more cheaply, and they specialise (docs/method.md). ``noise`` adds opposite
         random perturbations (relative to the span's RMS; the sum is unchanged) against ties. With the
         ``optimizer`` (Adam) the target's moment estimates are copied from the source's, so its first
-        steps are no larger than the source's. Both must be of one family (discrete or rhythmic)."""
-        if int(self.family[source]) != int(self.family[target]):
-            raise ValueError(f"split_type: types {source} and {target} are of different families (discrete / rhythmic)")
+        steps are no larger than the source's."""
         J, D = self.num_basis, self.action_dim
         last = self.mean[-1]
         src_rows, dst_rows = (slice(k * J * D, (k + 1) * J * D) for k in (source, target))  # c's last-layer blocks
@@ -308,7 +276,7 @@ class PrimitiveMixture(nn.Module):
         energy, projected, gram = stats["energy"], stats["projected"], stats["gram"]
         nL, BT = energy.shape  # BT: the scored starts
         variance = self.scale.pow(2)
-        spans = self.type_spans()  # A_k [K, J, D, Z]
+        spans = self.spans  # A_k [K, J, D, Z]
         gram_spans = torch.einsum("ljm,kmdz->lkjdz", gram, spans)
         # M per (length, type): tiny, so factorised in float64 for accuracy
         eye = torch.eye(Z, dtype=torch.float64, device=spans.device)
@@ -321,11 +289,11 @@ class PrimitiveMixture(nn.Module):
         # c_k(s) = V_k h(s) + b_k is affine in the MLP's last hidden layer h, so (G W)ᵀ c is
         # ((G W)ᵀ V_k) h + (G W)ᵀ b_k: accumulated per length onto Wᵀ(Ψᵀ a) in the same layout
         hidden = self.mean[:-1](start).view(BT, -1)
-        last_weight, last_bias = self._mean_layer()
+        last = self.mean[-1]
         gram_w = gram_w.flatten(2, 3)  # [nL, K, J·D, Z]
         # (the small factors carry the minus signs: the big products' backward passes stay one product each)
-        minus_hidden = -torch.einsum("lkjy,kjh->lhky", gram_w, last_weight.view(K, J * D, -1)).reshape(nL, -1, K * Z)
-        minus_bias = -torch.einsum("lkjy,kj->lky", gram_w, last_bias.view(K, J * D)).reshape(nL, 1, K * Z)
+        minus_hidden = -torch.einsum("lkjy,kjh->lhky", gram_w, last.weight.view(K, J * D, -1)).reshape(nL, -1, K * Z)
+        minus_bias = -torch.einsum("lkjy,kj->lky", gram_w, last.bias.view(K, J * D)).reshape(nL, 1, K * Z)
         if self.log_amplitude_scale is None:
             whitened = torch.bmm(projected, w).baddbmm_(hidden.expand(nL, BT, -1), minus_hidden)
             whitened = whitened.add_(minus_bias).view(nL, BT, K, Z)
@@ -334,7 +302,7 @@ class PrimitiveMixture(nn.Module):
             minus_mean_w = torch.baddbmm(minus_bias, hidden.expand(nL, BT, -1), minus_hidden).view(nL, BT, K, Z)
             whitened = torch.bmm(projected, w).view(nL, BT, K, Z).add_(minus_mean_w)
             explained, mean_explained, mean_cross = _PairProducts.apply(whitened, minus_mean_w)
-        mean = nn.functional.linear(hidden, last_weight, last_bias).view(BT, K, J * D)  # c_k(s_i)
+        mean = last(hidden).view(BT, K, J * D)  # c_k(s_i)
         cross = torch.einsum("bkj,lbj->lbk", mean, projected)
         outer = torch.bmm(mean.view(BT * K, J, D), mean.view(BT * K, J, D).transpose(1, 2))
         quadratic = (outer.view(BT * K, J * J) @ gram.view(nL, J * J).T).view(BT, K, nL).permute(2, 0, 1)
@@ -411,7 +379,7 @@ class PrimitiveMixture(nn.Module):
             mean = parts["mean"].view(scored * K, -1)[(at * K + best).flatten()].view(*index.shape, -1)
             if amplitude is not None:
                 mean = mean * amplitude
-            spans = self.type_spans().flatten(1, 2)[best]  # [B, T, n, num_basis · D, Z]
+            spans = self.spans.flatten(1, 2)[best]  # [B, T, n, num_basis · D, Z]
             return torch.cat([mean + torch.einsum("...jz,...z->...j", spans, parameters), fraction], -1)
         entries = [nn.functional.one_hot(best, K).to(parameters.dtype), parameters]
         return torch.cat(entries + ([amplitude] if amplitude is not None else []) + [fraction], -1)
@@ -431,10 +399,10 @@ class PrimitiveMixture(nn.Module):
         else:
             kind = code[..., :K].argmax(-1)
             parameters = code[..., K : K + Z]
-            means = self.type_means(start)
+            means = self.mean(start).unflatten(-1, (K, J, D))
             means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, J, D)).squeeze(-3)
             if self.log_amplitude_scale is not None:
                 means = means * code[..., K + Z, None, None]
-            weights = means + torch.einsum("...jdz,...z->...jd", self.type_spans()[kind], parameters)
+            weights = means + torch.einsum("...jdz,...z->...jd", self.spans[kind], parameters)
         basis = self.basis[self.planned_length(code) - self.min_length]  # [..., horizon, num_basis]
         return torch.einsum("...kj,...jd->...kd", basis, weights) * self.unit

@@ -52,9 +52,8 @@ class SetCoefficient:
 class TypeSplitting:
     """A schedule hook against dead primitive types: from joint epoch ``first`` until ``last``
     (exclusive), every type whose share of the options has fallen below ``threshold`` / K takes half
-    of the heaviest type of its family, discrete or rhythmic (none if all of them are dead)
-    (:meth:`~tvirl.modules.PrimitiveMixture.split_type`: the two divide its span's directions), the
-    heaviest recomputed after each split. A mixture fitted by gradient otherwise keeps
+    of the heaviest type (:meth:`~tvirl.modules.PrimitiveMixture.split_type`: the two divide its span's
+    directions), the heaviest recomputed after each split. A mixture fitted by gradient otherwise keeps
     one broad type for several skills (the gripper moves, ``hold`` and ``sweep`` on the synthetic
     benchmark) while the rest die (docs/method.md).
 
@@ -90,12 +89,8 @@ class TypeSplitting:
             return
         share = self.shares()
         dead = (share < self.threshold / share.numel()) & (self.decoder.refills.cpu() < self.max_refills)
-        family = self.decoder.family.cpu()
         for target in dead.nonzero().flatten().tolist():
-            kin = family == family[target]  # a type takes half of the heaviest of its own family
-            source = int(torch.where(kin, share, -1.0).argmax())
-            if share[source] < self.threshold / share.numel():
-                continue  # the whole family is dead (e.g. rhythmic types on data without rhythm)
+            source = int(share.argmax())
             generator = torch.Generator().manual_seed(epoch * share.numel() + target)
             self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
             self.splits.append((epoch, source, target))
