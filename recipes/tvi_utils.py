@@ -26,7 +26,8 @@ from tvirl.modules import (
     model_config_from_hydra,
 )
 from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss
-from tvirl.trainers import DistributedTVITrainer, SetCoefficient, TVITrainer, TypeSplitting, World, init_world
+from tvirl.trainers import (DistributedTVITrainer, SetCoefficient, TVITrainer, TypeMerging, TypeSplitting, World,
+                            init_world)
 
 
 def make_device(name: str) -> torch.device:
@@ -104,7 +105,8 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
     allowed option from ``loss.length_start`` × the shortest to the longest over ``loss.length_until``;
     with primitives also the splitting of dead types over the epochs ``loss.type_splitting`` [from, until),
     a type dead by its prior (``loss.type_split_on: prior``) or by its share of q's MAP options on
-    a fixed probe of the ``batcher``'s training data (``options``, :func:`type_split_probe`).
+    a fixed probe of the ``batcher``'s training data (``options``, :func:`type_split_probe`), and the
+    merge moves over ``loss.type_merging`` [from, until) on the same probe.
     """
     def span(fraction) -> int:
         return max(1, round(float(fraction) * epochs))
@@ -142,6 +144,16 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
                                        threshold=threshold,
                                        noise=float(cfg.loss.get("type_split_noise", 0.1)), usage=usage))
+    if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_merging"):
+        window = list(cfg.loss.type_merging)
+        if len(window) != 2 or not 0.0 <= float(window[0]) < float(window[1]) <= 1.0:
+            raise ValueError(f"loss.type_merging must be [from, until], fractions of the joint epochs with "
+                             f"0 <= from < until <= 1 (or null: off); got {window}")
+        if batcher is None:
+            raise ValueError("loss.type_merging needs the training batcher (its probe)")
+        schedules.append(TypeMerging(posterior, type_split_probe(batcher), round(float(window[0]) * epochs),
+                                     round(float(window[1]) * epochs),
+                                     threshold=float(cfg.loss.get("type_split_threshold", 0.25))))
     return schedules
 
 
@@ -212,6 +224,6 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         **distributed,
     )
     for hook in trainer.schedules:
-        if isinstance(hook, TypeSplitting):
+        if isinstance(hook, (TypeSplitting, TypeMerging)):
             hook.optimizer = trainer.optimizer
     return trainer, (q, pi, eta)

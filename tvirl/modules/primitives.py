@@ -192,18 +192,9 @@ class PrimitiveMixture(nn.Module):
         ``optimizer`` (Adam) the target's moment estimates are copied from the source's, so its first
         steps are no larger than the source's."""
         J, D = self.num_basis, self.action_dim
-        last = self.mean[-1]
-        src_rows, dst_rows = (slice(k * J * D, (k + 1) * J * D) for k in (source, target))  # c's last-layer blocks
-        slices = [(self.spans, source, target), (last.weight, src_rows, dst_rows),
-                  (last.bias, src_rows, dst_rows), (self.type_logits, source, target)]
-        if self.log_amplitude_scale is not None:
-            slices.append((self.log_amplitude_scale, source, target))
-        for param, src, dst in slices:
+        for param, src, dst in self._type_slices(source, target):
             param[dst] = param[src]
-            state = optimizer.state.get(param, {}) if optimizer is not None else {}
-            for moment in ("exp_avg", "exp_avg_sq"):
-                if moment in state:
-                    state[moment][dst] = state[moment][src]
+        self.copy_moments(source, target, optimizer)
         shared = self.type_logits[source] - math.log(2.0)
         self.type_logits[source] = self.type_logits[target] = shared
         self.refills[target] += 1
@@ -212,6 +203,61 @@ class PrimitiveMixture(nn.Module):
         kick = torch.randn(span.shape, generator=generator).to(span) * noise * span.pow(2).mean().sqrt()
         for k, ranks, sign in ((source, slice(0, None, 2), 1.0), (target, slice(1, None, 2), -1.0)):
             self.spans[k] = ((u[:, ranks] * singular[ranks]) @ vh[ranks] + sign * kick).view_as(self.spans[k])
+
+    def _type_slices(self, source: int, target: int) -> list[tuple[torch.Tensor, object, object]]:
+        """(parameter, source index, target index) of every per-type parameter block."""
+        J, D = self.num_basis, self.action_dim
+        last = self.mean[-1]
+        src_rows, dst_rows = (slice(k * J * D, (k + 1) * J * D) for k in (source, target))  # c's last-layer blocks
+        slices = [(self.spans, source, target), (last.weight, src_rows, dst_rows),
+                  (last.bias, src_rows, dst_rows), (self.type_logits, source, target)]
+        if self.log_amplitude_scale is not None:
+            slices.append((self.log_amplitude_scale, source, target))
+        return slices
+
+    @torch.no_grad()
+    def copy_moments(self, source: int, target: int, optimizer: torch.optim.Optimizer | None) -> None:
+        """Give type ``target`` the Adam moment estimates of type ``source`` (so that its first steps
+        after a split or a merge are no larger than the source's)."""
+        if optimizer is None:
+            return
+        for param, src, dst in self._type_slices(source, target):
+            state = optimizer.state.get(param, {})
+            for moment in ("exp_avg", "exp_avg_sq"):
+                if moment in state:
+                    state[moment][dst] = state[moment][src]
+
+    @torch.no_grad()
+    def fit_type(self, target: int, segments: Sequence[torch.Tensor], source: int) -> None:
+        """Make type ``target`` (whose old parameters are dropped) the Gaussian of ``segments`` (a
+        list of ``[L, D]`` action tensors, data units, each option-length long): its mean motion c
+        is their mean path weights (state-independent), its span A their ``parameter_dim`` principal
+        directions scaled to their spread, its prior type ``source``'s. The merge move's proposal:
+        a type for the motions q now cuts in two (:class:`~tvirl.trainers.TypeMerging`)."""
+        J, D, Z = self.num_basis, self.action_dim, self.parameter_dim
+        weights = []
+        for segment in segments:
+            length = segment.shape[0]
+            if not self.min_length <= length <= self.horizon:
+                raise ValueError(f"fit_type: a segment of {length} steps is outside the option lengths "
+                                 f"[{self.min_length}, {self.horizon}]")
+            basis = self.basis[length - self.min_length, :length]
+            weights.append(torch.linalg.lstsq(basis, (segment / self.unit).to(basis)).solution.flatten())
+        weights = torch.stack(weights)  # [N, J·D]
+        mean = weights.mean(0)
+        _, singular, vh = torch.linalg.svd(weights - mean, full_matrices=False)
+        rank = min(Z, singular.numel())
+        span = torch.zeros(J * D, Z, dtype=weights.dtype, device=weights.device)
+        span[:, :rank] = vh[:rank].T * (singular[:rank] / math.sqrt(len(segments)))
+        last = self.mean[-1]
+        rows = slice(target * J * D, (target + 1) * J * D)
+        self.spans[target] = span.view(J, D, Z).to(self.spans)
+        last.weight[rows] = 0.0
+        last.bias[rows] = mean.to(last.bias)
+        self.type_logits[target] = self.type_logits[source]
+        if self.log_amplitude_scale is not None:
+            self.log_amplitude_scale[target] = self.log_amplitude_scale[source]
+        self.refills[target] += 1
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
         state_dict.setdefault(prefix + "refills", torch.zeros_like(self.refills))  # checkpoints from before it

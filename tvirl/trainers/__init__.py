@@ -8,7 +8,8 @@ from tvirl.trainers.distributed import (
     loss_state_buffers,
     sampling_seed,
 )
-from tvirl.trainers.tvi import NonFiniteLossError, SetCoefficient, TVITrainer, TypeSplitting
+from tvirl.trainers.tvi import NonFiniteLossError, SetCoefficient, TVITrainer
+from tvirl.trainers.type_moves import TypeMerging, TypeSplitting
 
 __all__ = ["DistributedTVITrainer", "NonFiniteLossError", "RankFailureError", "SetCoefficient", "TVITrainer",
-           "TypeSplitting", "World", "init_world", "loss_state_buffers", "sampling_seed"]
+           "TypeMerging", "TypeSplitting", "World", "init_world", "loss_state_buffers", "sampling_seed"]

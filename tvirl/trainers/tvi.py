@@ -49,60 +49,6 @@ class SetCoefficient:
         setattr(self.target, self.name, self.schedule(epoch))
 
 
-class TypeSplitting:
-    """A schedule hook against dead primitive types: from joint epoch ``first`` until ``last``
-    (exclusive), every type whose share of the options has fallen below ``threshold`` / K takes half
-    of the heaviest type (:meth:`~tvirl.modules.PrimitiveMixture.split_type`: the two divide its span's
-    directions), the heaviest recomputed after each split. A mixture fitted by gradient otherwise keeps
-    one broad type for several skills (the gripper moves, ``hold`` and ``sweep`` on the synthetic
-    benchmark) while the rest die (docs/method.md).
-
-    Each type is refilled at most ``max_refills`` times (the decoder's ``refills`` count, kept in its
-    checkpoint): a half that dies again says its source holds one skill, and refilling it every epoch
-    would halve the source's prior every epoch.
-
-    The share is ``usage()`` (per type, e.g. MAP option counts from
-    :meth:`~tvirl.modules.SegmentalPosterior.type_counts` on a fixed probe of the training data), or
-    the prior softmax(type_logits) without it. The prior lags the usage: a type no option has drawn
-    for epochs can keep a prior of 0.02–0.03 at K = 8, at the old threshold's edge (docs/method.md).
-    The perturbation is drawn from a generator seeded by the epoch and the type, and the probe is
-    the same on every rank, so data-parallel ranks make the same splits. ``optimizer`` (set by whoever
-    builds the trainer) lets the new half take the source's Adam moments."""
-
-    def __init__(self, decoder, first: int, last: int, threshold: float = 0.25, noise: float = 0.1,
-                 usage: Callable[[], torch.Tensor] | None = None, max_refills: int = 1) -> None:
-        self.decoder, self.first, self.last = decoder, int(first), int(last)
-        self.threshold, self.noise, self.usage = float(threshold), float(noise), usage
-        self.max_refills = int(max_refills)
-        self.optimizer: torch.optim.Optimizer | None = None
-        self.splits: list[tuple[int, int, int]] = []  # (epoch, source, target), for the logs
-
-    def shares(self) -> torch.Tensor:
-        """Each type's share of the options ``[K]`` (the usage, or the prior)."""
-        if self.usage is None:
-            return torch.softmax(self.decoder.type_logits.detach(), 0).cpu()
-        counts = self.usage().detach().cpu().double()
-        return counts / counts.sum().clamp_min(1.0)
-
-    def __call__(self, epoch: int) -> None:
-        if not self.first <= epoch < self.last:
-            return
-        share = self.shares()
-        dead = (share < self.threshold / share.numel()) & (self.decoder.refills.cpu() < self.max_refills)
-        for target in dead.nonzero().flatten().tolist():
-            source = int(share.argmax())
-            generator = torch.Generator().manual_seed(epoch * share.numel() + target)
-            self.decoder.split_type(source, target, self.noise, generator, self.optimizer)
-            self.splits.append((epoch, source, target))
-            gauge = "prior" if self.usage is None else "share of the options"
-            tqdm.write(f"type splitting: epoch {epoch}, type {target} ({gauge} {float(share[target]):.3f}) "
-                       f"takes half of type {source}")  # above the progress bar, not through it
-            if self.usage is None:
-                share = self.shares()
-            else:  # the halves share the source's options until the next probe
-                share[source] = share[target] = share[source] / 2
-
-
 class TVITrainer:
     """Runs ``pretrain_epochs`` of ``pretrain_loss`` then ``joint_epochs`` of ``joint_loss``.
 
