@@ -408,3 +408,82 @@ def test_type_splitting_on_the_options_share_refills_each_dead_type_once_and_kee
     assert fresh.refills.tolist() == [0, 0, 0, 0]
     fresh.load_state_dict(state)
     assert fresh.refills.tolist() == [0, 0, 1, 1]
+
+
+def _two_cycle_skills(batch: int = 24, skills: int = 4, length: int = 10) -> TensorDict:
+    """Trajectories of skills that each move dim 0 through two cycles of a sine (random amplitude)."""
+    torch.manual_seed(3)
+    j = torch.arange(length + 1) / length
+    paths = []
+    for _ in range(batch):
+        amplitude = (torch.rand(skills) + 0.5) * torch.where(torch.rand(skills) < 0.5, -1.0, 1.0)
+        dim0 = torch.cat([amplitude[k] * torch.sin(4 * math.pi * j[1:]) for k in range(skills)])
+        paths.append(torch.stack([torch.cat([torch.zeros(1), dim0]), torch.zeros(skills * length + 1)], -1))
+    obs = torch.stack(paths).double()
+    T = skills * length
+    return TensorDict({"observation": obs[:, :-1], "action": obs[:, 1:] - obs[:, :-1],
+                       ("collector", "mask"): torch.ones(batch, T, dtype=torch.bool)}, [batch, T])
+
+
+def _halves_posterior(td: TensorDict):
+    """A posterior whose only live type (0) is fitted to the skills' one-cycle halves."""
+    config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, 12), segment_model="primitives", num_primitives=3,
+                            primitive_dim=2, basis_degree=4, basis_harmonics=2, hidden_size=8,
+                            action_rms=float(td.get("action").std()))
+    posterior, _, _ = make_tvi_modules(config)
+    posterior = posterior.double()
+    decoder = posterior.decoder
+    halves = [td.get("action")[n, i : i + 5] for n in range(td.shape[0]) for i in range(0, td.shape[1], 5)]
+    with torch.no_grad():
+        decoder.fit_type(0, halves, source=0)
+        decoder.type_logits.copy_(torch.tensor([0.0, -30.0, -30.0]))
+        decoder.log_scale.fill_(math.log(0.01 * config.action_rms))
+    decoder.refills.zero_()
+    return posterior
+
+
+def test_fit_type_makes_a_type_the_gaussian_of_its_segments():
+    td = _two_cycle_skills()
+    posterior = _halves_posterior(td)
+    decoder = posterior.decoder
+    found = posterior(td.copy())
+    starts = found.get(posterior.option_b_key)
+    assert starts[:, ::5].all() and starts.sum() == starts[:, ::5].numel()  # every half is an option of type 0
+    assert bool((found.get(("option", "type"))[starts] == 0).all())
+    # its mean path is the halves' mean weights (0: the amplitudes' signs are balanced), its span their spread
+    weights = decoder.mean[-1].bias.detach().view(3, decoder.num_basis, 2)[0]
+    assert float(weights.abs().max()) < 0.2 * float(decoder.spans.detach()[0].abs().max())
+    decoder.fit_type(2, [td.get("action")[n, :10] for n in range(4)], source=0)
+    assert decoder.refills.tolist() == [0, 0, 1]  # a fitted type counts as refilled
+    with pytest.raises(ValueError, match="outside the option lengths"):
+        decoder.fit_type(1, [td.get("action")[0, :20]], source=0)
+
+
+def test_a_merge_move_joins_options_cut_in_two_and_is_undone_where_log_z_falls():
+    from tvirl.trainers import TypeMerging
+
+    td = _two_cycle_skills()
+    posterior = _halves_posterior(td)
+    hook = TypeMerging(posterior, [td], first=0, last=2)
+    hook(0)
+    (epoch, source, target, before, after, kept), = hook.moves
+    assert (epoch, source, kept) == (0, 0, True) and target in (1, 2) and after > before + 100
+    found = posterior(td.copy())
+    starts = found.get(posterior.option_b_key)
+    assert starts[:, ::10].all() and starts.sum() == starts[:, ::10].numel()  # each skill is one option now
+    assert bool((found.get(("option", "type"))[starts] == target).all())
+    hook(2)  # after its epochs: nothing
+    assert len(hook.moves) == 1
+    # a move that lowers the probe's log Z is undone: the decoder is as it was
+    posterior = _halves_posterior(td)
+    saved = {k: v.clone() for k, v in posterior.decoder.state_dict().items()}
+
+    def ruinous_fit(target, segments, source):
+        with torch.no_grad():
+            posterior.decoder.type_logits[target] = 30.0  # a type that claims every option, drawing nothing well
+    posterior.decoder.fit_type = ruinous_fit
+    hook = TypeMerging(posterior, [td], first=0, last=2)
+    hook(0)
+    assert hook.moves[0][5] is False and hook.moves[0][4] < hook.moves[0][3]
+    for key, value in posterior.decoder.state_dict().items():
+        torch.testing.assert_close(value, saved[key])

@@ -149,6 +149,23 @@ def test_type_splitting_hook_is_on_by_default_over_its_epochs_with_the_trainer_s
             tiny_trainer(tmp_path / "bad", f"loss.type_splitting={bad}")
 
 
+def test_type_merging_hook_runs_over_its_epochs_on_the_probe_with_the_trainer_s_optimizer(
+        data_root: Path, tmp_path: Path) -> None:
+    from tvirl.trainers import TypeMerging
+
+    trainer, _ = tiny_trainer(tmp_path / "merge", "train.joint_epochs=10", "loss.type_merging=[0.6,1.0]")
+    (hook,) = [h for h in trainer.schedules if isinstance(h, TypeMerging)]
+    assert (hook.first, hook.last) == (6, 10) and hook.optimizer is trainer.optimizer
+    assert hook.posterior is trainer.joint_loss.posterior and sum(b.shape[0] for b in hook.probe) > 0
+    log_z, counts, pairs = hook._evaluate()
+    assert math.isfinite(log_z) and counts.shape == (hook.posterior.decoder.num_primitives,) and counts.sum() > 0
+    for segments in pairs.values():  # joined pairs fit an option
+        assert all(hook.posterior.min_length <= len(seg) <= hook.posterior.max_length for seg in segments)
+    for bad in ("[0.9,0.3]", "[0.5]"):
+        with pytest.raises(ValueError, match=r"loss.type_merging must be \[from, until\]"):
+            tiny_trainer(tmp_path / "bad", f"loss.type_merging={bad}")
+
+
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:
     trainer, _ = tiny_trainer(tmp_path / "nan", "preset=paper", "train.joint_epochs=2")
     trainer.pretrain_epochs, trainer.joint_epochs = 1, 0
