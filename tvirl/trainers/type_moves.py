@@ -78,12 +78,14 @@ class TypeMerging:
     options it already draws, so a motion that every type cuts in two (a two-cycle oscillation, at
     −10⁵ nats as one option) is never drawn whole without it (docs/method.md).
 
-    At most one move per epoch. ``optimizer`` (set by whoever builds the trainer) gives an accepted
-    type the source type's Adam moments."""
+    At most one move is kept per epoch; the types with most pairs are tried first, ``max_tries`` of
+    them at most. ``optimizer`` (set by whoever builds the trainer) gives an accepted type the
+    source type's Adam moments."""
 
     def __init__(self, posterior, probe: Sequence[TensorDictBase], first: int, last: int,
-                 threshold: float = 0.25, max_refills: int = 1) -> None:
+                 threshold: float = 0.25, max_refills: int = 1, max_tries: int = 3) -> None:
         self.posterior, self.probe = posterior, list(probe)
+        self.max_tries = int(max_tries)
         self.first, self.last = int(first), int(last)
         self.threshold, self.max_refills = float(threshold), int(max_refills)
         self.optimizer: torch.optim.Optimizer | None = None
@@ -127,18 +129,21 @@ class TypeMerging:
         dead = (share < self.threshold / share.numel()) & (decoder.refills.cpu() < self.max_refills)
         if not dead.any() or not pairs:
             return
-        source = max(pairs, key=lambda kind: len(pairs[kind]))
-        if len(pairs[source]) <= decoder.parameter_dim:  # too few to fit a span of that rank
-            return
         target = int(torch.where(dead, share, 2.0).argmin())
+        # the types with most pairs first, enough of them to fit a span of the parameters' rank
+        sources = [kind for kind in sorted(pairs, key=lambda kind: -len(pairs[kind]))
+                   if len(pairs[kind]) > decoder.parameter_dim][: self.max_tries]
         saved = {name: value.clone() for name, value in decoder.state_dict().items()}
-        decoder.fit_type(target, pairs[source], source)
-        after, _, _ = self._evaluate()
-        kept = after > before
-        if kept:
-            decoder.copy_moments(source, target, self.optimizer)
-        else:
-            decoder.load_state_dict(saved)
-        self.moves.append((epoch, source, target, before, after, kept))
-        tqdm.write(f"type merging: epoch {epoch}, {len(pairs[source])} pairs of type {source} options joined into "
-                   f"type {target}: probe log Z {before:.1f} -> {after:.1f}, {'kept' if kept else 'undone'}")
+        for source in sources:
+            decoder.fit_type(target, pairs[source], source)
+            after, _, _ = self._evaluate()
+            kept = after > before
+            if kept:
+                decoder.copy_moments(source, target, self.optimizer)
+            else:
+                decoder.load_state_dict(saved)
+            self.moves.append((epoch, source, target, before, after, kept))
+            tqdm.write(f"type merging: epoch {epoch}, {len(pairs[source])} pairs of type {source} options joined into "
+                       f"type {target}: probe log Z {before:.1f} -> {after:.1f}, {'kept' if kept else 'undone'}")
+            if kept:
+                return
