@@ -155,7 +155,10 @@ def test_type_merging_hook_runs_over_its_epochs_on_the_probe_with_the_trainer_s_
 
     trainer, _ = tiny_trainer(tmp_path / "merge", "train.joint_epochs=10", "loss.type_merging=[0.6,1.0]")
     (hook,) = [h for h in trainer.schedules if isinstance(h, TypeMerging)]
-    assert (hook.first, hook.last) == (6, 10) and hook.optimizer is trainer.optimizer
+    assert (hook.first, hook.last, hook.stride) == (6, 10, 1) and hook.optimizer is trainer.optimizer
+    long = [h for h in tiny_trainer(tmp_path / "long", "train.joint_epochs=300", "loss.type_merging=[0.6,1.0]")[0].schedules
+            if isinstance(h, TypeMerging)][0]
+    assert (long.first, long.last, long.stride) == (180, 300, 12)  # about 10 probes over a long window
     assert hook.posterior is trainer.joint_loss.posterior and sum(b.shape[0] for b in hook.probe) > 0
     log_z, counts, pairs = hook._evaluate()
     assert math.isfinite(log_z) and counts.shape == (hook.posterior.decoder.num_primitives,) and counts.sum() > 0

@@ -78,15 +78,17 @@ class TypeMerging:
     options it already draws, so a motion that every type cuts in two (a two-cycle oscillation, at
     −10⁵ nats as one option) is never drawn whole without it (docs/method.md).
 
-    At most one move is kept per epoch; the types with most pairs are tried first, ``max_tries`` of
-    them at most. ``optimizer`` (set by whoever builds the trainer) gives an accepted type the
+    It runs about ``calls`` times over its window (every epoch of a short one; on a small dataset,
+    with hundreds of epochs, every few), and keeps one move per call at most; the types with most
+    pairs are tried first, ``max_tries`` of them at most. ``optimizer`` (set by whoever builds the trainer) gives an accepted type the
     source type's Adam moments."""
 
     def __init__(self, posterior, probe: Sequence[TensorDictBase], first: int, last: int,
-                 threshold: float = 0.25, max_refills: int = 1, max_tries: int = 3) -> None:
+                 threshold: float = 0.25, max_refills: int = 1, max_tries: int = 3, calls: int = 10) -> None:
         self.posterior, self.probe = posterior, list(probe)
         self.max_tries = int(max_tries)
         self.first, self.last = int(first), int(last)
+        self.stride = max(1, round((self.last - self.first) / max(int(calls), 1)))  # ~``calls`` probes per window
         self.threshold, self.max_refills = float(threshold), int(max_refills)
         self.optimizer: torch.optim.Optimizer | None = None
         self.moves: list[tuple[int, int, int, float, float, bool]] = []  # (epoch, source, target, log Z before, after, kept)
@@ -121,7 +123,7 @@ class TypeMerging:
         return log_z, counts, pairs
 
     def __call__(self, epoch: int) -> None:
-        if not self.first <= epoch < self.last:
+        if not self.first <= epoch < self.last or (epoch - self.first) % self.stride:
             return
         decoder = self.posterior.decoder
         before, counts, pairs = self._evaluate()
