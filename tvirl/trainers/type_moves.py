@@ -74,7 +74,10 @@ class TypeMerging:
     type with most such pairs gives its joined segments to a dead type (share of the options below
     ``threshold`` / K, refilled fewer than ``max_refills`` times), which
     :meth:`~tvirl.modules.PrimitiveMixture.fit_type` makes their Gaussian. The move is kept only if
-    the probe's log Z rises; otherwise the decoder is restored. A type learns its span only from the
+    the probe's log Z rises and q's MAP options then draw the new type (its share at least the dead
+    rule's); otherwise the decoder is restored. (Log Z alone also rises for a type that only adds
+    a little mass to segmentations q does not choose, and the same pairs would then take every dead
+    type in turn.) A type learns its span only from the
     options it already draws, so a motion that every type cuts in two (a two-cycle oscillation, at
     −10⁵ nats as one option) is never drawn whole without it (docs/method.md).
 
@@ -138,8 +141,9 @@ class TypeMerging:
         saved = {name: value.clone() for name, value in decoder.state_dict().items()}
         for source in sources:
             decoder.fit_type(target, pairs[source], source)
-            after, _, _ = self._evaluate()
-            kept = after > before
+            after, drawn, _ = self._evaluate()
+            # kept if the data's likelihood rises and q's segmentation uses the new type (alive by the dead rule)
+            kept = after > before and float(drawn[target]) >= self.threshold / drawn.numel() * float(drawn.sum())
             if kept:
                 decoder.copy_moments(source, target, self.optimizer)
             else:
