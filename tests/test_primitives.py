@@ -425,11 +425,11 @@ def _two_cycle_skills(batch: int = 24, skills: int = 4, length: int = 10) -> Ten
                        ("collector", "mask"): torch.ones(batch, T, dtype=torch.bool)}, [batch, T])
 
 
-def _halves_posterior(td: TensorDict, harmonic_types: str = "all"):
+def _halves_posterior(td: TensorDict):
     """A posterior whose only live type (0) is fitted to the skills' one-cycle halves."""
     config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, 12), segment_model="primitives", num_primitives=3,
-                            primitive_dim=2, basis_degree=4, basis_harmonics=2, harmonic_types=harmonic_types,
-                            hidden_size=8, action_rms=float(td.get("action").std()))
+                            primitive_dim=2, basis_degree=4, basis_harmonics=2, hidden_size=8,
+                            action_rms=float(td.get("action").std()))
     posterior, _, _ = make_tvi_modules(config)
     posterior = posterior.double()
     decoder = posterior.decoder
@@ -459,21 +459,15 @@ def test_fit_type_makes_a_type_the_gaussian_of_its_segments():
         decoder.fit_type(1, [td.get("action")[0, :20]], source=0)
 
 
-@pytest.mark.parametrize("harmonic_types", ["all", "moves"])
-def test_a_merge_move_joins_options_cut_in_two_and_is_undone_where_log_z_falls(harmonic_types):
-    """With ``harmonic_types="moves"`` the types draw the Legendre paths alone until the move gives its
-    new type every path (a two-cycle oscillation needs the periodic ones at degree 4)."""
+def test_a_merge_move_joins_options_cut_in_two_and_is_undone_where_log_z_falls():
     from tvirl.trainers import TypeMerging
 
     td = _two_cycle_skills()
-    posterior = _halves_posterior(td, harmonic_types)
-    legendre = [1.0] * 4 + [0.0] * 4
-    assert posterior.decoder.paths.tolist()[1:] == ([legendre] * 2 if harmonic_types == "moves" else [[1.0] * 8] * 2)
+    posterior = _halves_posterior(td)
     hook = TypeMerging(posterior, [td], first=0, last=2)
     hook(0)
     (epoch, source, target, before, after, kept), = hook.moves
     assert (epoch, source, kept) == (0, 0, True) and target in (1, 2) and after > before + 100
-    assert posterior.decoder.paths[target].tolist() == [1.0] * 8
     found = posterior(td.copy())
     starts = found.get(posterior.option_b_key)
     assert starts[:, ::10].all() and starts.sum() == starts[:, ::10].numel()  # each skill is one option now
@@ -493,22 +487,3 @@ def test_a_merge_move_joins_options_cut_in_two_and_is_undone_where_log_z_falls(h
     assert hook.moves[0][5] is False and hook.moves[0][4] < hook.moves[0][3]
     for key, value in posterior.decoder.state_dict().items():
         torch.testing.assert_close(value, saved[key])
-
-
-def test_types_without_the_periodic_paths_ignore_their_weights_there():
-    """With ``harmonic_types="moves"`` a type's weights on the periodic paths do not enter its
-    evidence or its playback until it draws them."""
-    mix = make_mixture(9, harmonics=2, harmonic_types="moves")
-    action, start, parts, _, _ = random_evidence(mix)
-    code = mix.codes(parts, torch.full((2, 9, 1), 2))[0, 1, 0]
-    plan = mix(code, start[0, 1])
-    with torch.no_grad():
-        mix.spans[:, mix.degree :] += 5.0  # the periodic rows of every span and of c(s)'s last layer
-        mix.mean[-1].bias.view(3, mix.num_basis, 3)[:, mix.degree :] -= 3.0
-    again = mix.segment_evidence(windows_of(action, mix.horizon), start)
-    torch.testing.assert_close(again["evidence"], parts["evidence"])
-    torch.testing.assert_close(mix(code, start[0, 1]), plan)
-    with torch.no_grad():
-        mix.paths[0] = 1.0  # once type 0 draws every path, they count
-    assert not torch.allclose(mix.segment_evidence(windows_of(action, mix.horizon), start)["evidence"],
-                              parts["evidence"])

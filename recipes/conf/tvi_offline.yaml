@@ -28,8 +28,6 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
   primitive_dim: null        # primitives: each type's parameter dims (default: the action dims)
   basis_degree: null         # pi: Legendre polynomials in the option's phase per action dim (default 6)
   basis_harmonics: null      # primitives: periodic paths per action dim, 1..m cycles per option (default 0)
-  harmonic_types: null       # primitives with harmonics: all (default) types draw them, or moves: none until a merge move
-                             # (loss.type_merging) gives a new type every path where the probe's log Z rises
   option_code: null          # primitives: eta's target per option, type (one-hot type | parameters | length, default)
                              # or path (the path's basis weights | length: one target per motion, whatever its type)
   amplitude_scale: null      # primitives: each option scales its type's mean motion by alpha ~ N(1, tau^2), summed out

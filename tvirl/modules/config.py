@@ -71,9 +71,6 @@ class TVIModelConfig:
         basis_harmonics: with ``primitives``, periodic paths per action dim besides the Legendre
             ones (m = 1 … basis_harmonics cycles per option, :func:`~tvirl.modules.primitives.harmonic_values`):
             rhythmic motions that degree 6 cannot draw (0: none).
-        harmonic_types: with ``basis_harmonics``, which types draw the periodic paths: ``all``, or
-            ``moves`` (each type the Legendre ones alone until a merge move, tested on the probe's
-            log Z, gives a new type every path: the recipe's ``loss.type_merging``).
         option_code: with ``primitives``, what each MAP option's code (η's target) holds, one of
             :data:`OPTION_CODES`: ``type`` (one-hot type, parameters, length) or
             ``path`` (the path's basis weights and length: one target per motion, whichever type drew it).
@@ -114,7 +111,6 @@ class TVIModelConfig:
     action_units: str = "shared"
     basis_degree: int | None = None
     basis_harmonics: int = 0
-    harmonic_types: str = "all"
     option_code: str = "type"
     amplitude_scale: float = 0.0
     fit_features: bool = False
@@ -159,8 +155,6 @@ class TVIModelConfig:
         if self.basis_harmonics and self.segment_model != "primitives":
             raise ValueError(f"TVIModelConfig.basis_harmonics={self.basis_harmonics} needs segment_model=primitives "
                              f"(the {self.segment_model} decoder has Legendre paths only)")
-        if self.harmonic_types not in ("all", "moves"):
-            raise ValueError(f"TVIModelConfig.harmonic_types must be 'all' or 'moves', got {self.harmonic_types!r}")
         if self.option_code not in OPTION_CODES:
             raise ValueError(f"TVIModelConfig.option_code must be one of {list(OPTION_CODES)}, got {self.option_code!r}")
         if self.option_code != "type" and self.segment_model != "primitives":

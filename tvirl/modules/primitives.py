@@ -123,9 +123,6 @@ class PrimitiveMixture(nn.Module):
         degree: Legendre polynomials per action dim.
         harmonics: periodic paths per action dim (m = 1 … harmonics cycles per option, a sine and a
             cosine each): an oscillation of two cycles needs degree ≥ 8 without them.
-        harmonic_types: ``all``: every type draws the periodic paths; ``moves``: each type draws the
-            Legendre paths alone until a merge move (:meth:`fit_type`) gives a new type every path,
-            so the periodic paths enter the model only where the probe's log Z says the data needs them.
         hidden_size: the width of the start-state MLP c(s).
         init_scale: σ's initial value (the data's action RMS); ``floor``: σ's lower bound.
         action_unit: each action dim's unit (default all 1): the evidence is that of a / unit, with
@@ -149,7 +146,6 @@ class PrimitiveMixture(nn.Module):
         parameter_dim: int | None = None,
         degree: int = 6,
         harmonics: int = 0,
-        harmonic_types: str = "all",
         hidden_size: int = 64,
         init_scale: float = 0.1,
         floor: float = 1e-3,
@@ -180,12 +176,6 @@ class PrimitiveMixture(nn.Module):
         self.log_amplitude_scale = (nn.Parameter(torch.full((K,), math.log(amplitude_scale)))
                                     if amplitude_scale > 0 else None)
         self.register_buffer("basis", phase_basis(min_length, max_length, self.degree, self.harmonics))
-        if harmonic_types not in ("all", "moves"):
-            raise ValueError(f"PrimitiveMixture: harmonic_types must be 'all' or 'moves', got {harmonic_types!r}")
-        # which basis functions each type draws [K, num_basis] (1: drawn); kept in checkpoints
-        legendre_only = harmonic_types == "moves" and self.harmonics > 0
-        self.register_buffer("paths", (torch.arange(self.num_basis) < self.degree).float().expand(K, -1).clone()
-                             if legendre_only else torch.ones(K, self.num_basis))
         self.floor = float(floor)
         self.type_mixing = 0.0  # ε: the share of every option's gradient spread evenly over the types
 
@@ -204,7 +194,6 @@ class PrimitiveMixture(nn.Module):
         J, D = self.num_basis, self.action_dim
         for param, src, dst in self._type_slices(source, target):
             param[dst] = param[src]
-        self.paths[target] = self.paths[source]
         self.copy_moments(source, target, optimizer)
         shared = self.type_logits[source] - math.log(2.0)
         self.type_logits[source] = self.type_logits[target] = shared
@@ -214,22 +203,6 @@ class PrimitiveMixture(nn.Module):
         kick = torch.randn(span.shape, generator=generator).to(span) * noise * span.pow(2).mean().sqrt()
         for k, ranks, sign in ((source, slice(0, None, 2), 1.0), (target, slice(1, None, 2), -1.0)):
             self.spans[k] = ((u[:, ranks] * singular[ranks]) @ vh[ranks] + sign * kick).view_as(self.spans[k])
-
-    def type_spans(self) -> torch.Tensor:
-        """The spans A_k ``[K, num_basis, D, Z]``, each on the paths its type draws."""
-        return self.spans * self.paths[:, :, None, None]
-
-    def _mean_layer(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """c(s)'s last layer (weight ``[K·J·D, H]``, bias), each type's rows on the paths it draws."""
-        last = self.mean[-1]
-        mask = self.paths.repeat_interleave(self.action_dim, 1).flatten()  # [K·J·D], the layer's row order
-        return last.weight * mask.unsqueeze(-1), last.bias * mask
-
-    def type_means(self, start: torch.Tensor) -> torch.Tensor:
-        """c_k(s) ``[..., K, num_basis, D]``."""
-        weight, bias = self._mean_layer()
-        return nn.functional.linear(self.mean[:-1](start), weight, bias).unflatten(
-            -1, (self.num_primitives, self.num_basis, self.action_dim))
 
     def _type_slices(self, source: int, target: int) -> list[tuple[torch.Tensor, object, object]]:
         """(parameter, source index, target index) of every per-type parameter block."""
@@ -259,9 +232,8 @@ class PrimitiveMixture(nn.Module):
         """Make type ``target`` (whose old parameters are dropped) the Gaussian of ``segments`` (a
         list of ``[L, D]`` action tensors, data units, each option-length long): its mean motion c
         is their mean path weights (state-independent), its span A their ``parameter_dim`` principal
-        directions scaled to their spread, its prior type ``source``'s, and it draws every path of the
-        basis (with ``harmonic_types="moves"`` the periodic ones too). The merge move's proposal: a
-        type for the motions q now cuts in two (:class:`~tvirl.trainers.TypeMerging`)."""
+        directions scaled to their spread, its prior type ``source``'s. The merge move's proposal:
+        a type for the motions q now cuts in two (:class:`~tvirl.trainers.TypeMerging`)."""
         J, D, Z = self.num_basis, self.action_dim, self.parameter_dim
         weights = []
         for segment in segments:
@@ -285,12 +257,10 @@ class PrimitiveMixture(nn.Module):
         self.type_logits[target] = self.type_logits[source]
         if self.log_amplitude_scale is not None:
             self.log_amplitude_scale[target] = self.log_amplitude_scale[source]
-        self.paths[target] = 1.0
         self.refills[target] += 1
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
         state_dict.setdefault(prefix + "refills", torch.zeros_like(self.refills))  # checkpoints from before it
-        state_dict.setdefault(prefix + "paths", torch.ones_like(self.paths))  # ... and before per-type paths
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
@@ -352,7 +322,7 @@ class PrimitiveMixture(nn.Module):
         energy, projected, gram = stats["energy"], stats["projected"], stats["gram"]
         nL, BT = energy.shape  # BT: the scored starts
         variance = self.scale.pow(2)
-        spans = self.type_spans()  # A_k [K, J, D, Z]
+        spans = self.spans  # A_k [K, J, D, Z]
         gram_spans = torch.einsum("ljm,kmdz->lkjdz", gram, spans)
         # M per (length, type): tiny, so factorised in float64 for accuracy
         eye = torch.eye(Z, dtype=torch.float64, device=spans.device)
@@ -365,11 +335,11 @@ class PrimitiveMixture(nn.Module):
         # c_k(s) = V_k h(s) + b_k is affine in the MLP's last hidden layer h, so (G W)ᵀ c is
         # ((G W)ᵀ V_k) h + (G W)ᵀ b_k: accumulated per length onto Wᵀ(Ψᵀ a) in the same layout
         hidden = self.mean[:-1](start).view(BT, -1)
-        last_weight, last_bias = self._mean_layer()
+        last = self.mean[-1]
         gram_w = gram_w.flatten(2, 3)  # [nL, K, J·D, Z]
         # (the small factors carry the minus signs: the big products' backward passes stay one product each)
-        minus_hidden = -torch.einsum("lkjy,kjh->lhky", gram_w, last_weight.view(K, J * D, -1)).reshape(nL, -1, K * Z)
-        minus_bias = -torch.einsum("lkjy,kj->lky", gram_w, last_bias.view(K, J * D)).reshape(nL, 1, K * Z)
+        minus_hidden = -torch.einsum("lkjy,kjh->lhky", gram_w, last.weight.view(K, J * D, -1)).reshape(nL, -1, K * Z)
+        minus_bias = -torch.einsum("lkjy,kj->lky", gram_w, last.bias.view(K, J * D)).reshape(nL, 1, K * Z)
         if self.log_amplitude_scale is None:
             whitened = torch.bmm(projected, w).baddbmm_(hidden.expand(nL, BT, -1), minus_hidden)
             whitened = whitened.add_(minus_bias).view(nL, BT, K, Z)
@@ -378,7 +348,7 @@ class PrimitiveMixture(nn.Module):
             minus_mean_w = torch.baddbmm(minus_bias, hidden.expand(nL, BT, -1), minus_hidden).view(nL, BT, K, Z)
             whitened = torch.bmm(projected, w).view(nL, BT, K, Z).add_(minus_mean_w)
             explained, mean_explained, mean_cross = _PairProducts.apply(whitened, minus_mean_w)
-        mean = nn.functional.linear(hidden, last_weight, last_bias).view(BT, K, J * D)  # c_k(s_i)
+        mean = last(hidden).view(BT, K, J * D)  # c_k(s_i)
         cross = torch.einsum("bkj,lbj->lbk", mean, projected)
         outer = torch.bmm(mean.view(BT * K, J, D), mean.view(BT * K, J, D).transpose(1, 2))
         quadratic = (outer.view(BT * K, J * J) @ gram.view(nL, J * J).T).view(BT, K, nL).permute(2, 0, 1)
@@ -455,7 +425,7 @@ class PrimitiveMixture(nn.Module):
             mean = parts["mean"].view(scored * K, -1)[(at * K + best).flatten()].view(*index.shape, -1)
             if amplitude is not None:
                 mean = mean * amplitude
-            spans = self.type_spans().flatten(1, 2)[best]  # [B, T, n, num_basis · D, Z]
+            spans = self.spans.flatten(1, 2)[best]  # [B, T, n, num_basis · D, Z]
             return torch.cat([mean + torch.einsum("...jz,...z->...j", spans, parameters), fraction], -1)
         entries = [nn.functional.one_hot(best, K).to(parameters.dtype), parameters]
         return torch.cat(entries + ([amplitude] if amplitude is not None else []) + [fraction], -1)
@@ -475,10 +445,10 @@ class PrimitiveMixture(nn.Module):
         else:
             kind = code[..., :K].argmax(-1)
             parameters = code[..., K : K + Z]
-            means = self.type_means(start)
+            means = self.mean(start).unflatten(-1, (K, J, D))
             means = means.gather(-3, kind[..., None, None, None].expand(*kind.shape, 1, J, D)).squeeze(-3)
             if self.log_amplitude_scale is not None:
                 means = means * code[..., K + Z, None, None]
-            weights = means + torch.einsum("...jdz,...z->...jd", self.type_spans()[kind], parameters)
+            weights = means + torch.einsum("...jdz,...z->...jd", self.spans[kind], parameters)
         basis = self.basis[self.planned_length(code) - self.min_length]  # [..., horizon, num_basis]
         return torch.einsum("...kj,...jd->...kd", basis, weights) * self.unit

@@ -454,8 +454,7 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
         encoder = None
         decoder = PrimitiveMixture(c.state_dim, c.action_dim, min_length=lengths.min, max_length=lengths.max,
                                    num_primitives=c.num_primitives, parameter_dim=c.primitive_dim,
-                                   degree=c.degree, harmonics=c.basis_harmonics, harmonic_types=c.harmonic_types,
-                                   hidden_size=c.hidden_size,
+                                   degree=c.degree, harmonics=c.basis_harmonics, hidden_size=c.hidden_size,
                                    init_scale=c.action_rms, floor=1e-3 * c.action_rms, action_unit=c.action_unit(),
                                    code=c.option_code, amplitude_scale=c.amplitude_scale)
         code_dim = decoder.code_dim
