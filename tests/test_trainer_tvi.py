@@ -114,7 +114,8 @@ def test_exact_annealing_hooks_lower_the_temperature_to_one(data_root: Path, tmp
     trainer.fit()
     assert seen == [5.0, 3.0, 1.0, 1.0]
     plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1", "loss.type_mixing=0",  # primitives mix types too
-                            "loss.length_start=null", "loss.type_splitting=null")  # grow options, split types
+                            "loss.length_start=null", "loss.type_splitting=null",  # grow options, split types
+                            "loss.type_merging=null")  # and merge them
     assert plain.schedules == [] and plain.joint_loss.temperature == 1.0
 
 
@@ -149,14 +150,14 @@ def test_type_splitting_hook_is_on_by_default_over_its_epochs_with_the_trainer_s
             tiny_trainer(tmp_path / "bad", f"loss.type_splitting={bad}")
 
 
-def test_type_merging_hook_runs_over_its_epochs_on_the_probe_with_the_trainer_s_optimizer(
+def test_type_merging_hook_is_on_by_default_over_its_epochs_on_the_probe_with_the_trainer_s_optimizer(
         data_root: Path, tmp_path: Path) -> None:
     from tvirl.trainers import TypeMerging
 
-    trainer, _ = tiny_trainer(tmp_path / "merge", "train.joint_epochs=10", "loss.type_merging=[0.6,1.0]")
+    trainer, _ = tiny_trainer(tmp_path / "merge", "train.joint_epochs=10")  # on by default over [0.6, 1.0)
     (hook,) = [h for h in trainer.schedules if isinstance(h, TypeMerging)]
     assert (hook.first, hook.last, hook.stride) == (6, 10, 1) and hook.optimizer is trainer.optimizer
-    long = [h for h in tiny_trainer(tmp_path / "long", "train.joint_epochs=300", "loss.type_merging=[0.6,1.0]")[0].schedules
+    long = [h for h in tiny_trainer(tmp_path / "long", "train.joint_epochs=300")[0].schedules
             if isinstance(h, TypeMerging)][0]
     assert (long.first, long.last, long.stride) == (180, 300, 12)  # about 10 probes over a long window
     assert hook.posterior is trainer.joint_loss.posterior and sum(b.shape[0] for b in hook.probe) > 0

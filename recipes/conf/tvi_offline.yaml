@@ -64,10 +64,10 @@ loss:
   type_split_on: prior       # prior: softmax(type_logits) | options: its share of q's MAP options on the first 128
                              # training trajectories (splits more: synthetic better, Lift worse, docs/method.md)
   type_split_noise: 0.1      # the halves' opposite perturbations of their spans, relative to the span's RMS
-  # exact estimator with primitives only: a merge move every epoch in these fractions of the joint epochs - the
-  # type with most pairs of consecutive MAP options on the probe gives their joined segments to a dead type, kept
-  # only if the probe's log Z rises (docs/method.md)
-  type_merging: null         # e.g. [0.6, 0.9]; null: off
+  # exact estimator with primitives only: merge moves over these fractions of the joint epochs (about 10 probes) -
+  # the type with most pairs of consecutive MAP options on the probe gives their joined segments to a dead type,
+  # kept only if the probe's log Z rises and q's options then draw it (docs/method.md)
+  type_merging: [0.6, 1.0]   # null: off
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5
