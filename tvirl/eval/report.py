@@ -10,6 +10,7 @@ METRIC_NOTES: dict[str, str] = {
     "num_trajectories": "held-out trajectories scored",
     "mean_option_length": "steps per option (q's MAP segmentation)",
     "options_per_trajectory": "options per held-out trajectory",
+    "log_z_per_step": "held-out log Z per step: every segmentation and type summed out (higher fits better)",
     "reconstruction_mse": "open-loop MSE of pi's rollout from s_0 with q's z (lower is better)",
     "reconstruction_mse_median": "median over trajectories of the same",
     "high_level_reconstruction_mse": "open-loop MSE when eta also chooses every option",
