@@ -7,10 +7,9 @@ from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from tvirl.modules.semi_markov import log_partition
+from tvirl.modules.semi_markov import log_partition, viterbi
 
 
 class TypeSplitting:
@@ -77,14 +76,13 @@ class TypeMerging:
     the probe's log Z rises and q's MAP options then draw the new type (its share at least the dead
     rule's); otherwise the decoder is restored. (Log Z alone also rises for a type that only adds
     a little mass to segmentations q does not choose, and the same pairs would then take every dead
-    type in turn.) A type learns its span only from the
-    options it already draws, so a motion that every type cuts in two (a two-cycle oscillation, at
-    −10⁵ nats as one option) is never drawn whole without it (docs/method.md).
+    type in turn.) A type learns its span only from the options it already draws, so without the
+    move the motions every type cuts in two stay cut (docs/method.md).
 
     It runs about ``calls`` times over its window (every epoch of a short one; on a small dataset,
     with hundreds of epochs, every few), and keeps one move per call at most; the types with most
-    pairs are tried first, ``max_tries`` of them at most. ``optimizer`` (set by whoever builds the trainer) gives an accepted type the
-    source type's Adam moments."""
+    pairs are tried first, ``max_tries`` of them at most. ``optimizer`` (set by whoever builds the
+    trainer) gives an accepted type the source type's Adam moments."""
 
     def __init__(self, posterior, probe: Sequence[TensorDictBase], first: int, last: int,
                  threshold: float = 0.25, max_refills: int = 1, max_tries: int = 3, calls: int = 10) -> None:
@@ -106,13 +104,15 @@ class TypeMerging:
         training = posterior.training
         posterior.eval()
         try:
-            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            with torch.no_grad():
                 for batch in self.probe:
                     parts = posterior.segment_scores(batch, sample=False)
                     log_z += float(log_partition(parts["score"], parts["rows"], posterior.min_length).sum())
-                    out = posterior(batch.copy())
-                    starts = out.get(posterior.option_b_key).bool().cpu()
-                    kinds, lengths = out.get(("option", "type")).cpu(), out.get(("option", "length")).cpu()
+                    # q's MAP options and their types, from the same scores (what q's forward writes)
+                    starts, lengths = viterbi(parts["score"], parts["rows"], posterior.min_length)
+                    chosen = (lengths - posterior.min_length).clamp_min(0).unsqueeze(-1)
+                    kinds = decoder.types(parts, chosen).squeeze(-1).cpu()
+                    starts, lengths = starts.cpu(), lengths.cpu()
                     actions = batch.get(posterior.action_key)
                     for row in range(starts.shape[0]):
                         at = starts[row].nonzero().flatten().tolist()
