@@ -92,7 +92,8 @@ class TypeMerging:
         self.stride = max(1, round((self.last - self.first) / max(int(calls), 1)))  # ~``calls`` probes per window
         self.threshold, self.max_refills = float(threshold), int(max_refills)
         self.optimizer: torch.optim.Optimizer | None = None
-        self.moves: list[tuple[int, int, int, float, float, bool]] = []  # (epoch, source, target, log Z before, after, kept)
+        # (epoch, source, target, probe log Z before, after, kept), for the logs
+        self.moves: list[tuple[int, int, int, float, float, bool]] = []
 
     def _evaluate(self) -> tuple[float, torch.Tensor, dict[int, list[torch.Tensor]]]:
         """The probe's log Z, its MAP options per type ``[K]`` and, per type, the joined action
