@@ -25,7 +25,7 @@ from torchrl.objectives import SoftUpdate
 
 from tvirl.data.readers.hdf5io import demo_names
 from tvirl.data.sampler import TrajectoryBatcher
-from tvirl.data.storage import DemonstrationDataset, load_dataset
+from tvirl.data.storage import DemonstrationDataset, dataset_name, load_dataset
 from tvirl.envs import ACTION_DIM, TASKS, RobosuiteEnv, get_task
 from tvirl.modules import make_tvi_modules, model_config_from_hydra
 from tvirl.rl import (
@@ -42,8 +42,10 @@ from tvirl.rl import (
     PreviousStateDifference,
     SegmentalActor,
     SequenceDDPGLoss,
+    SkillActor,
     behaviour_clone,
     check_dataset,
+    clone_skill_policy,
     demo_statistics,
     has_expert_actions,
     input_noise_scales,
@@ -147,9 +149,16 @@ class Models:
 
 
 def demo_dataset(cfg: DictConfig, tvi_dataset: DemonstrationDataset | None) -> DemonstrationDataset | None:
-    if cfg.data.path:
-        return load_dataset(OmegaConf.to_container(cfg.data, resolve=True))
-    return tvi_dataset
+    """``data.path``'s demonstrations, else the checkpoint's. With a checkpoint they are normalised
+    with *its* fitted statistics (stored as ``<name>-in-<checkpoint dataset>``): the env's
+    observations are, so every actor's inputs keep one unit."""
+    if not cfg.data.path:
+        return tvi_dataset
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    if tvi_dataset is not None:
+        data["name"] = f"{dataset_name(data)}-in-{tvi_dataset.dataset_id}"
+        data["preprocessing"] = tvi_dataset.metadata["preprocessing"]
+    return load_dataset(data)
 
 
 def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Models:
@@ -186,6 +195,8 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                 raise ValueError("method=hrl_init behaviour-clones a recurrent π with z = 0; the checkpoint's π is the "
                                  "exact estimator's option model (use method=tvi or hrl, or a preset=paper checkpoint)")
             t = cfg.tvi_actor
+            if t.low_level not in ("plan", "skill"):
+                raise ValueError(f"tvi_actor.low_level must be plan or skill, got {t.low_level!r}")
             if t.option_end not in ("auto", "planned", "eta"):
                 raise ValueError(f"tvi_actor.option_end must be auto, planned or eta, got {t.option_end!r}")
             planned = t.option_end == "planned" or (t.option_end == "auto" and hasattr(pi, "planned_length"))
@@ -194,10 +205,18 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             can_goal = cfg.method == "tvi" and tvi is not None and sig.context_dim > 0  # demos' goals: tvi only
             if t.goals is True and not can_goal:
                 raise ValueError("tvi_actor.goals=true needs method=tvi (its checkpoint's q and demos) and a task context")
-            goals = OptionGoals.from_demonstrations(tvi.q, tvi.dataset) if can_goal and t.goals else None
-            actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,
-                                   reanchor=t.reanchor, replan_every=t.replan_every, gripper_latch=t.gripper_latch,
-                                   planned_termination=planned, goals=goals)
+            if t.low_level == "skill":
+                if cfg.method != "tvi" or sig.context_dim <= sig.robot_state_dim:
+                    raise ValueError("tvi_actor.low_level=skill clones π on q's options and reads the object state: "
+                                     f"it needs method=tvi and a task with objects (method={cfg.method}, task "
+                                     f"{sig.task}: {sig.context_dim - sig.robot_state_dim} object-state entries)")
+                actor = SkillActor(eta, pi, joint_map, range(sig.robot_state_dim, sig.context_dim),
+                                   hidden_size=model.hidden_size, num_layers=model.num_layers)
+            else:
+                goals = OptionGoals.from_demonstrations(tvi.q, tvi.dataset) if can_goal and t.goals else None
+                actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,
+                                       reanchor=t.reanchor, replan_every=t.replan_every, gripper_latch=t.gripper_latch,
+                                       planned_termination=planned, goals=goals)
             info["tvi_actor"] = OmegaConf.to_container(t, resolve=True)
         else:
             actor = HierarchicalActor(eta, pi, joint_map)
@@ -223,6 +242,11 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                                  gripper=gripper, targets=targets)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
+    if isinstance(actor, SkillActor) and not cfg.resume:  # π cloned on the demos, q's MAP options as its codes
+        losses = clone_skill_policy(actor, tvi.q, dataset, updates=cfg.bc.updates, batch_size=cfg.bc.batch_size,
+                                    lr=cfg.bc.lr, targets=targets, code_noise=cfg.tvi_actor.code_noise, seed=cfg.seed)
+        info["bc_loss"] = [losses[0], losses[-1]]
+        print(f"behaviour cloning (tvi skill policy): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,
                          hidden=cfg.critic.hidden_size, layers=cfg.critic.num_layers).to(device)
     return Models(DeterministicActor(actor), critic, joint_map, dataset, info)

@@ -27,6 +27,7 @@ from tvirl.rl.loss import SequenceDDPGLoss
 from tvirl.rl.normalization import ARM_DOF, DeltaToCommand, JointSpaceMap
 from tvirl.rl.option_goals import OptionGoals
 from tvirl.rl.segmental_actor import PLAN, OptionTracker, SegmentalActor, tracking_gains
+from tvirl.rl.skill_actor import OPTION_INPUTS, OptionInputs, SkillActor, clone_skill_policy, demo_option_inputs
 from tvirl.rl.transforms import PreviousStateDifference
 from tvirl.rl.tvi_init import (
     EnvSignature,
@@ -38,10 +39,11 @@ from tvirl.rl.tvi_init import (
 
 __all__ = [
     "ARM_DOF", "CollectorWorkerError", "FLAT_DELTA", "PI_DELTA", "DeltaToCommand", "DeterministicActor", "EnvSignature", "Evaluator", "ExpertTargets",
-    "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "OptionGoals", "OptionTracker", "PLAN",
-    "PreviousStateDifference", "SegmentalActor",
+    "FlatActor", "GripperTargets", "HierarchicalActor", "IncompatibleCheckpointError", "JointSpaceMap", "OPTION_INPUTS", "OptionGoals",
+    "OptionInputs", "OptionTracker", "PLAN",
+    "PreviousStateDifference", "SegmentalActor", "SkillActor",
     "SequenceDDPGLoss", "TVIInit",
-    "add_input_noise", "batches", "bc_loss", "behaviour_clone", "check_dataset", "demo_statistics", "has_expert_actions", "input_noise_scales",
+    "add_input_noise", "batches", "bc_loss", "behaviour_clone", "check_dataset", "clone_skill_policy", "demo_option_inputs", "demo_statistics", "has_expert_actions", "input_noise_scales",
     "load_tvi_init", "make_collector", "make_critic", "prepare_demo_batch", "random_windows", "require_ray", "saturated_fraction",
     "tracking_gains",
 ]

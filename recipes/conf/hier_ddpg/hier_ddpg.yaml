@@ -46,6 +46,10 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
   goals: auto                # each option's end moved, closed loop, to where the demos' options end in the task
                              # context (tvirl.rl.OptionGoals: e.g. the gripper relative to the object); auto: on
                              # for method=tvi where the task has a context, false: the plan alone
+  low_level: plan            # plan: pi's option drawn as a joint path and tracked (the above); skill: a recurrent pi of
+                             # (state, object state, eta's option code, its phase) cloned on the demos with q's MAP
+                             # options as codes (tvirl.rl.SkillActor; bc.* settings; closes the loop on the object)
+  code_noise: 0.0            # skill: Gaussian noise on the codes while cloning, in units of their std
 critic:
   hidden_size: 256
   num_layers: 2
