@@ -210,8 +210,9 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                     raise ValueError("tvi_actor.low_level=skill clones π on q's options and reads the object state: "
                                      f"it needs method=tvi and a task with objects (method={cfg.method}, task "
                                      f"{sig.task}: {sig.context_dim - sig.robot_state_dim} object-state entries)")
+                hidden, layers = t.skill_size or (model.hidden_size, model.num_layers)
                 actor = SkillActor(eta, pi, joint_map, range(sig.robot_state_dim, sig.context_dim),
-                                   hidden_size=model.hidden_size, num_layers=model.num_layers)
+                                   hidden_size=int(hidden), num_layers=int(layers))
             else:
                 goals = OptionGoals.from_demonstrations(tvi.q, tvi.dataset) if can_goal and t.goals else None
                 actor = SegmentalActor(eta, pi, joint_map, arm_gain=t.arm_gain, gripper_gain=t.gripper_gain,

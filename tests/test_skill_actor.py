@@ -189,9 +189,13 @@ def test_hier_ddpg_clones_and_fine_tunes_the_skill_policy_on_demos_in_the_checkp
     torch.testing.assert_close(joint_map.obs_scale, init.joint_map.obs_scale)
 
     run_dir = tmp_path / "skill"
-    run(ddpg_config(run_dir, "method=tvi", f"checkpoint={exact_run}", "tvi_actor.low_level=skill", "bc.updates=30"))
+    run(ddpg_config(run_dir, "method=tvi", f"checkpoint={exact_run}", "tvi_actor.low_level=skill", "bc.updates=30",
+                    "tvi_actor.skill_size=[12,1]"))
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["info"]["tvi_actor"]["low_level"] == "skill"
+    state = torch.load(run_dir / "state.pt", weights_only=True)["loss"]
+    widths = {tuple(v.shape) for k, v in state.items() if k.endswith("lstm.weight_hh_l0")}
+    assert (4 * 12, 12) in widths  # π's LSTM at the size asked for, beside η's
     first, last = metrics["info"]["bc_loss"]
     assert last < first
     assert [h["frames"] for h in metrics["history"]] == [0, 40, 80] and metrics["history"][-1]["train/updates"] == 20

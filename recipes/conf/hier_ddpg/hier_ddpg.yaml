@@ -50,6 +50,7 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
                              # (state, object state, eta's option code, its phase) cloned on the demos with q's MAP
                              # options as codes (tvirl.rl.SkillActor; bc.* settings; closes the loop on the object)
   code_noise: 0.0            # skill: Gaussian noise on the codes while cloning, in units of their std
+  skill_size: null           # skill: [hidden, layers] of pi's LSTM; null: the checkpoint's (every method's sizes)
 critic:
   hidden_size: 256
   num_layers: 2
