@@ -10,8 +10,10 @@ then η → π runs seeded evaluation episodes (episode i of a block from seed `
 ending at success or the step limit). Prints, per seed and block, the success rate and the
 phase each episode reached (none: the grip site never within 2 cm of the object; reach; grasp;
 lift; success), as ``benchmarks/bc_diagnosis.py`` does for flat_il. ``--mean-code`` also runs
-each cloned π with every option's code replaced by the mean train code (the phase still follows
-η's options): how much of what π does comes from the skill η chose.
+each cloned π with every option's code replaced by the mean code it was cloned with (the phase
+still follows η's options): how much of what π does comes from the skill η chose. ``--codes``: π
+is cloned with η's own codes at q's MAP starts (teacher-forced: what it reads at run time; the
+default) or with q's.
 """
 
 from __future__ import annotations
@@ -39,10 +41,11 @@ from tvirl.rl.tvi_init import load_tvi_init  # noqa: E402
 from tvirl.data.sampler import TrajectoryBatcher  # noqa: E402
 
 
-def mean_code(actor: SkillActor, posterior, dataset) -> torch.Tensor:
-    """The mean of q's MAP codes over the train demos' options."""
+def mean_code(actor: SkillActor, posterior, dataset, codes: str) -> torch.Tensor:
+    """The mean over the train demos' steps of the codes π was cloned with."""
     batch = next(iter(TrajectoryBatcher(dataset, "train", 1_000_000, None, shuffle=False)))
-    inputs = demo_option_inputs(batch, posterior, actor.option_inputs.decoder, actor.option_inputs.object_dims)
+    inputs = demo_option_inputs(batch, posterior, actor.option_inputs.decoder, actor.option_inputs.object_dims,
+                                actor.high_level if codes == "eta" else None)
     objects = len(actor.option_inputs.object_dims)
     return inputs[batch.get(("collector", "mask"))][:, objects:-1].mean(0)
 
@@ -60,6 +63,8 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, default=None, help="π's LSTM width (default: the checkpoint's)")
     parser.add_argument("--layers", type=int, default=None, help="π's LSTM depth (default: the checkpoint's)")
     parser.add_argument("--code-noise", type=float, default=0.0, help="noise on the codes while cloning (std units)")
+    parser.add_argument("--codes", choices=("eta", "q"), default="eta",
+                        help="π's codes while cloning: η's teacher-forced codes at q's MAP starts, or q's own")
     parser.add_argument("--episodes", type=int, default=50, help="episodes per block")
     parser.add_argument("--eval-seeds", type=int, nargs="+", default=[10_000], help="first seed of each block")
     parser.add_argument("--max-steps", type=int, default=300)
@@ -81,7 +86,7 @@ def main() -> None:
     layers = args.layers or init.model.num_layers
     print(json.dumps({"task": args.task, "checkpoint": str(args.checkpoint), "demos": str(args.demos),
                       "train_demos": len(dataset.split_ids("train")), "labels": "expert" if targets else "realised",
-                      "pi": [hidden, layers]}), flush=True)
+                      "pi": [hidden, layers], "cloned_with_codes": args.codes}), flush=True)
     summary: dict[str, list[float]] = {"eta": []}
     for seed in args.seeds:
         torch.manual_seed(seed)
@@ -89,12 +94,13 @@ def main() -> None:
                            hidden_size=hidden, num_layers=layers)
         start = time.time()
         losses = clone_skill_policy(actor, init.q, dataset, updates=args.updates, batch_size=args.batch_size,
-                                    lr=args.lr, targets=targets, code_noise=args.code_noise, seed=seed)
+                                    lr=args.lr, targets=targets, codes=args.codes, code_noise=args.code_noise,
+                                    seed=seed)
         print(json.dumps({"seed": seed, "bc_loss_first_last50": [round(losses[0], 4), round(float(np.mean(losses[-50:])), 4)],
                           "bc_seconds": round(time.time() - start)}), flush=True)
         codes = {"eta": None}
         if args.mean_code:
-            codes["mean_code"] = mean_code(actor, init.q, dataset)
+            codes["mean_code"] = mean_code(actor, init.q, dataset, args.codes)
         env = make_env(env_kwargs(cfg), init.joint_map, actor.make_tensordict_primer(), base=base)
         for name, fixed in codes.items():
             actor.option_inputs.fixed_code = fixed

@@ -26,11 +26,12 @@ from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import set_recurrent_mode
 
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.modules import HighLevelPolicy
 from tvirl.modules import keys as K
-from tvirl.modules.hierarchical import CarryOptionState
+from tvirl.modules.hierarchical import CarryOptionState, PreviousStepInputs
 from tvirl.modules.options import OptionLengths
 from tvirl.rl.actors import FLAT_DELTA, FlatActor
 from tvirl.rl.bc import ExpertTargets, behaviour_clone
@@ -72,9 +73,12 @@ def skill_inputs(context: torch.Tensor, code: torch.Tensor, phase: torch.Tensor,
     return torch.cat([context.index_select(-1, object_dims.to(context.device)), code.to(context), phase.to(context)], -1)
 
 
-def demo_option_inputs(batch: TensorDictBase, posterior, decoder, object_dims: torch.Tensor) -> torch.Tensor:
-    """:data:`OPTION_INPUTS` ``[B, T, ·]`` of demonstrations: q's MAP options (``posterior`` run in
-    evaluation mode) as z, each step's age in its option for the phase."""
+def demo_option_inputs(batch: TensorDictBase, posterior, decoder, object_dims: torch.Tensor,
+                       high_level: HighLevelPolicy | None = None) -> torch.Tensor:
+    """:data:`OPTION_INPUTS` ``[B, T, ·]`` of demonstrations over q's MAP options (``posterior`` run
+    in evaluation mode), each step's age in its option for the phase. The codes are q's, or with
+    ``high_level`` η's mean code at each MAP start (teacher-forced on q's options: the code η gives
+    in that situation, which is what π reads at run time), held over the option."""
     td = batch.clone(False)
     if posterior.action_key not in td.keys(True):  # q rebuilt for the env reads π's state-difference key
         td.set(posterior.action_key, td.get(K.ACTION))
@@ -87,8 +91,26 @@ def demo_option_inputs(batch: TensorDictBase, posterior, decoder, object_dims: t
         posterior.train(training)
     starts, code = td.get(posterior.option_b_key).bool(), td.get(posterior.option_z_key)
     t = torch.arange(starts.shape[-1], device=starts.device).expand_as(starts)
-    age = t - torch.where(starts, t, 0).cummax(-1).values
-    return skill_inputs(td.get(K.CONTEXT), code, option_phase(age, code, decoder), object_dims)
+    last_start = torch.where(starts, t, 0).cummax(-1).values
+    if high_level is not None:
+        code = teacher_forced_codes(td, high_level).gather(-2, last_start.unsqueeze(-1).expand_as(code))
+    return skill_inputs(td.get(K.CONTEXT), code, option_phase(t - last_start, code, decoder), object_dims)
+
+
+def teacher_forced_codes(demos: TensorDictBase, high_level: HighLevelPolicy) -> torch.Tensor:
+    """η's mean code ``[B, T, z]`` at every step of demos that hold q's options (b, z), η reading
+    them as its previous options (sequence mode, from a zero state)."""
+    eta = high_level
+    td = demos.clone(False)
+    PreviousStepInputs(option_b_key=eta.option_b_key, option_z_key=eta.option_z_key)(td)
+    training = eta.training
+    eta.eval()
+    try:
+        with torch.no_grad(), set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = eta(td.exclude(eta.option_b_key, eta.option_z_key))
+    finally:
+        eta.train(training)
+    return out.get(eta.z_loc_key)
 
 
 class SkillActor(TensorDictSequential):
@@ -147,17 +169,21 @@ class SkillActor(TensorDictSequential):
 
 
 def clone_skill_policy(actor: SkillActor, posterior, dataset, *, updates: int, batch_size: int, lr: float,
-                       targets: ExpertTargets | None, code_noise: float = 0.0, seed: int = 0) -> list[float]:
-    """Behaviour-clone ``actor``'s π on the ``dataset``'s train demos, with q's MAP options as the
-    codes (:func:`demo_option_inputs`): its inputs and targets standardised with the demos'
-    statistics, the loss in target-std units (as flat_il). ``targets``: the expert's commands (DART
-    demos) or ``None`` for the realised state differences; ``code_noise``: Gaussian noise on the
-    codes, in units of their std, at every update (η's codes at run time are not q's). Returns the
-    losses."""
+                       targets: ExpertTargets | None, codes: str = "eta", code_noise: float = 0.0,
+                       seed: int = 0) -> list[float]:
+    """Behaviour-clone ``actor``'s π on the ``dataset``'s train demos over q's MAP options
+    (:func:`demo_option_inputs`; ``codes``: ``eta``, η's teacher-forced codes at their starts, or
+    ``q``, q's own): its inputs and targets standardised with the demos' statistics, the loss in
+    target-std units (as flat_il). ``targets``: the expert's commands (DART demos) or ``None`` for
+    the realised state differences; ``code_noise``: Gaussian noise on the codes, in units of their
+    std, at every update. Returns the losses."""
+    if codes not in ("eta", "q"):
+        raise ValueError(f"clone_skill_policy: codes must be 'eta' or 'q', got {codes!r}")
     low = actor.low_level
     full = next(iter(TrajectoryBatcher(dataset, "train", 1_000_000, None, shuffle=False)))
     full.set(OPTION_INPUTS, demo_option_inputs(full, posterior, actor.option_inputs.decoder,
-                                               actor.option_inputs.object_dims))
+                                               actor.option_inputs.object_dims,
+                                               actor.high_level if codes == "eta" else None))
     mask = full.get(K.MASK)
     label = targets(full) if targets is not None else full.get(K.ACTION)
     observed, inputs = full.get(K.OBSERVATION)[mask], full.get(OPTION_INPUTS)[mask]
