@@ -23,7 +23,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.data import Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
@@ -31,7 +30,7 @@ from torchrl.modules import set_recurrent_mode
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.modules import HighLevelPolicy
 from tvirl.modules import keys as K
-from tvirl.modules.hierarchical import CarryOptionState, PreviousStepInputs
+from tvirl.modules.hierarchical import CarryOptionState, PreviousStepInputs, recurrent_state_specs
 from tvirl.modules.options import OptionLengths
 from tvirl.rl.actors import FLAT_DELTA, FlatActor
 from tvirl.rl.bc import ExpertTargets, behaviour_clone
@@ -157,15 +156,8 @@ class SkillActor(TensorDictSequential):
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """η's and π's LSTM states and the option state, all reset to 0 (a new option at t = 0)."""
-        eta = self.high_level
-        specs = {}
-        for core in (eta.core, self.low_level.core):
-            shape = (core.lstm.num_layers, core.lstm.hidden_size)
-            specs.update({key: Unbounded(shape=shape) for key in core.hidden_keys})
-        specs[eta.prev_z_key] = Unbounded(shape=(eta.z_dim,))
-        specs[eta.prev_b_key] = Unbounded(shape=(), dtype=torch.bool)
-        specs[eta.option_steps_key] = Unbounded(shape=(), dtype=torch.int64)
-        return TensorDictPrimer(specs, expand_specs=True)
+        return TensorDictPrimer(recurrent_state_specs(self.high_level, self.low_level, prev_action=False),
+                                expand_specs=True)
 
 
 def clone_skill_policy(actor: SkillActor, posterior, dataset, *, updates: int, batch_size: int, lr: float,
