@@ -16,6 +16,7 @@ from torchrl.modules import set_recurrent_mode
 from tvirl.data.sampler import TrajectoryBatcher
 from tvirl.envs import RobosuiteEnv
 from tvirl.modules import TVIModelConfig, make_tvi_modules
+from tvirl.modules.hierarchical import PreviousStepInputs
 from tvirl.modules.options import OptionLengths
 from tvirl.rl import FLAT_DELTA, OPTION_INPUTS, JointSpaceMap, SkillActor, clone_skill_policy, demo_option_inputs
 from tvirl.rl import check_dataset, load_tvi_init
@@ -123,6 +124,16 @@ def test_demo_inputs_are_qs_map_options_with_their_age():
     at = starts[0].nonzero().flatten().tolist() + [T]
     for i, j in zip(at, at[1:]):
         torch.testing.assert_close(inputs[0, i:j, -1], (torch.arange(j - i) / lengths[0, i]).clamp_max(1).float())
+    # with η: its mean code at each of q's starts, teacher-forced on q's options, held over the option
+    eta = actor.high_level
+    with_eta = demo_option_inputs(batch, q, actor.option_inputs.decoder, actor.option_inputs.object_dims, eta)
+    forced = td.clone()
+    PreviousStepInputs(option_b_key=eta.option_b_key, option_z_key=eta.option_z_key)(forced)
+    with torch.no_grad(), set_recurrent_mode(True), set_exploration_type(ExplorationType.DETERMINISTIC):
+        loc = eta(forced.exclude(eta.option_b_key, eta.option_z_key)).get(eta.z_loc_key)
+    for i, j in zip(at, at[1:]):
+        torch.testing.assert_close(with_eta[0, i:j, 3:-1], loc[0, i].expand(j - i, -1))
+    assert not torch.allclose(with_eta[..., 3:-1], inputs[..., 3:-1])  # η's codes are not q's
 
 
 def test_recurrent_mode_replays_the_step_by_step_rollout_from_its_stored_state_with_gradients():

@@ -69,6 +69,7 @@ class OptionInputs(TensorDictModuleBase):
 
 def skill_inputs(context: torch.Tensor, code: torch.Tensor, phase: torch.Tensor,
                  object_dims: torch.Tensor) -> torch.Tensor:
+    """[the context's ``object_dims`` | code | phase] along the last dim."""
     return torch.cat([context.index_select(-1, object_dims.to(context.device)), code.to(context), phase.to(context)], -1)
 
 
