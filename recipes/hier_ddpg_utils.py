@@ -272,9 +272,18 @@ def make_loss(cfg: DictConfig, models: Models) -> tuple[SequenceDDPGLoss, SoftUp
     return loss, SoftUpdate(loss, tau=cfg.loss.tau)
 
 
+HIGH_LEVEL_PARAMS = "actor.module.0."  # η: the first module of every hierarchical actor (under DeterministicActor)
+
+
 def make_optimizers(cfg: DictConfig, loss: SequenceDDPGLoss) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer]:
+    """Adam for the actor (without η's weights where ``optim.freeze_high_level``) and the critic."""
     o = cfg.optim
-    actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=o.actor_lr)
+    params = loss.actor_network_params.flatten_keys()
+    if o.get("freeze_high_level", False):
+        if cfg.method not in HIERARCHICAL:
+            raise ValueError(f"optim.freeze_high_level=true needs a hierarchical method, not {cfg.method}")
+        params = params.select(*(k for k in params.keys() if not k.startswith(HIGH_LEVEL_PARAMS)))
+    actor = torch.optim.Adam(params.values(), lr=o.actor_lr)
     critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=o.critic_lr,
                               weight_decay=o.critic_weight_decay)
     return actor, critic

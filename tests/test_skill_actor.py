@@ -207,6 +207,19 @@ def test_hier_ddpg_clones_and_fine_tunes_the_skill_policy_on_demos_in_the_checkp
     state = torch.load(run_dir / "state.pt", weights_only=True)["loss"]
     widths = {tuple(v.shape) for k, v in state.items() if k.endswith("lstm.weight_hh_l0")}
     assert (4 * 12, 12) in widths  # π's LSTM at the size asked for, beside η's
+    eta_head = "actor_network_params.actor.module.0.module.2.module.linear.weight"
+    initial = torch.load(exact_run / "checkpoint.pt", weights_only=True)["modules"]["eta"]["module.2.module.linear.weight"]
+    assert not torch.equal(state[eta_head], initial)  # DDPG moved η's head (π reads its codes) ...
+    frozen_dir = tmp_path / "frozen"
+    run(ddpg_config(frozen_dir, "method=tvi", f"checkpoint={exact_run}", "tvi_actor.low_level=skill", "bc.updates=30",
+                    "optim.freeze_high_level=true"))
+    frozen_state = torch.load(frozen_dir / "state.pt", weights_only=True)
+    assert torch.equal(frozen_state["loss"][eta_head], initial)  # ... unless it is frozen: then Adam steps π alone
+    actor_keys = [k for k in state if k.startswith("actor_network_params.")]
+    of_eta = sum(k.startswith("actor_network_params.actor.module.0.") for k in actor_keys)
+    stepped = lambda saved: len(saved["actor_optim"]["param_groups"][0]["params"])  # noqa: E731
+    assert stepped(torch.load(run_dir / "state.pt", weights_only=True)) == len(actor_keys)
+    assert stepped(frozen_state) == len(actor_keys) - of_eta and 0 < of_eta < len(actor_keys)
     first, last = metrics["info"]["bc_loss"]
     assert last < first
     assert [h["frames"] for h in metrics["history"]] == [0, 40, 80] and metrics["history"][-1]["train/updates"] == 20

@@ -74,6 +74,7 @@ optim:                       # DDPG paper: actor 1e-4, critic 1e-3 with weight d
   critic_weight_decay: 0.0   # (docs/hier_ddpg.md, "Why fine-tuning collapsed")
   updates_per_frame: 1.0     # gradient steps per collected frame
   actor_warmup_updates: 1000 # critic-only updates first, so an initialised actor is not moved by a random critic
+  freeze_high_level: false   # true: DDPG moves pi only; eta (its codes, its termination) stays as initialised
   grad_clip: 10.0
 loss:
   gamma: 0.99
