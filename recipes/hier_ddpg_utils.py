@@ -73,6 +73,8 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"unknown method {cfg.method!r}; expected one of {list(METHODS)}")
     if cfg.env.task not in TASKS:
         raise ValueError(f"unknown task {cfg.env.task!r}; expected one of {sorted(TASKS)}")
+    if cfg.optim.get("freeze_high_level", False) and cfg.method not in HIERARCHICAL:
+        raise ValueError(f"optim.freeze_high_level=true freezes η: it needs a hierarchical method, not {cfg.method}")
     if cfg.method == "tvi" and not cfg.checkpoint:
         raise ValueError("method=tvi needs checkpoint=<TVI run dir or checkpoint.pt>")
     if cfg.method in ("flat_il", "hrl_init") and not (cfg.checkpoint or cfg.data.path):
@@ -243,7 +245,7 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                                  gripper=gripper, targets=targets)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
-    if isinstance(actor, SkillActor) and not cfg.resume:  # π cloned on the demos, q's MAP options as its codes
+    if isinstance(actor, SkillActor) and not cfg.resume:  # π cloned on the demos over q's MAP options
         losses = clone_skill_policy(actor, tvi.q, dataset, updates=cfg.bc.updates, batch_size=cfg.bc.batch_size,
                                     lr=cfg.bc.lr, targets=targets, code_noise=cfg.tvi_actor.code_noise, seed=cfg.seed)
         info["bc_loss"] = [losses[0], losses[-1]]
@@ -279,9 +281,7 @@ def make_optimizers(cfg: DictConfig, loss: SequenceDDPGLoss) -> tuple[torch.opti
     """Adam for the actor (without η's weights where ``optim.freeze_high_level``) and the critic."""
     o = cfg.optim
     params = loss.actor_network_params.flatten_keys()
-    if o.get("freeze_high_level", False):
-        if cfg.method not in HIERARCHICAL:
-            raise ValueError(f"optim.freeze_high_level=true needs a hierarchical method, not {cfg.method}")
+    if o.get("freeze_high_level", False):  # check_config refused it for the flat methods
         params = params.select(*(k for k in params.keys() if not k.startswith(HIGH_LEVEL_PARAMS)))
     actor = torch.optim.Adam(params.values(), lr=o.actor_lr)
     critic = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=o.critic_lr,

@@ -25,7 +25,7 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 from hier_ddpg import run  # noqa: E402
-from hier_ddpg_utils import demo_dataset, env_kwargs, env_signature  # noqa: E402
+from hier_ddpg_utils import check_config, demo_dataset, env_kwargs, env_signature  # noqa: E402
 from lift_runs import ddpg_config, train_lift_tvi  # noqa: E402
 
 STATE, CONTEXT, OBJECTS, LENGTHS = 8, 5, range(2, 5), (3, 6)
@@ -160,6 +160,11 @@ def test_skill_actor_needs_codes_that_plan_their_length():
         SkillActor(eta, pi, joint_map, OBJECTS, hidden_size=8, num_layers=1)
 
 
+def test_freezing_the_high_level_is_refused_for_a_flat_method(tmp_path: Path):
+    with pytest.raises(ValueError, match="freezes η: it needs a hierarchical method, not flat_rl"):
+        check_config(ddpg_config(tmp_path / "flat", "method=flat_rl", "optim.freeze_high_level=true"))
+
+
 # ------------------------------------------------------------------ a tiny exact checkpoint on Lift
 @pytest.fixture(scope="module")
 def exact_run(tmp_path_factory) -> Path:
@@ -178,7 +183,8 @@ def test_cloning_fits_the_demos_commands_with_standardised_inputs(exact_run: Pat
                                 code_noise=0.1)
     assert len(losses) == 150 and sum(losses[-10:]) / 10 < 0.5 * sum(losses[:10]) / 10
     batch = next(iter(TrajectoryBatcher(init.dataset, "train", 100, None, shuffle=False)))
-    inputs = demo_option_inputs(batch, init.q, init.pi, actor.option_inputs.object_dims)[batch.get(("collector", "mask"))]
+    inputs = demo_option_inputs(batch, init.q, init.pi, actor.option_inputs.object_dims,
+                                actor.high_level)[batch.get(("collector", "mask"))]  # η's codes: the default
     standardised = actor.low_level.module[1].module(inputs)  # π's standardisation of what it reads besides s_t
     torch.testing.assert_close(standardised.mean(0), torch.zeros(inputs.shape[-1]), atol=1e-4, rtol=0)
     varied = inputs.std(0) > 1e-5
