@@ -1,7 +1,7 @@
 """Downstream RL benchmark (paper Table 2): tasks × methods × seeds at one env-step budget.
 
     python benchmarks/downstream.py --tasks Lift PickPlaceCan --checkpoint Lift=runs/tvi_lift \\
-        --checkpoint PickPlaceCan=runs/tvi_can --seeds 0 1 2 --frames 50000 --out outputs/downstream \\
+        --checkpoint PickPlaceCan=runs/tvi_can --seeds 0 1 2 --frames 5000 --out outputs/downstream \\
         -- eval.episodes=20
     python benchmarks/downstream.py --methods flat_il --frames 0 --demos Lift=lift.hdf5 \\
         --demos PickPlaceBread=bread.hdf5 ... --out outputs/before_rl -- eval.episodes=50   # before RL only
@@ -141,7 +141,7 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--frames", type=int, default=50_000,
+    parser.add_argument("--frames", type=int, default=5_000,
                         help="env-step budget of every run; 0: before RL only (initialise and evaluate)")
     parser.add_argument("--checkpoint", action="append", default=[], metavar="TASK=PATH",
                         help="TVI run per task (needed by tvi; gives all methods their sizes)")

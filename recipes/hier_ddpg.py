@@ -26,6 +26,7 @@ from tensordict import TensorDict
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from hier_ddpg_utils import (
+    IMITATION_INITIALISED,
     check_config,
     env_factory,
     env_kwargs,
@@ -85,8 +86,10 @@ def run(cfg: DictConfig) -> None:
     demo_buffer = make_demo_buffer(cfg, models, eval_env, device)
     bc_weight = AnnealedWeight(cfg.ddpgfd.bc_weight, cfg.ddpgfd.bc_anneal_updates)
     frames, history, updates_done = 0, [], 0
-    # the imitation weights the actor is anchored to (ddpgfd.anchor_weight), before any RL update
-    anchor = loss.actor_network_params.detach().clone() if cfg.ddpgfd.anchor_weight else None
+    # the imitation weights the actor is anchored to (ddpgfd.anchor_weight), before any RL update; a random
+    # start (flat_rl, hrl, hrl_init's η) is nothing to keep
+    anchored_method = cfg.ddpgfd.anchor_weight and cfg.method in IMITATION_INITIALISED
+    anchor = loss.actor_network_params.detach().clone() if anchored_method else None
     if cfg.resume:
         state = load_checkpoint(state_path, device)
         for key in ("method", "checkpoint"):

@@ -58,6 +58,7 @@ from tvirl.rl.ddpgfd import replay_demonstrations
 
 METHODS = ("tvi", "flat_rl", "flat_il", "hrl", "hrl_init")
 HIERARCHICAL = ("tvi", "hrl", "hrl_init")
+IMITATION_INITIALISED = ("tvi", "flat_il")  # the whole actor starts from the demos: ddpgfd.anchor_weight holds it there
 BC_LABELS = ("auto", "realised", "expert")  # bc.labels: auto = expert where the demos hold the expert's commands
 
 
@@ -197,8 +198,8 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                 raise ValueError("method=hrl_init behaviour-clones a recurrent π with z = 0; the checkpoint's π is the "
                                  "exact estimator's option model (use method=tvi or hrl, or a preset=paper checkpoint)")
             t = cfg.tvi_actor
-            if t.low_level not in ("plan", "skill"):
-                raise ValueError(f"tvi_actor.low_level must be plan or skill, got {t.low_level!r}")
+            if t.low_level not in ("auto", "plan", "skill"):
+                raise ValueError(f"tvi_actor.low_level must be auto, plan or skill, got {t.low_level!r}")
             if t.option_end not in ("auto", "planned", "eta"):
                 raise ValueError(f"tvi_actor.option_end must be auto, planned or eta, got {t.option_end!r}")
             planned = t.option_end == "planned" or (t.option_end == "auto" and hasattr(pi, "planned_length"))
@@ -207,8 +208,9 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             can_goal = cfg.method == "tvi" and tvi is not None and sig.context_dim > 0  # demos' goals: tvi only
             if t.goals is True and not can_goal:
                 raise ValueError("tvi_actor.goals=true needs method=tvi (its checkpoint's q and demos) and a task context")
-            if t.low_level == "skill":
-                if cfg.method != "tvi" or sig.context_dim <= sig.robot_state_dim:
+            can_skill = cfg.method == "tvi" and sig.context_dim > sig.robot_state_dim  # q's options, object state
+            if t.low_level == "skill" or (t.low_level == "auto" and can_skill):
+                if not can_skill:
                     raise ValueError("tvi_actor.low_level=skill clones π on q's options and reads the object state: "
                                      f"it needs method=tvi and a task with objects (method={cfg.method}, task "
                                      f"{sig.task}: {sig.context_dim - sig.robot_state_dim} object-state entries)")
@@ -362,7 +364,8 @@ def make_demo_buffer(cfg: DictConfig, models: Models, env, device: torch.device)
     if not fd.demos:
         return None
     if models.dataset is None:
-        raise ValueError("ddpgfd.demos > 0 needs demonstrations: data.path=<recorder file> or a checkpoint")
+        print("ddpgfd: no demonstrations (no checkpoint, no data.path): plain DDPG")
+        return None
     demos = replay_demonstrations(env, models.actor, demo_commands(models.dataset, fd.demos), cfg.loss.gamma,
                                   first_traj_id=-(10**6))
     size = max(rb.sequence_length, int(round(rb.batch_size * fd.demo_fraction / rb.sequence_length)) * rb.sequence_length)

@@ -216,3 +216,23 @@ def test_ddpgfd_smoke_run_mixes_demos_pretrains_the_critic_and_adds_an_annealed_
         check_config(ddpg_config(run_dir, "method=flat_rl", "ddpgfd.demo_fraction=0"))
     with pytest.raises(ValueError, match="q_alpha"):
         check_config(ddpg_config(run_dir, "method=flat_rl", "ddpgfd.q_alpha=0"))
+
+
+def test_default_fine_tuning_anchors_only_imitation_and_falls_back_to_plain_ddpg_without_demos(
+        tvi_run: Path, tmp_path: Path, capsys):
+    """The defaults' DDPGfD (demos in the replay, critic pretraining, BC 1 -> 0, the anchor) is used where
+    the run has demonstrations; the anchor holds only actors initialised from them; train=paper is off."""
+    plain = tmp_path / "plain"
+    run(ddpg_config(plain, "method=flat_rl"))  # no checkpoint, no data.path: nothing to replay
+    assert "no demonstrations (no checkpoint, no data.path): plain DDPG" in capsys.readouterr().out
+    history = json.loads((plain / "metrics.json").read_text())["history"]
+    assert history[-1]["train/updates"] == 20 and "train/bc_weight" not in history[-1]
+    with_demos = tmp_path / "demos"
+    run(ddpg_config(with_demos, "method=flat_rl", f"checkpoint={tvi_run}"))  # the checkpoint's demos
+    last = json.loads((with_demos / "metrics.json").read_text())["history"][-1]
+    assert last["train/bc_weight"] > 0 and "train/loss_anchor" not in last  # a random start is not anchored
+    cfg = ddpg_config(tmp_path / "x")
+    assert cfg.ddpgfd.anchor_weight > 0 and cfg.ddpgfd.demos > 0 and cfg.tvi_actor.low_level == "auto"
+    paper = ddpg_config(tmp_path / "x", "train=paper")
+    assert (paper.ddpgfd.demos, paper.ddpgfd.bc_weight, paper.ddpgfd.anchor_weight) == (0, 0.0, 0.0)
+    assert (paper.tvi_actor.low_level, paper.model.num_layers, paper.collector.total_frames) == ("plan", 8, 100000)

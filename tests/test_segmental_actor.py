@@ -252,7 +252,7 @@ def test_exact_checkpoint_loads_and_mismatches_are_refused_before_anything_runs(
 
 def test_hier_ddpg_evaluates_and_fine_tunes_the_exact_hierarchy(exact_run: Path, tmp_path: Path):
     run_dir = tmp_path / "tvi_exact"
-    run(ddpg_config(run_dir, "method=tvi", f"checkpoint={exact_run}"))
+    run(ddpg_config(run_dir, "method=tvi", f"checkpoint={exact_run}", "tvi_actor.low_level=plan"))
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["info"]["tvi_actor"]["arm_gain"] == 1.0
     assert [h["frames"] for h in metrics["history"]] == [0, 40, 80]

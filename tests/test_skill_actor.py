@@ -18,14 +18,15 @@ from tvirl.envs import RobosuiteEnv
 from tvirl.modules import TVIModelConfig, make_tvi_modules
 from tvirl.modules.hierarchical import PreviousStepInputs
 from tvirl.modules.options import OptionLengths
-from tvirl.rl import FLAT_DELTA, OPTION_INPUTS, JointSpaceMap, SkillActor, clone_skill_policy, demo_option_inputs
+from tvirl.rl import (FLAT_DELTA, OPTION_INPUTS, JointSpaceMap, SegmentalActor, SkillActor, clone_skill_policy,
+                      demo_option_inputs)
 from tvirl.rl import check_dataset, load_tvi_init
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 from hier_ddpg import run  # noqa: E402
-from hier_ddpg_utils import check_config, demo_dataset, env_kwargs, env_signature  # noqa: E402
+from hier_ddpg_utils import check_config, demo_dataset, env_kwargs, env_signature, make_models  # noqa: E402
 from lift_runs import ddpg_config, train_lift_tvi  # noqa: E402
 
 STATE, CONTEXT, OBJECTS, LENGTHS = 8, 5, range(2, 5), (3, 6)
@@ -206,10 +207,9 @@ def test_hier_ddpg_clones_and_fine_tunes_the_skill_policy_on_demos_in_the_checkp
     torch.testing.assert_close(joint_map.obs_scale, init.joint_map.obs_scale)
 
     run_dir = tmp_path / "skill"
-    run(ddpg_config(run_dir, "method=tvi", f"checkpoint={exact_run}", "tvi_actor.low_level=skill", "bc.updates=30",
-                    "tvi_actor.skill_size=[12,1]"))
+    run(ddpg_config(run_dir, "method=tvi", f"checkpoint={exact_run}", "bc.updates=30", "tvi_actor.skill_size=[12,1]"))
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    assert metrics["info"]["tvi_actor"]["low_level"] == "skill"
+    assert metrics["info"]["tvi_actor"]["low_level"] == "auto"  # the default: the skill policy for tvi on Lift
     state = torch.load(run_dir / "state.pt", weights_only=True)["loss"]
     widths = {tuple(v.shape) for k, v in state.items() if k.endswith("lstm.weight_hh_l0")}
     assert (4 * 12, 12) in widths  # π's LSTM at the size asked for, beside η's
@@ -233,3 +233,6 @@ def test_hier_ddpg_clones_and_fine_tunes_the_skill_policy_on_demos_in_the_checkp
     with pytest.raises(ValueError, match="needs method=tvi and a task with objects"):
         run(ddpg_config(tmp_path / "hrl", "method=hrl", f"checkpoint={exact_run}", "tvi_actor.low_level=skill"))
     assert not (tmp_path / "hrl" / "metrics.json").exists()
+    # auto (the default) gives hrl, with no q options to clone on, the planned hierarchy instead of refusing
+    hrl = make_models(ddpg_config(tmp_path / "hrl", "method=hrl", f"checkpoint={exact_run}"), sig, torch.device("cpu"))
+    assert isinstance(hrl.actor.actor, SegmentalActor)

@@ -1,5 +1,6 @@
 # python recipes/hier_ddpg.py method=<tvi|flat_rl|flat_il|hrl|hrl_init> env.task=<Task> [checkpoint=<TVI run>]
-#   [train=smoke] [key=value ...]   (train=<name> merges conf/hier_ddpg/train/<name>.yaml first)
+#   [train=smoke|paper] [key=value ...]   (train=<name> merges conf/hier_ddpg/train/<name>.yaml first;
+#   paper: the paper's plain DDPG and 8-layer actors, the defaults before 2026-12-24)
 defaults:
   - /data@data: robosuite    # conf/data/robosuite.yaml (conf/hier_ddpg/data links to ../data)
   - _self_                   # after the data config, so the data entries below override it
@@ -24,8 +25,8 @@ env:
                              # (docs/hier_ddpg.md, "Why behaviour cloning failed")
 model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods):
   estimator: reinforce       # tvirl.modules.TVIModelConfig; the recurrent actors are the REINFORCE model's
-  hidden_size: 128           # networks, at the paper's sizes (8-layer LSTMs, 128 units, z of 64);
-  num_layers: 8              # null = TVIModelConfig's default
+  hidden_size: 128           # networks: 2-layer LSTMs of 128 units (8 layers, the paper's, clone worse:
+  num_layers: 2              # docs/hier_ddpg.md, "Why behaviour cloning failed"; train=paper); null = the default
   z_dim: 64
   option_length: null
 flat_actor:                  # the flat methods' actor (flat_rl, flat_il)
@@ -46,18 +47,20 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
   goals: auto                # each option's end moved, closed loop, to where the demos' options end in the task
                              # context (tvirl.rl.OptionGoals: e.g. the gripper relative to the object); auto: on
                              # for method=tvi where the task has a context, false: the plan alone
-  low_level: plan            # plan: pi's option drawn as a joint path and tracked (the above); skill: a recurrent pi of
-                             # (state, object state, eta's option code, its phase) cloned on the demos with q's MAP
-                             # options as codes (tvirl.rl.SkillActor; bc.* settings; closes the loop on the object)
+  low_level: auto            # skill: a recurrent pi of (state, object state, eta's option code, its phase) cloned on
+                             # the demos over q's MAP options, reading eta's codes (tvirl.rl.SkillActor; bc.* settings;
+                             # closes the loop on the object; wants noise-injected demos, data.path); plan: pi's option
+                             # drawn as a joint path and tracked (the keys above; train=paper); auto: skill for
+                             # method=tvi on a task with objects, else plan
   code_noise: 0.0            # skill: Gaussian noise on the codes while cloning, in units of their std
-  skill_size: null           # skill: [hidden, layers] of pi's LSTM; null: the checkpoint's (every method's sizes)
+  skill_size: [128, 2]       # skill: [hidden, layers] of pi's LSTM (flat_il's sizes); null: the checkpoint's
 critic:
   hidden_size: 256
   num_layers: 2
 collector:
-  total_frames: 100000       # env-step budget; 0: initialise (BC, checkpoint), evaluate once, stop (before RL)
-  frames_per_batch: 500
-  warmup_frames: 2000        # frames collected (with the exploring policy) before the first update
+  total_frames: 5000         # env-step budget (the grid's, docs/hier_ddpg.md; train=paper: 100,000); 0: initialise
+  frames_per_batch: 500      # (BC, checkpoint), evaluate once, stop (before RL)
+  warmup_frames: 500         # frames collected (with the exploring policy) before the first update
   num_workers: 1             # envs; local backend: >1 is a MultiSyncCollector, one process per env
   backend: local             # local (this machine) | ray: torchrl's RayCollector, one Collector per worker
                              # on a Ray cluster (pip install -e ".[ray]"; docs/distributed.md)
@@ -73,7 +76,7 @@ optim:                       # DDPG paper: actor 1e-4, critic 1e-3 with weight d
   critic_lr: 1.0e-3          # vanishing gradient into full steps: every actor is driven to its command bounds
   critic_weight_decay: 0.0   # (docs/hier_ddpg.md, "Why fine-tuning collapsed")
   updates_per_frame: 1.0     # gradient steps per collected frame
-  actor_warmup_updates: 1000 # critic-only updates first, so an initialised actor is not moved by a random critic
+  actor_warmup_updates: 500  # critic-only updates first, so an initialised actor is not moved by a random critic
   freeze_high_level: false   # true: DDPG moves pi only; eta (its codes, its termination) stays as initialised
   grad_clip: 10.0
 loss:
@@ -87,17 +90,19 @@ exploration:                 # Ornstein-Uhlenbeck on the env command (DDPG paper
   eps_init: 1.0              # noise scale, annealed linearly to eps_end over annealing_frames
   eps_end: 1.0
   annealing_frames: 1000000
-ddpgfd:                      # DDPG from demonstrations (Vecerik et al. 2017), the same for every method; the
-  demos: 0                   # defaults (all off) are the paper's plain DDPG. demos: train-split demos of the
-  demo_fraction: 0.25        # recorder file replayed into a demo buffer kept all run; demo_fraction: share of
-  critic_pretrain_updates: 0 # each update's batch drawn from it; critic_pretrain_updates: critic-only steps on
-  bc_weight: 0.0             # the demos' discounted returns before collection; bc_weight: weight of a BC term
-  bc_anneal_updates: 10000   # (command MSE on the demo slices) at the first actor update, linearly to 0 here
+ddpgfd:                      # DDPG from demonstrations (Vecerik et al. 2017), the same for every method that has
+  demos: 20                  # demonstrations (a checkpoint's or data.path; without any: plain DDPG); train=paper:
+  demo_fraction: 0.25        # all off, the paper's plain DDPG. demos: train-split demos of the recorder file
+  critic_pretrain_updates: 1000 # replayed into a demo buffer kept all run; demo_fraction: share of each update's
+  bc_weight: 1.0             # batch drawn from it; critic_pretrain_updates: critic-only steps on the demos'
+  bc_anneal_updates: 4500    # discounted returns before collection; bc_weight: weight of a BC term (command MSE
+                             # on the demo slices) at the first actor update, linearly to 0 over bc_anneal_updates
   q_filter: false            # true: BC only where the critic values the expert's command above the actor's (Nair 2018)
   q_alpha: null              # a: the actor's -Q term as -a Q / mean|Q| (TD3+BC, Fujimoto & Gu 2021: a = 2.5); null: -Q
-  anchor_weight: 0.0         # w: + w/2 |theta - theta_0|^2 on the actor, theta_0 its weights before RL (L2-SP)
-bc:                          # behaviour cloning (flat_il; hrl_init's low level)
-  updates: 2000
+  anchor_weight: 100.0       # w: + w/2 |theta - theta_0|^2 on the actor, theta_0 its imitation weights (L2-SP); only
+                             # for actors initialised from demos (tvi, flat_il): a random theta_0 is nothing to keep
+bc:                          # behaviour cloning (flat_il; hrl_init's low level; tvi's skill pi)
+  updates: 1000
   batch_size: 16
   lr: 1.0e-3
   window: null               # null: whole demonstrations from a zero state; k: random k-step windows (BC-RNN)
@@ -107,10 +112,10 @@ bc:                          # behaviour cloning (flat_il; hrl_init's low level)
                              # DART-style with noise=...); realised: the demos' state differences; auto: expert
                              # where the demos hold the expert's commands, else realised
 eval:
-  episodes: 10               # paper: 100
-  every_frames: 10000
+  episodes: 50               # paper: 100
+  every_frames: 2500
   seed: 10000                # episode i starts from seed + i (the same states for every method)
-checkpoint_every_frames: 10000
+checkpoint_every_frames: 2500
 seed: 0
 device: auto
 threads: null

@@ -20,6 +20,12 @@ replay_buffer:
 optim:
   updates_per_frame: 0.25
   actor_warmup_updates: 5
+tvi_actor:
+  skill_size: [16, 1]
+ddpgfd:
+  demos: 2
+  critic_pretrain_updates: 5
+  bc_anneal_updates: 30
 bc:
   updates: 10
   batch_size: 4
