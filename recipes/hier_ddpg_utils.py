@@ -166,7 +166,7 @@ def demo_dataset(cfg: DictConfig, tvi_dataset: DemonstrationDataset | None) -> D
 
 def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Models:
     """The method's actor (initialised as the method says) and a fresh critic; every method gets
-    the same sizes (the checkpoint's when one is given, else ``cfg.model``)."""
+    the same sizes (a REINFORCE checkpoint's when one is given, else ``cfg.model``)."""
     tvi = load_tvi_init(cfg.checkpoint, sig) if cfg.checkpoint else None
     dataset = demo_dataset(cfg, tvi.dataset if tvi else None)
     if tvi is not None:
@@ -181,6 +181,11 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                 "num_tasks": 0}
         model = model_config_from_hydra({"model": cfg.model}, dims)
     joint_map = dataclasses.replace(joint_map, gripper_deadband=float(cfg.env.gripper_deadband))
+    # the LSTM policies cloned here (flat actors, the skill π): an exact checkpoint's sizes are q's and η's, with no
+    # recurrent π to match, so they take cfg.model's; a REINFORCE checkpoint's π sets them for every method
+    policy_size = (model.hidden_size, model.num_layers)
+    if tvi is not None and tvi.exact:
+        policy_size = (cfg.model.hidden_size or model.hidden_size, cfg.model.num_layers or model.num_layers)
     if cfg.bc.labels not in BC_LABELS:
         raise ValueError(f"bc.labels={cfg.bc.labels!r}; expected one of {BC_LABELS}")
     targets = None
@@ -214,7 +219,7 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
                     raise ValueError("tvi_actor.low_level=skill clones π on q's options and reads the object state: "
                                      f"it needs method=tvi and a task with objects (method={cfg.method}, task "
                                      f"{sig.task}: {sig.context_dim - sig.robot_state_dim} object-state entries)")
-                hidden, layers = t.skill_size or (model.hidden_size, model.num_layers)
+                hidden, layers = t.skill_size or policy_size
                 actor = SkillActor(eta, pi, joint_map, range(sig.robot_state_dim, sig.context_dim),
                                    hidden_size=int(hidden), num_layers=int(layers))
             else:
@@ -227,8 +232,8 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
             actor = HierarchicalActor(eta, pi, joint_map)
     else:
         objects = range(sig.robot_state_dim, sig.context_dim) if cfg.flat_actor.context == "object" else None
-        actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden_size=model.hidden_size,
-                          num_layers=model.num_layers, context_dim=model.context_dim,
+        actor = FlatActor(sig.state_dim, sig.action_dim, joint_map, hidden_size=policy_size[0],
+                          num_layers=policy_size[1], context_dim=model.context_dim,
                           prev_action=cfg.flat_actor.prev_action, context_keep=objects,
                           memoryless=cfg.flat_actor.memoryless)
         actor.set_statistics(stats)  # the demonstrations' input/output scales (identity without data)

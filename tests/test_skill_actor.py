@@ -236,3 +236,7 @@ def test_hier_ddpg_clones_and_fine_tunes_the_skill_policy_on_demos_in_the_checkp
     # auto (the default) gives hrl, with no q options to clone on, the planned hierarchy instead of refusing
     hrl = make_models(ddpg_config(tmp_path / "hrl", "method=hrl", f"checkpoint={exact_run}"), sig, torch.device("cpu"))
     assert isinstance(hrl.actor.actor, SegmentalActor)
+    # an exact checkpoint has no recurrent π to size the cloned policies: flat_il's LSTM takes model.*, as π does
+    flat = make_models(ddpg_config(tmp_path / "flat", "method=flat_il", f"checkpoint={exact_run}", "bc.updates=1",
+                                   "model.hidden_size=10"), sig, torch.device("cpu"))
+    assert {tuple(v.shape) for k, v in flat.actor.state_dict().items() if k.endswith("weight_hh_l0")} == {(40, 10)}

@@ -23,7 +23,8 @@ env:
   gripper_deadband: 0.0      # |gripper command| below this is sent as 0 (hold; robosuite moves the gripper at full
                              # rate for any nonzero command); 0.01-0.03 changed no success rate measured
                              # (docs/hier_ddpg.md, "Why behaviour cloning failed")
-model:                       # actor sizes when no checkpoint is given (else the checkpoint's, for all methods):
+model:                       # actor sizes when no checkpoint is given (a REINFORCE checkpoint's else, for all
+                             # methods; with an exact checkpoint the cloned LSTM policies, flat and skill pi, take these):
   estimator: reinforce       # tvirl.modules.TVIModelConfig; the recurrent actors are the REINFORCE model's
   hidden_size: 128           # networks: 2-layer LSTMs of 128 units (8 layers, the paper's, clone worse:
   num_layers: 2              # docs/hier_ddpg.md, "Why behaviour cloning failed"; train=paper); null = the default
@@ -53,7 +54,7 @@ tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalAc
                              # drawn as a joint path and tracked (the keys above; train=paper); auto: skill for
                              # method=tvi on a task with objects, else plan
   code_noise: 0.0            # skill: Gaussian noise on the codes while cloning, in units of their std
-  skill_size: [128, 2]       # skill: [hidden, layers] of pi's LSTM (flat_il's sizes); null: the checkpoint's
+  skill_size: null           # skill: [hidden, layers] of pi's LSTM; null: model.hidden_size x num_layers (flat_il's)
 critic:
   hidden_size: 256
   num_layers: 2

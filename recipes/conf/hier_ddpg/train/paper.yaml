@@ -6,7 +6,6 @@ model:
   num_layers: 8
 tvi_actor:
   low_level: plan
-  skill_size: null
 collector:
   total_frames: 100000
   warmup_frames: 2000

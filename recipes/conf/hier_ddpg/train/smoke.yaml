@@ -20,8 +20,6 @@ replay_buffer:
 optim:
   updates_per_frame: 0.25
   actor_warmup_updates: 5
-tvi_actor:
-  skill_size: [16, 1]
 ddpgfd:
   demos: 2
   critic_pretrain_updates: 5
