@@ -60,8 +60,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--hidden", type=int, default=None, help="π's LSTM width (default: the checkpoint's)")
-    parser.add_argument("--layers", type=int, default=None, help="π's LSTM depth (default: the checkpoint's)")
+    parser.add_argument("--hidden", type=int, default=128, help="π's LSTM width (the recipe's model.hidden_size)")
+    parser.add_argument("--layers", type=int, default=2, help="π's LSTM depth (the recipe's model.num_layers)")
     parser.add_argument("--code-noise", type=float, default=0.0, help="noise on the codes while cloning (std units)")
     parser.add_argument("--codes", choices=("eta", "q"), default="eta",
                         help="π's codes while cloning: η's teacher-forced codes at q's MAP starts, or q's own")
@@ -82,8 +82,7 @@ def main() -> None:
     init = load_tvi_init(args.checkpoint, sig)
     dataset = demo_dataset(cfg, init.dataset)  # in the checkpoint's units
     targets = ExpertTargets(init.joint_map.gain) if has_expert_actions(dataset) else None
-    hidden = args.hidden or init.model.hidden_size
-    layers = args.layers or init.model.num_layers
+    hidden, layers = args.hidden, args.layers
     print(json.dumps({"task": args.task, "checkpoint": str(args.checkpoint), "demos": str(args.demos),
                       "train_demos": len(dataset.split_ids("train")), "labels": "expert" if targets else "realised",
                       "pi": [hidden, layers], "cloned_with_codes": args.codes}), flush=True)
