@@ -192,7 +192,8 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
     if dataset is not None and (cfg.bc.labels == "expert" or (cfg.bc.labels == "auto" and has_expert_actions(dataset))):
         targets = ExpertTargets(joint_map.gain)
     stats = demo_statistics(dataset, targets=targets) if dataset is not None else {}
-    info = {"model": model.to_dict(), "normalisation": "dataset" if (tvi or dataset) else "identity"}
+    info = {"model": model.to_dict(), "normalisation": "dataset" if (tvi or dataset) else "identity",
+            "policy_size": list(policy_size)}  # [hidden, layers] of the flat / skill LSTM policies
     if cfg.method in HIERARCHICAL:
         if cfg.method == "tvi":
             eta, pi = tvi.eta, tvi.pi

@@ -240,3 +240,4 @@ def test_hier_ddpg_clones_and_fine_tunes_the_skill_policy_on_demos_in_the_checkp
     flat = make_models(ddpg_config(tmp_path / "flat", "method=flat_il", f"checkpoint={exact_run}", "bc.updates=1",
                                    "model.hidden_size=10"), sig, torch.device("cpu"))
     assert {tuple(v.shape) for k, v in flat.actor.state_dict().items() if k.endswith("weight_hh_l0")} == {(40, 10)}
+    assert flat.info["policy_size"] == [10, 1]  # recorded in metrics.json's info
