@@ -35,7 +35,8 @@ flat_actor:                  # the flat methods' actor (flat_rl, flat_il)
   context: object            # object: read only the object state of the context; all: + robot state
                              # (its joint velocities/accelerations are copied the same way)
   memoryless: false          # true: no recurrent state (a feed-forward policy of the current inputs)
-tvi_actor:                   # exact-estimator checkpoints (tvirl.rl.SegmentalActor): pi's option is a planned state
+tvi_actor:                   # exact-estimator checkpoints; low_level (below) picks the low level. plan
+                             # (tvirl.rl.SegmentalActor), the keys up to gripper_latch: pi's option is a planned state
   arm_gain: 1.0              # path p_k; command delta = (p_{k+1} - p_k) + gain * (p_k - observed s): 0 = open-loop
   gripper_gain: 0.0          # increments, 1 = track the plan (docs/hier_ddpg.md, "The exact estimator's hierarchy")
   reanchor: false            # true: re-draw the option's increment from the observed state every step
