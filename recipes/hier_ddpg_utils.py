@@ -365,7 +365,8 @@ def make_demo_buffer(cfg: DictConfig, models: Models, env, device: torch.device)
     """DDPGfD's demonstrations in the replay: ``ddpgfd.demos`` train-split demos replayed through
     the run's env with the initial actor in the loop (:func:`tvirl.rl.ddpgfd.replay_demonstrations`),
     in a buffer of their own that every update samples ``ddpgfd.demo_fraction`` of its batch from
-    (kept for the whole run); ``None`` when ``ddpgfd.demos`` is 0 (the paper's plain DDPG)."""
+    (kept for the whole run); ``None`` when ``ddpgfd.demos`` is 0 or the run has no demonstrations
+    (the paper's plain DDPG)."""
     fd, rb = cfg.ddpgfd, cfg.replay_buffer
     if not fd.demos:
         return None
