@@ -250,12 +250,13 @@ def make_models(cfg: DictConfig, sig: EnvSignature, device: torch.device) -> Mod
         losses = behaviour_clone(target, actor.delta_key, batcher, updates=cfg.bc.updates, lr=cfg.bc.lr,
                                  option_length=every, scale=stats["action"][1], window=cfg.bc.window,
                                  input_noise=input_noise_scales(stats, cfg.bc.input_noise), seed=cfg.seed,
-                                 gripper=gripper, targets=targets)
+                                 gripper=gripper, targets=targets, lr_schedule=cfg.bc.lr_schedule)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning ({cfg.method}): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     if isinstance(actor, SkillActor) and not cfg.resume:  # π cloned on the demos over q's MAP options
         losses = clone_skill_policy(actor, tvi.q, dataset, updates=cfg.bc.updates, batch_size=cfg.bc.batch_size,
-                                    lr=cfg.bc.lr, targets=targets, code_noise=cfg.tvi_actor.code_noise, seed=cfg.seed)
+                                    lr=cfg.bc.lr, targets=targets, code_noise=cfg.tvi_actor.code_noise,
+                                    lr_schedule=cfg.bc.lr_schedule, seed=cfg.seed)
         info["bc_loss"] = [losses[0], losses[-1]]
         print(f"behaviour cloning (tvi skill policy): {len(losses)} updates, loss {losses[0]:.4f} -> {losses[-1]:.4f}")
     critic = make_critic([sig.state_dim, sig.action_dim, sig.context_dim], sig.action_dim,

@@ -264,3 +264,34 @@ def test_memoryless_flat_actor_ignores_its_history():
     with torch.no_grad(), set_recurrent_mode(True):
         a, b = actor(batch.clone())[FLAT_DELTA], actor(changed)[FLAT_DELTA]
     assert torch.allclose(a[:, 3:], b[:, 3:], atol=1e-6) and not torch.allclose(a[:, :3], b[:, :3])
+
+
+def test_cosine_schedule_decays_the_steps_to_zero_over_the_updates():
+    """bc.lr_schedule=cosine: Adam's steps shrink with the rate, from lr at the first update to ~0 at
+    the last (a constant rate keeps stepping), so the weights kept are not one step of a noisy walk."""
+    import pytest
+
+    train = toy_demos(48, 12, 0)
+    stats = demo_statistics(_Demos(train.reshape(-1), list(range(48))))
+    steps = {}
+    for schedule in ("constant", "cosine"):
+        actor = flat_actor()
+        actor.set_statistics(stats)
+        snapshots = []
+
+        def batches():  # a snapshot of the weights before every update (the one after the last: below)
+            for i in range(40):
+                snapshots.append(torch.cat([p.detach().flatten() for p in actor.parameters()]))
+                yield train[(8 * i) % 48 : (8 * i) % 48 + 8]
+
+        behaviour_clone(actor, FLAT_DELTA, batches(), updates=40, lr=1e-2, scale=stats["action"][1],
+                        lr_schedule=schedule)
+        snapshots.append(torch.cat([p.detach().flatten() for p in actor.parameters()]))
+        norms = torch.stack([(b - a).norm() for a, b in zip(snapshots[:-1], snapshots[1:])])  # one per update
+        steps[schedule] = (float(norms[0]), float(norms[19]), float(norms[-1]))
+    constant, cosine = steps["constant"], steps["cosine"]
+    assert cosine[0] == pytest.approx(constant[0], rel=1e-4), steps  # the same first step at lr
+    assert 0.3 < cosine[1] / cosine[0] < 0.8, steps  # about half the rate halfway
+    assert cosine[2] < 0.02 * cosine[0] and constant[2] > 0.2 * constant[0], steps
+    with pytest.raises(ValueError, match="lr_schedule"):
+        behaviour_clone(flat_actor(), FLAT_DELTA, [train], updates=1, lr=1e-3, lr_schedule="linear")

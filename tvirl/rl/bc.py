@@ -174,6 +174,9 @@ def bc_loss(actor: Callable[[TensorDictBase], TensorDictBase], delta_key, batch:
     return masked_mean(error.pow(2).mean(-1), batch.get(K.MASK))
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 def behaviour_clone(
     actor: torch.nn.Module,
     delta_key,
@@ -188,6 +191,7 @@ def behaviour_clone(
     input_noise: dict | None = None,
     gripper: GripperTargets | None = None,
     targets: ExpertTargets | None = None,
+    lr_schedule: str = "constant",
     seed: int = 0,
 ) -> list[float]:
     """``updates`` Adam steps of :func:`bc_loss` cycling over ``batches`` (e.g. a
@@ -198,12 +202,17 @@ def behaviour_clone(
     e.g. a fraction of each input's std); ``gripper``: gripper direction targets
     (:class:`GripperTargets`); ``targets``: the expert's commands as targets
     (:class:`ExpertTargets`, not with ``gripper``). ``option_length``: π alone (see
-    :func:`prepare_demo_batch`)."""
+    :func:`prepare_demo_batch`). ``lr_schedule``: ``constant``, or ``cosine`` (the learning rate
+    decays from ``lr`` to 0 over the ``updates``, so the weights kept are not one noisy step of a
+    constant-rate walk)."""
     if gripper is not None and targets is not None:
         raise ValueError("behaviour_clone: give gripper direction targets or expert targets, not both "
                          "(the expert's gripper command is already a direction)")
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"behaviour_clone: lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
     params = [p for p in actor.parameters() if p.requires_grad]
     optim = torch.optim.Adam(params, lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optim, updates) if lr_schedule == "cosine" else None
     generator = torch.Generator().manual_seed(seed)
     losses: list[float] = []
     while len(losses) < updates:
@@ -222,6 +231,8 @@ def behaviour_clone(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, grad_clip)
             optim.step()
+            if schedule is not None:
+                schedule.step()
             losses.append(loss.item())
             if len(losses) >= updates:
                 break

@@ -163,13 +163,13 @@ class SkillActor(TensorDictSequential):
 
 def clone_skill_policy(actor: SkillActor, posterior, dataset, *, updates: int, batch_size: int, lr: float,
                        targets: ExpertTargets | None, codes: str = "eta", code_noise: float = 0.0,
-                       seed: int = 0) -> list[float]:
+                       lr_schedule: str = "constant", seed: int = 0) -> list[float]:
     """Behaviour-clone ``actor``'s π on the ``dataset``'s train demos over q's MAP options
     (:func:`demo_option_inputs`; ``codes``: ``eta``, η's teacher-forced codes at their starts, or
     ``q``, q's own): its inputs and targets standardised with the demos' statistics, the loss in
     target-std units (as flat_il). ``targets``: the expert's commands (DART demos) or ``None`` for
     the realised state differences; ``code_noise``: Gaussian noise on the codes, in units of their
-    std, at every update. Returns the losses."""
+    std, at every update; ``lr_schedule``: see :func:`~tvirl.rl.bc.behaviour_clone`. Returns the losses."""
     if codes not in ("eta", "q"):
         raise ValueError(f"clone_skill_policy: codes must be 'eta' or 'q', got {codes!r}")
     low = actor.low_level
@@ -197,4 +197,4 @@ def clone_skill_policy(actor: SkillActor, posterior, dataset, *, updates: int, b
             yield out
 
     return behaviour_clone(low, low.delta_key, batches(), updates=updates, lr=lr, scale=low.delta_scale,
-                           targets=targets, seed=seed)
+                           targets=targets, lr_schedule=lr_schedule, seed=seed)

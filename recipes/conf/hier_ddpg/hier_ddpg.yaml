@@ -107,6 +107,7 @@ bc:                          # behaviour cloning (flat_il; hrl_init's low level;
   updates: 1000
   batch_size: 16
   lr: 1.0e-3
+  lr_schedule: constant      # constant | cosine: lr decays to 0 over bc.updates (tvirl.rl.behaviour_clone)
   window: null               # null: whole demonstrations from a zero state; k: random k-step windows (BC-RNN)
   input_noise: 0.0           # Gaussian noise on the BC inputs, in units of each input's std
   gripper_targets: 0.1       # gripper BC target = direction of its last change above 0.1 std (0: the raw change)
