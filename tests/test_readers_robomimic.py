@@ -92,7 +92,7 @@ def test_robosuite_recording_skill_ids(tmp_path):
     # per-step phases of the 5 observations, the appended final state keeps the last phase
     assert traj.skill_id.tolist() == [0, 0, 1, 1, 2, 2]
     assert out.info["has_skill_id"] and out.info["source"] == "robosuite"
-    assert out.info["skill_names"] == ["reach", "grasp", "lift"]
+    assert out.info["skills"] == ["reach", "grasp", "lift"]
     np.testing.assert_allclose(traj.context, eef, rtol=1e-6)  # obs/robot_state (+ last next_obs)
 
 

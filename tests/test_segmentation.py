@@ -9,6 +9,7 @@ from tvirl.eval.segmentation import (
     BoundaryScores,
     aggregate_boundary_scores,
     boundaries_from_flags,
+    boundaries_by_transition,
     boundaries_from_labels,
     boundary_offsets,
     boundary_scores,
@@ -199,3 +200,23 @@ def test_boundary_offsets_are_signed_and_nearest():
     assert boundary_offsets([[]], [[3]]).size == 0
     with pytest.raises(ValueError, match="2 predicted but 1 true"):
         boundary_offsets([[1], [2]], [[1]])
+
+
+def test_boundaries_by_transition_names_the_phase_a_model_merges_or_cuts():
+    """Two demos of skills 0 -> 1 -> 2 (steps 0-9, 10-21, 22-33): the 1 -> 2 start is found 7 steps
+    late (at 29, in skill 2), and one demo's skill 0 is cut at 4."""
+    ids = np.repeat([0, 1, 2], [10, 12, 12])
+    true = [boundaries_from_labels(ids)] * 2
+    pred = [[4, 10, 29], [11, 29]]
+    report = boundaries_by_transition(pred, true, [ids, ids], tolerance=2, names=["reach", "grasp", "lift"])
+    t = report["transitions"]
+    assert t["reach -> grasp"] == {"count": 2, "found": 1.0, "median_offset": 0.5}
+    assert t["grasp -> lift"] == {"count": 2, "found": 0.0, "median_offset": 7.0}
+    assert report["false_starts"] == {"reach": 1, "lift": 2}  # 4 (in reach) and both 29s (in lift)
+    # the counts agree with the boundary F1's: tp 2, fp 3, fn 2
+    scores = boundary_scores_many(pred, true, 2)
+    assert (scores.tp, scores.fp, scores.fn) == (2, 3, 2)
+    assert boundaries_by_transition([[]], [true[0]], [ids])["transitions"]["0 -> 1"] == {
+        "count": 1, "found": 0.0, "median_offset": None}  # no names: ids; nothing predicted
+    with pytest.raises(ValueError, match="one of each per trajectory"):
+        boundaries_by_transition(pred, true, [ids])

@@ -25,6 +25,7 @@ METRIC_NOTES: dict[str, str] = {
     "boundary_f1": "2 tp / (2 tp + fp + fn), within +-boundary_tolerance steps",
     "boundary_tolerance": "steps a start may be off and still match",
     "boundary_offset_quartiles": "quartiles of (nearest predicted - true) step per true boundary",
+    "boundary_by_transition": "per true transition a -> b: found within tolerance, median offset; false starts",
     "clustered_on": "what the clusters are: each option's MAP primitive type (amortised: k-means of z)",
     "nmi": "normalised mutual information of the option clusters (clustered_on) vs true skills",
     "ari": "adjusted Rand index of the same clusters",
@@ -51,9 +52,26 @@ def _format(value: object) -> str:
     return str(value)
 
 
+def transition_lines(report: dict) -> list[str]:
+    """``boundary_by_transition`` (:func:`tvirl.eval.segmentation.boundaries_by_transition`) as lines:
+    each true transition's share found and the median offset of its nearest predicted start, then
+    the false starts by the skill they fall in."""
+    transitions, tolerance = report["transitions"], report["tolerance"]
+    width = max((len(k) for k in transitions), default=0)
+    lines = [f"boundaries by true transition (found within +-{tolerance} steps; median offset of the nearest start):"]
+    for key, t in transitions.items():
+        offset = "no start predicted" if t["median_offset"] is None else f"median offset {t['median_offset']:+g}"
+        lines.append(f"  {key:<{width}}  {round(t['found'] * t['count'])}/{t['count']} found, {offset}")
+    starts = ", ".join(f"{k} {v}" for k, v in sorted(report["false_starts"].items(), key=lambda kv: -kv[1]))
+    lines.append(f"false starts by the true skill they fall in: {starts or 'none'}")
+    return lines
+
+
 def metric_table(metrics: dict) -> str:
-    """A plain-text table of ``metrics`` (nested dicts flattened to ``a.b``), with a note per metric."""
-    rows = _flatten(metrics)
+    """A plain-text table of ``metrics`` (nested dicts flattened to ``a.b``), with a note per metric;
+    ``boundary_by_transition`` follows it as :func:`transition_lines`."""
+    by_transition = metrics.get("boundary_by_transition")
+    rows = _flatten({k: v for k, v in metrics.items() if k != "boundary_by_transition"})
     width = max(len(k) for k in rows) if rows else 0
     values = {k: _format(v) for k, v in rows.items()}
     vwidth = max(len(v) for v in values.values()) if values else 0
@@ -63,6 +81,8 @@ def metric_table(metrics: dict) -> str:
         if key.startswith("boundary_f1_by_tolerance."):
             note = f"boundary F1 within +-{key.rsplit('.', 1)[1]} steps"
         lines.append(f"{key:<{width}}  {value:>{vwidth}}  {note}".rstrip())
+    if by_transition:
+        lines += transition_lines(by_transition)
     return "\n".join(lines)
 
 

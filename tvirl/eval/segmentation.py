@@ -37,6 +37,7 @@ __all__ = [
     "boundaries_from_labels",
     "boundary_scores",
     "boundary_scores_many",
+    "boundaries_by_transition",
     "cluster_options",
     "cluster_segments",
     "cluster_scores",
@@ -114,15 +115,23 @@ def boundary_scores(
         raise ValueError(f"tolerance must be >= 0; got {tolerance}")
     pred = _clean_boundaries(pred_boundaries, "predicted", length)
     true = _clean_boundaries(true_boundaries, "true", length)
-    if pred.size == 0 or true.size == 0:
-        return BoundaryScores(tp=0, fp=int(pred.size), fn=int(true.size))
-    dist = np.abs(pred[:, None] - true[None, :])
-    allowed = dist <= tolerance
-    # any unmatched-allowed pair costs more than all allowed distances together
-    big = float(tolerance * min(pred.size, true.size) + 1)
-    rows, cols = linear_sum_assignment(np.where(allowed, dist, big))
-    tp = int(allowed[rows, cols].sum())
+    pred_hit, _ = _match(pred, true, tolerance)
+    tp = int(pred_hit.sum())
     return BoundaryScores(tp=tp, fp=int(pred.size) - tp, fn=int(true.size) - tp)
+
+
+def _match(pred: np.ndarray, true: np.ndarray, tolerance: int) -> tuple[np.ndarray, np.ndarray]:
+    """Which predicted and which true boundaries the one-to-one assignment matches (module doc)."""
+    pred_hit, true_hit = np.zeros(pred.size, dtype=bool), np.zeros(true.size, dtype=bool)
+    if pred.size and true.size:
+        dist = np.abs(pred[:, None] - true[None, :])
+        allowed = dist <= tolerance
+        # any unmatched-allowed pair costs more than all allowed distances together
+        big = float(tolerance * min(pred.size, true.size) + 1)
+        rows, cols = linear_sum_assignment(np.where(allowed, dist, big))
+        keep = allowed[rows, cols]
+        pred_hit[rows[keep]], true_hit[cols[keep]] = True, True
+    return pred_hit, true_hit
 
 
 def aggregate_boundary_scores(scores: Sequence[BoundaryScores]) -> BoundaryScores:
@@ -165,6 +174,45 @@ def boundary_offsets(pred_boundaries: Sequence, true_boundaries: Sequence) -> np
             nearest = np.abs(pred[None, :] - true[:, None]).argmin(1)
             offsets.append(pred[nearest] - true)
     return np.concatenate(offsets) if offsets else np.zeros(0, dtype=int)
+
+
+def boundaries_by_transition(
+    pred_boundaries: Sequence,
+    true_boundaries: Sequence,
+    true_ids: Sequence,
+    tolerance: int = 2,
+    names: Sequence[str] | None = None,
+) -> dict:
+    """Where the boundary errors are, by skill: for every true transition ``"a -> b"`` (skill names
+    from ``names``, else ids) how many there are, the share found within ``tolerance`` (matched as
+    in :func:`boundary_scores`) and the median signed offset of the nearest predicted start; and
+    the false starts (predicted, unmatched) counted by the true skill they fall in. A phase that one
+    option draws with its neighbour shows as a transition never found, one that options cut in two
+    as false starts in it. ``true_ids``: per trajectory, the skill id of every step."""
+    if not len(pred_boundaries) == len(true_boundaries) == len(true_ids):
+        raise ValueError(f"{len(pred_boundaries)} predicted, {len(true_boundaries)} true boundary lists and "
+                         f"{len(true_ids)} skill-id sequences: expected one of each per trajectory")
+    name = (lambda k: str(names[k])) if names is not None else str  # noqa: E731
+    counts: dict[str, int] = {}
+    found: dict[str, int] = {}
+    offsets: dict[str, list[int]] = {}
+    false_starts: dict[str, int] = {}
+    for pred, true, ids in zip(pred_boundaries, true_boundaries, true_ids):
+        ids = np.asarray(ids, dtype=int)
+        pred, true = _clean_boundaries(pred, "predicted", ids.size), _clean_boundaries(true, "true", ids.size)
+        pred_hit, true_hit = _match(pred, true, tolerance)
+        for t, hit in zip(true, true_hit):
+            key = f"{name(ids[t - 1])} -> {name(ids[t])}"
+            counts[key] = counts.get(key, 0) + 1
+            found[key] = found.get(key, 0) + int(hit)
+            if pred.size:
+                offsets.setdefault(key, []).append(int(pred[np.abs(pred - t).argmin()] - t))
+        for p in pred[~pred_hit]:
+            false_starts[name(ids[p])] = false_starts.get(name(ids[p]), 0) + 1
+    transitions = {key: {"count": n, "found": found[key] / n,
+                         "median_offset": float(np.median(offsets[key])) if key in offsets else None}
+                   for key, n in counts.items()}
+    return {"tolerance": tolerance, "transitions": transitions, "false_starts": false_starts}
 
 
 def segments_from_boundaries(boundaries, length: int) -> list[tuple[int, int]]:

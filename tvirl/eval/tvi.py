@@ -16,6 +16,7 @@ from tvirl.eval.plots import plot_boundary_posterior, plot_option_embedding, plo
 from tvirl.eval.reconstruction import infer_options, reconstruct_states, reconstruction_errors
 from tvirl.eval.segmentation import (
     boundaries_from_flags,
+    boundaries_by_transition,
     boundary_offsets,
     boundary_scores_many,
     cluster_scores,
@@ -134,6 +135,8 @@ def evaluate(
         metrics["boundary_f1_by_tolerance"] = {
             str(tol): boundary_scores_many(pred_bounds, true_bounds, tol, lengths).f1 for tol in (1, 2, 3, 5, 8)
         }
+        metrics["boundary_by_transition"] = boundaries_by_transition(pred_bounds, true_bounds, true_ids, tolerance,
+                                                                     skill_names)
         offsets = boundary_offsets(pred_bounds, true_bounds)
         if offsets.size:
             metrics["boundary_offset_quartiles"] = [float(q) for q in np.percentile(offsets, [25, 50, 75])]

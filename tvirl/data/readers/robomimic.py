@@ -176,7 +176,7 @@ def read_robomimic_layout(
             if trajs[0].context is not None
             else f"unavailable: none of the context keys {list(context_keys)} is in the file",
             "has_skill_id": trajs[0].skill_id is not None,
-            "skill_names": json.loads(attr_str(f["data"], "skills", "null")),
+            "skills": json.loads(attr_str(f["data"], "skills", "null")),  # as the synthetic source names them
             "frame_rate_hz": (reader.env_args.get("env_kwargs") or {}).get("control_freq"),
         }
         train, test = _mask(f, train_filter, str(file)), _mask(f, test_filter, str(file))
