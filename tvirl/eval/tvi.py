@@ -15,8 +15,8 @@ from tvirl.data.transforms import actions_are_state_differences
 from tvirl.eval.plots import plot_boundary_posterior, plot_option_embedding, plot_reconstructions, plot_skill_clusters
 from tvirl.eval.reconstruction import infer_options, reconstruct_states, reconstruction_errors
 from tvirl.eval.segmentation import (
-    boundaries_from_flags,
     boundaries_by_transition,
+    boundaries_from_flags,
     boundary_offsets,
     boundary_scores_many,
     cluster_scores,
