@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tvirl.data.contract import Trajectory
+from tvirl.data.contract import DataValidationError, Trajectory
+from tvirl.data.storage import trajectories_to_tensordict
 from tvirl.data.transforms import (
+    CommandEvents,
     Downsample,
     Normalize,
     RescaleGripper,
@@ -99,3 +101,28 @@ def test_each_step_owns_its_affine_map_and_a_fitted_list_composes_them() -> None
     assert not actions_are_state_differences([])  # recorded actions are not assumed to be state differences
     with pytest.raises(ValueError, match="'downsample' changes the dataset's time base"):
         observation_affine([{"name": "downsample", "factor": 20}], 3)
+
+
+def test_command_events_mark_each_switch_of_the_recorded_command_and_survive_the_other_steps() -> None:
+    traj = ramp(n=11)
+    command = np.array([-1, -1, 1, 1, 1, 1, 1, -1, -1, -1], dtype=float)  # close at 2, open at 7
+    traj = traj.replace(action=np.concatenate([np.ones((10, 1)), command[:, None]], 1), observation=ramp(n=11).observation)
+    out = CommandEvents()(traj)
+    np.testing.assert_array_equal(out.command_event.nonzero()[0], [2, 7])
+    done, _ = apply_preprocessing([{"name": "command_events"}, {"name": "normalize"},
+                                   {"name": "state_difference_actions"}], [traj], [0])
+    np.testing.assert_array_equal(done[0].command_event, out.command_event)  # states/actions replaced, events kept
+    assert actions_are_state_differences([{"name": "command_events"}, {"name": "state_difference_actions"}])
+    assert CommandEvents().affine(2).scale.tolist() == [1.0, 1.0]  # no change of units
+    np.testing.assert_array_equal(Downsample(3)(out).command_event, [True, False, True])  # a switch in a window marks it
+    stored = trajectories_to_tensordict([done[0], done[0]])
+    assert stored.get(("command", "event")).nonzero().flatten().tolist() == [2, 7, 12, 17]
+
+
+def test_command_events_need_recorded_actions_unless_optional() -> None:
+    states = Trajectory(observation=np.zeros((5, 2)), source="demo_3")
+    with pytest.raises(DataValidationError, match="demo_3.*recorded actions.*before state_difference_actions"):
+        CommandEvents()(states)
+    assert CommandEvents(required=False)(states).command_event is None
+    with pytest.raises(DataValidationError, match="dims \\[5\\]"):
+        CommandEvents(dims=[5])(ramp(n=5))

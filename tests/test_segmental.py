@@ -307,3 +307,25 @@ def test_length_limit_bars_the_longer_candidates_and_keeps_every_row_tileable():
     assert posterior.length_limit == 12
     posterior.length_limit = None
     assert posterior.length_limit == 12
+
+
+@pytest.mark.parametrize("segment_model", ["amortised", "primitives"])
+def test_recorded_command_events_start_options_unless_switched_off(segment_model):
+    torch.manual_seed(0)
+    states = torch.randn(2, 19, 2).cumsum(1) * 0.1
+    batch = batch_of(states, [18, 15])
+    events = torch.zeros(2, 18, dtype=torch.bool)
+    events[0, 7] = events[1, 4] = True
+    batch.set(C.COMMAND_EVENT, events)
+    for use_events in (True, False):
+        posterior, _ = tiny_model(segment_model=segment_model, command_events=use_events)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            starts = posterior(batch.copy()).get(posterior.option_b_key)
+            plain = posterior(batch.exclude(C.COMMAND_EVENT)).get(posterior.option_b_key)
+        if use_events:
+            assert starts[0, 7] and starts[1, 4]
+        else:
+            assert torch.equal(starts, plain)  # the same model ignores them
+    # a batch without events is scored as before (the key is optional, not an input)
+    posterior, _ = tiny_model(segment_model=segment_model)
+    assert C.COMMAND_EVENT not in posterior.in_keys

@@ -121,3 +121,36 @@ def test_a_broken_row_is_named_with_its_step():
     scores[1, 4:, :] = float("nan")
     message = first_bad_step(scores, torch.tensor([12, 10]), 2)
     assert "row 1 (10 steps) breaks at step 6" in message and "non-finite candidate scores" in message
+
+
+def test_kept_events_are_min_length_from_the_row_ends_and_from_the_previous_event():
+    events = torch.zeros(2, 30, dtype=torch.bool)
+    events[0, [2, 12, 15, 22, 27]] = True  # 2: too early; 15: 3 after 12; 27: 3 before the end
+    events[1, [8, 9, 20, 26]] = True  # 9: 1 after 8; 20: exactly min before the end; 26: past the row
+    from tvirl.modules.semi_markov import kept_events
+    kept = kept_events(events, torch.tensor([30, 25]), 5)
+    assert kept[0].nonzero().flatten().tolist() == [12, 22]
+    assert kept[1].nonzero().flatten().tolist() == [8, 20]
+
+
+def test_event_barrier_makes_every_kept_event_a_start_and_keeps_the_rest_to_the_scores():
+    from tvirl.modules.semi_markov import event_barrier
+    torch.manual_seed(0)
+    lo, hi, n = 3, 7, 24
+    lengths = torch.tensor([n, 20])
+    events = torch.zeros(2, n, dtype=torch.bool)
+    events[0, [7, 16]] = True
+    events[1, [9, 10]] = True  # 10 follows 9 by one step: only 9 is kept
+    scores = torch.randn(2, n, hi - lo + 1)
+    barred = scores + event_barrier(events, lengths, lo, hi - lo + 1)
+    starts, _ = viterbi(barred, lengths, lo)
+    assert starts[0, [7, 16]].all() and starts[1, 9]
+    # the same as the best of the brute-force segmentations that start an option at each kept event
+    for row, keep in ((0, {7, 16}), (1, {9})):
+        paths = [p for p in segmentations(int(lengths[row]), lo, hi) if keep <= {s for s, _ in p}]
+        best = max(paths, key=lambda p: float(path_score(scores[row], p, lo)))
+        assert starts[row].nonzero().flatten().tolist() == [s for s, _ in best]
+    assert torch.isfinite(log_partition(barred, lengths, lo)).all()
+    assert bool((log_partition(barred, lengths, lo) > -1e8).all())  # every row stays tileable
+    with pytest.raises(ValueError, match="max >= 2 \\* min - 1"):
+        event_barrier(events, lengths, 4, 3)  # options of 4..6 steps cannot tile every piece

@@ -34,6 +34,8 @@ model:                       # tvirl.modules.TVIModelConfig; null = its default 
                              # exactly, tau learned per type from this start (default 0: alpha = 1, off)
   fit_features: null         # amortised: q also reads each candidate's least-squares fit in that basis (default false)
   learn_durations: null      # learn the duration prior p(L) (default false: uniform over the allowed lengths)
+  command_events: null       # where the data records command events (its gripper's open/close switches, preprocessing
+                             # command_events), each starts an option (default true; data without them is unaffected)
   high_level_hidden_size: null  # eta's LSTM (default: hidden_size / num_layers)
   high_level_num_layers: null
   # reinforce estimator only (pi is a causal LSTM over (s, a_{t-1}, z))

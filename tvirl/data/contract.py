@@ -25,6 +25,7 @@ CONTEXT = "context"
 SKILL_ID = ("skill", "id")
 SKILL_BOUNDARY = ("skill", "boundary")
 EXPERT_ACTION = ("expert", "action")  # the demonstrator's intended command (a BC label, not an input)
+COMMAND_EVENT = ("command", "event")  # a recorded discrete command (the gripper's) switches at this transition
 MASK = ("collector", "mask")
 
 
@@ -44,8 +45,10 @@ class Trajectory:
     transition) is the command the demonstrator *intended* at each step, in its source's units,
     which differs from the executed ``action`` when noise was injected into the execution
     (DART-style collection) and survives a preprocessing that replaces ``action`` by state
-    differences (it is a label for behaviour cloning, never a model input). ``source`` names the
-    file/demo for error messages.
+    differences (it is a label for behaviour cloning, never a model input). ``command_event``
+    (optional, bool per transition) marks the transitions at which a recorded discrete command,
+    the gripper's open/close, switched (:class:`tvirl.data.transforms.CommandEvents`): part of the
+    demonstrated actions, which q may read. ``source`` names the file/demo for error messages.
     """
 
     observation: np.ndarray
@@ -54,6 +57,7 @@ class Trajectory:
     context: np.ndarray | None = None
     skill_id: np.ndarray | None = None
     expert_action: np.ndarray | None = None
+    command_event: np.ndarray | None = None
     task: int = 0
     source: str = "<memory>"
     extras: dict = field(default_factory=dict)
@@ -105,6 +109,7 @@ def validate_trajectory(traj: Trajectory, require_action: bool = True) -> None:
     for name, rows, what in (
         ("reward", n - 1, "one per transition, like 'action'"),
         ("expert_action", n - 1, "one per transition, like 'action'"),
+        ("command_event", n - 1, "one per transition, like 'action'"),
         ("context", n, "one per state, like 'observation'"),
         ("skill_id", n, "one per state, like 'observation'"),
     ):
@@ -115,7 +120,7 @@ def validate_trajectory(traj: Trajectory, require_action: bool = True) -> None:
             raise DataValidationError(
                 f"{traj.source}: field '{name}' has {value.shape[0]} rows; expected {rows} ({what})"
             )
-        if name != "skill_id":
+        if name not in ("skill_id", "command_event"):
             _check_finite(traj, name, value)
 
 

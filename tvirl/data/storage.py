@@ -81,10 +81,11 @@ def _differences(stored: object, wanted: object, prefix: str = "") -> list[str]:
 
 def trajectories_to_tensordict(trajectories: Sequence[Trajectory]) -> TensorDict:
     """Flatten trajectories into torchrl's TED layout, one row per transition."""
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "act", "rew", "ep", "task", "ctx", "next_ctx", "sid", "bnd", "exp")}
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "act", "rew", "ep", "task", "ctx", "next_ctx", "sid", "bnd", "exp", "evt")}
     has_ctx = all(t.context is not None for t in trajectories)
     has_skill = all(t.skill_id is not None for t in trajectories)
     has_expert = all(t.expert_action is not None for t in trajectories)
+    has_event = all(t.command_event is not None for t in trajectories)
     for ep, traj in enumerate(trajectories):
         n = traj.num_states - 1
         rows["obs"].append(traj.observation[:-1])
@@ -103,6 +104,8 @@ def trajectories_to_tensordict(trajectories: Sequence[Trajectory]) -> TensorDict
             rows["bnd"].append(boundary[:-1])
         if has_expert:
             rows["exp"].append(traj.expert_action)
+        if has_event:
+            rows["evt"].append(traj.command_event)
 
     def cat(key: str, dtype: torch.dtype) -> torch.Tensor:
         return torch.as_tensor(np.concatenate(rows[key]), dtype=dtype)
@@ -135,6 +138,8 @@ def trajectories_to_tensordict(trajectories: Sequence[Trajectory]) -> TensorDict
         data["skill"] = {"id": cat("sid", torch.int64), "boundary": cat("bnd", torch.bool)}
     if has_expert:
         data["expert"] = {"action": cat("exp", torch.float32)}
+    if has_event:
+        data["command"] = {"event": cat("evt", torch.bool)}
     return TensorDict(data, batch_size=[num])
 
 

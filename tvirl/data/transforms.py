@@ -11,6 +11,9 @@ Configured by name, as in the recipes' ``data.preprocessing`` lists::
     [{"name": "downsample", "factor": 20}, {"name": "normalize"},
      {"name": "state_difference_actions"}]
 
+(``command_events``, when listed, goes before ``state_difference_actions``: it reads the recorded
+commands that step replaces.)
+
 Each step also says what it did to the units, for code that must map live (env) states into the
 stored ones: :meth:`Preprocess.affine` (its per-dim map of the state, or ``None`` when it is not
 one, e.g. a change of time base) and :meth:`Preprocess.keeps_state_differences`;
@@ -121,6 +124,8 @@ class Downsample(Preprocess):
             changes["reward"] = self._reduce(traj.reward, transitions, "sum")
         if traj.expert_action is not None:
             changes["expert_action"] = self._reduce(traj.expert_action, transitions, "mean")
+        if traj.command_event is not None:  # a switch anywhere in a window marks its kept transition
+            changes["command_event"] = self._reduce(traj.command_event.astype(np.int64), transitions, "sum") > 0
         return traj.replace(**changes)
 
     def config(self) -> dict:
@@ -257,8 +262,56 @@ class StateDifferenceActions(Preprocess):
         return {"name": self.name}
 
 
+class CommandEvents(Preprocess):
+    """Mark the transitions at which a recorded discrete command switches (``command_event``).
+
+    A manipulator's gripper command is binary in effect (open or close: its sign), and a switch is
+    an event of the demonstration that the state shows only gradually (fingers creep open for
+    several steps before they move). The segmental posterior reads the marks as option starts
+    (``model.command_events``). Runs on the *recorded* actions, so it must come before
+    ``state_difference_actions``; ``dims`` are the command's action dims (default: the last).
+    A trajectory without recorded actions is an error, or, with ``required=False`` (sources whose
+    files may lack them), left without events; the dataset keeps events only if all have them.
+    """
+
+    name = "command_events"
+
+    def __init__(self, dims: Sequence[int] = (-1,), required: bool = True) -> None:
+        self.dims = [int(d) for d in dims]
+        if not self.dims:
+            raise ValueError("command_events: dims must name at least one action dim")
+        self.required = bool(required)
+
+    def __call__(self, traj: Trajectory) -> Trajectory:
+        if traj.action is None and not self.required:
+            return traj
+        if traj.action is None:
+            raise DataValidationError(
+                f"{traj.source}: command_events needs the recorded actions (field 'action'); read them "
+                "(e.g. use_actions: true) and list command_events before state_difference_actions"
+            )
+        width = traj.action.shape[1]
+        if any(not -width <= d < width for d in self.dims):
+            raise DataValidationError(
+                f"{traj.source}: command_events dims {self.dims} do not fit the {width}-dim field 'action'"
+            )
+        sign = np.sign(traj.action[:, self.dims])
+        event = np.zeros(sign.shape[0], dtype=bool)
+        event[1:] = (sign[1:] != sign[:-1]).any(-1)
+        return traj.replace(command_event=event)
+
+    def affine(self, dim: int) -> Affine:
+        return Affine.identity(dim)  # states unchanged
+
+    def keeps_state_differences(self, before: bool) -> bool:
+        return before  # actions unchanged
+
+    def config(self) -> dict:
+        return {"name": self.name, "dims": self.dims, "required": self.required}
+
+
 TRANSFORMS: dict[str, type[Preprocess]] = {
-    cls.name: cls for cls in (Downsample, RescaleGripper, Normalize, StateDifferenceActions)
+    cls.name: cls for cls in (Downsample, RescaleGripper, Normalize, StateDifferenceActions, CommandEvents)
 }
 
 def make_transform(spec: dict) -> Preprocess:

@@ -85,6 +85,9 @@ class TVIModelConfig:
         kl_weight, option_cost: β on KL(q(z | option) ‖ N(0, I)) and the extra nats per option,
             both part of every option's score and so of the posterior over boundaries.
         learn_durations: learn the duration prior log p(L) (else uniform over the allowed lengths).
+        command_events: where the data records command events (the gripper's open/close switches,
+            preprocessing ``command_events``), every one starts an option (default True; data
+            without them is unaffected).
         high_level_hidden_size, high_level_num_layers: η's LSTM (None: hidden_size, num_layers).
     """
 
@@ -117,6 +120,7 @@ class TVIModelConfig:
     kl_weight: float = 1.0
     option_cost: float = 0.0
     learn_durations: bool = False
+    command_events: bool = True
     high_level_hidden_size: int | None = None
     high_level_num_layers: int | None = None
 
@@ -128,7 +132,7 @@ class TVIModelConfig:
         if not isinstance(self.option_lengths, OptionLengths):
             raise TypeError(f"TVIModelConfig.option_lengths must be an OptionLengths, got {self.option_lengths!r}")
         for name in ("low_level_prev_action", "low_level_memoryless", "low_level_phase", "fit_features",
-                     "learn_durations"):
+                     "learn_durations", "command_events"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"TVIModelConfig.{name} must be a bool, got {getattr(self, name)!r}")
         _check_positive("min_scale", self.min_scale)

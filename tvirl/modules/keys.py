@@ -4,7 +4,7 @@ Every module and loss takes its keys as arguments (losses also through ``set_key
 are only the defaults. Data keys come from :mod:`tvirl.data.contract`.
 """
 
-from tvirl.data.contract import ACTION, CONTEXT, MASK, OBSERVATION, TASK
+from tvirl.data.contract import ACTION, COMMAND_EVENT, CONTEXT, MASK, OBSERVATION, TASK
 
 OPTION_B = ("option", "b")  # b_t: an option starts at t (bool)
 OPTION_Z = ("option", "z")  # z_t: the current option (held within an option)
@@ -17,6 +17,7 @@ ETA_STATE = (("recurrent_state", "eta_h"), ("recurrent_state", "eta_c"))
 
 __all__ = [
     "ACTION",
+    "COMMAND_EVENT",
     "CONTEXT",
     "MASK",
     "OBSERVATION",

@@ -35,7 +35,14 @@ from tvirl.modules.options import hold
 from tvirl.modules.high_level import HighLevelPolicy
 from tvirl.modules.primitives import PrimitiveMixture
 from tvirl.modules.recurrent import BidirectionalEncoder
-from tvirl.modules.semi_markov import NEG, check_feasible, segment_lengths, segment_marginals, viterbi
+from tvirl.modules.semi_markov import (
+    NEG,
+    check_feasible,
+    event_barrier,
+    segment_lengths,
+    segment_marginals,
+    viterbi,
+)
 
 
 def mlp(inputs: int, hidden: int, outputs: int, layers: int = 2) -> nn.Sequential:
@@ -248,6 +255,9 @@ class SegmentalPosterior(TensorDictModuleBase):
             a description length).
         option_cost: extra nats per option (a prior on the number of options).
         learn_durations: learn the duration prior log p(L) (else uniform over the allowed lengths).
+        event_key: where a batch may hold its recorded command events (``[B, T]`` bool,
+            :class:`~tvirl.data.transforms.CommandEvents`); where it does, every event an option can
+            start at (:func:`~tvirl.modules.semi_markov.kept_events`) starts one. ``None``: ignore them.
 
     ``length_limit`` (settable, e.g. by a schedule; ``None``: ``max_length``) bars the candidates
     longer than it: a length curriculum that lets training begin with short options, so that the
@@ -266,6 +276,7 @@ class SegmentalPosterior(TensorDictModuleBase):
         kl_weight: float = 1.0,
         option_cost: float = 0.0,
         learn_durations: bool = False,
+        event_key: NestedKey | None = K.COMMAND_EVENT,
         observation_key: NestedKey = K.OBSERVATION,
         action_key: NestedKey = K.ACTION,
         mask_key: NestedKey = K.MASK,
@@ -293,6 +304,7 @@ class SegmentalPosterior(TensorDictModuleBase):
         if not learn_durations:
             self.register_buffer("_uniform_logits", logits)
         self.observation_key, self.action_key, self.mask_key = observation_key, action_key, mask_key
+        self.event_key = event_key  # optional: read where present, so not one of in_keys
         self.option_b_key, self.option_z_key = option_b_key, option_z_key
         self.in_keys = [observation_key, action_key, mask_key]
         self.out_keys = [option_b_key, option_z_key, ("option", "b_prob"), ("option", "length")]
@@ -338,6 +350,9 @@ class SegmentalPosterior(TensorDictModuleBase):
         prior = self.log_duration_prior - self.option_cost
         if self.length_limit < self.max_length:  # the curriculum's barred lengths
             prior = torch.where(lengths > self.length_limit, NEG, prior)
+        events = None if self.event_key is None else tensordict.get(self.event_key, None)
+        if events is not None:  # recorded command switches start options
+            prior = prior + event_barrier(events, rows, self.min_length, self.num_lengths).to(prior)
         if self.encoder is None:
             parts = self.decoder.segment_evidence(windows, observation, mask)
             return {"score": parts["evidence"] + prior, "log_likelihood": parts["evidence"], "rows": rows,
@@ -469,7 +484,8 @@ def make_segmental_modules(config: TVIModelConfig, **key_overrides: NestedKey) -
         code_dim = c.z_dim
     posterior = SegmentalPosterior(encoder, decoder, min_length=lengths.min, max_length=lengths.max,
                                    kl_weight=c.kl_weight, option_cost=c.option_cost,
-                                   learn_durations=c.learn_durations, **q_keys)
+                                   learn_durations=c.learn_durations,
+                                   event_key=K.COMMAND_EVENT if c.command_events else None, **q_keys)
     eta = HighLevelPolicy(c.state_dim, c.action_dim, hidden_size=c.high_level_hidden_size or c.hidden_size,
                           num_layers=c.high_level_num_layers or c.num_layers, z_dim=code_dim,
                           option_lengths=lengths, min_scale=c.min_scale, context_dim=c.context_dim,

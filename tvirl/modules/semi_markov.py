@@ -9,7 +9,9 @@ A segmentation of a trajectory of ``n`` steps is a sequence of options (segments
   ``α_t = logsumexp_L(α_{t-L} + scores[t-L, L])``); its gradient with respect to ``scores``
   is each candidate's posterior marginal, so autograd *is* the backward pass;
 - :func:`segment_marginals` returns those marginals;
-- :func:`viterbi` returns the best segmentation (the same recursion with max).
+- :func:`viterbi` returns the best segmentation (the same recursion with max);
+- :func:`event_barrier` bars the candidates that a recorded command event falls inside, so every
+  kept event starts an option.
 
 Every recursion is vectorised over the batch and the candidate lengths; its only loop is over
 time. Unreachable values are a large finite negative number (:data:`NEG`), not ``-inf``, so
@@ -85,6 +87,37 @@ def check_feasible(lengths: torch.Tensor, min_length: int, num_lengths: int) -> 
             f"trajectory row(s) {bad} ({lengths[bad].tolist()} steps) cannot be split into options of "
             f"{min_length}..{max_length} steps: widen model.option_length (max >= 2 * min - 1 tiles any length)"
         )
+
+
+def kept_events(events: torch.Tensor, lengths: torch.Tensor, min_length: int) -> torch.Tensor:
+    """The events ``[B, T]`` that can each start an option: at least ``min_length`` steps after
+    the row's start and before its end, and after the previous event (kept or not). So kept events
+    are ``min_length`` apart and cut a row into pieces of ``min_length`` steps or more."""
+    B, T = events.shape
+    steps = torch.arange(T, device=events.device)
+    valid = steps < lengths.view(-1, 1)
+    events = events.bool() & valid
+    at = torch.where(events, steps, -min_length)  # a missing previous event is far enough away
+    previous = torch.cat([at.new_full((B, 1), -min_length), at[:, :-1].cummax(1).values], 1)
+    return events & (steps >= min_length) & (steps <= lengths.view(-1, 1) - min_length) & (steps - previous >= min_length)
+
+
+def event_barrier(events: torch.Tensor, lengths: torch.Tensor, min_length: int, num_lengths: int) -> torch.Tensor:
+    """``[B, T, num_lengths]``: :data:`NEG` for each candidate option that a kept event
+    (:func:`kept_events`) falls strictly inside, 0 elsewhere. Added to the scores, it makes every
+    kept event an option start and leaves the rest of the segmentation to the evidence. Every row
+    stays tileable when ``max >= 2 * min - 1`` (each piece between events is ``min`` steps or more)."""
+    max_length = min_length + num_lengths - 1
+    if max_length < 2 * min_length - 1:
+        raise ValueError(f"command events need options of {min_length}..{2 * min_length - 1} steps at least "
+                         f"(max >= 2 * min - 1), got {min_length}..{max_length}: widen model.option_length "
+                         "or set model.command_events=false")
+    B, T = events.shape
+    count = kept_events(events, lengths, min_length).long().cumsum(1)  # kept events at or before each step
+    ends = (torch.arange(T, device=events.device).view(-1, 1)
+            + segment_lengths(min_length, num_lengths, events.device) - 1).clamp(max=T - 1)
+    inside = count.gather(1, ends.view(1, -1).expand(B, -1)).view(B, T, num_lengths) - count.unsqueeze(-1)
+    return torch.where(inside > 0, NEG, 0.0)
 
 
 def log_partition(scores: torch.Tensor, lengths: torch.Tensor, min_length: int) -> torch.Tensor:

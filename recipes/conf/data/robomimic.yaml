@@ -13,6 +13,7 @@ params:                    # passed to the reader
   train_filter: train
   test_filter: valid
 preprocessing:             # applied in order; recorded in the dataset metadata
+  - {name: command_events}   # where the recorded gripper command (last action dim) switches: option starts
   - {name: rescale_gripper, dims: [7, 8]}   # the two finger positions -> [-1, 1]
   - {name: normalize}
   - {name: state_difference_actions}

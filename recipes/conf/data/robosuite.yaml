@@ -14,6 +14,7 @@ params:                    # passed to the reader
   train_filter: train
   test_filter: valid
 preprocessing:             # applied in order; recorded in the dataset metadata
+  - {name: command_events}   # where the recorded gripper command (last action dim) switches: option starts
   - {name: normalize}
   - {name: state_difference_actions}
 split: {test_fraction: 0.1, seed: 0}

@@ -12,6 +12,7 @@ params:                    # passed to the reader
   arm_joints: null         # null: found from the MJCF (the joint chain leading to each gripper)
   gripper_joints: null     # null: the finger joints of each gripper
 preprocessing:             # applied in order; recorded in the dataset metadata
+  - {name: command_events, required: false}   # gripper_actuations' switches (files that record them): option starts
   - {name: downsample, factor: 20}   # ~90 Hz recordings, x20 in time as in the paper
   - {name: normalize}
   - {name: state_difference_actions}
