@@ -26,8 +26,8 @@ from tvirl.modules import (
     model_config_from_hydra,
 )
 from tvirl.objectives import SegmentalTVILoss, SkillVAELoss, TVILoss
-from tvirl.trainers import (DistributedTVITrainer, SetCoefficient, TVITrainer, TypeMerging, TypeSplitting, World,
-                            init_world)
+from tvirl.trainers import (DistributedTVITrainer, SetCoefficient, TVITrainer, TypeCutting, TypeMerging, TypeMove,
+                            TypeSplitting, World, init_world)
 
 
 def make_device(name: str) -> torch.device:
@@ -144,16 +144,17 @@ def exact_schedules(cfg: DictConfig, joint: SegmentalTVILoss, epochs: int,
         schedules.append(TypeSplitting(decoder, round(float(first) * epochs), round(float(last) * epochs),
                                        threshold=threshold,
                                        noise=float(cfg.loss.get("type_split_noise", 0.1)), usage=usage))
-    if isinstance(decoder, PrimitiveMixture) and cfg.loss.get("type_merging"):
-        window = list(cfg.loss.type_merging)
-        if len(window) != 2 or not 0.0 <= float(window[0]) < float(window[1]) <= 1.0:
-            raise ValueError(f"loss.type_merging must be [from, until], fractions of the joint epochs with "
-                             f"0 <= from < until <= 1 (or null: off); got {window}")
-        if batcher is None:
-            raise ValueError("loss.type_merging needs the training batcher (its probe)")
-        schedules.append(TypeMerging(posterior, type_split_probe(batcher), round(float(window[0]) * epochs),
-                                     round(float(window[1]) * epochs),
-                                     threshold=float(cfg.loss.get("type_split_threshold", 0.25))))
+    for name, move in (("type_merging", TypeMerging), ("type_cutting", TypeCutting)):
+        if isinstance(decoder, PrimitiveMixture) and cfg.loss.get(name):
+            window = list(cfg.loss[name])
+            if len(window) != 2 or not 0.0 <= float(window[0]) < float(window[1]) <= 1.0:
+                raise ValueError(f"loss.{name} must be [from, until], fractions of the joint epochs with "
+                                 f"0 <= from < until <= 1 (or null: off); got {window}")
+            if batcher is None:
+                raise ValueError(f"loss.{name} needs the training batcher (its probe)")
+            schedules.append(move(posterior, type_split_probe(batcher), round(float(window[0]) * epochs),
+                                  round(float(window[1]) * epochs),
+                                  threshold=float(cfg.loss.get("type_split_threshold", 0.25))))
     return schedules
 
 
@@ -224,6 +225,6 @@ def make_trainer(cfg: DictConfig, dataset: DemonstrationDataset, run_dir: Path, 
         **distributed,
     )
     for hook in trainer.schedules:
-        if isinstance(hook, (TypeSplitting, TypeMerging)):
+        if isinstance(hook, (TypeSplitting, TypeMove)):
             hook.optimizer = trainer.optimizer
     return trainer, (q, pi, eta)

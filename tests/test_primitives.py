@@ -487,3 +487,92 @@ def test_a_merge_move_joins_options_cut_in_two_and_is_undone_where_log_z_falls()
     assert hook.moves[0][5] is False and hook.moves[0][4] < hook.moves[0][3]
     for key, value in posterior.decoder.state_dict().items():
         torch.testing.assert_close(value, saved[key])
+
+
+def _still_then_motion_skills(batch: int = 6, skills: int = 3, half: int = 6, seed: int = 0) -> TensorDict:
+    """Each skill: a gripper-like bump on dim 1 with dim 0 still, then a bump on dim 0 with dim 1
+    still (``half`` steps each, random amplitudes): two motions that one option of 2·half steps can hold."""
+    generator = torch.Generator().manual_seed(seed)
+    bump = torch.sin(math.pi * (torch.arange(half) + 0.5) / half)
+    actions = torch.zeros(batch, skills * 2 * half, 2)
+    for n in range(batch):
+        for k in range(skills):
+            first, second = 0.5 + torch.rand(2, generator=generator)
+            actions[n, 2 * k * half : (2 * k + 1) * half, 1] = first * bump
+            actions[n, (2 * k + 1) * half : (2 * k + 2) * half, 0] = second * bump
+    obs = torch.cat([torch.zeros(batch, 1, 2), actions.cumsum(1)], 1).double()
+    T = actions.shape[1]
+    return TensorDict({"observation": obs[:, :-1], "action": obs[:, 1:] - obs[:, :-1],
+                       ("collector", "mask"): torch.ones(batch, T, dtype=torch.bool)}, [batch, T])
+
+
+def _joined_posterior(td: TensorDict, half: int = 6):
+    """A posterior whose only live type (0) is fitted to the joined skills (2·half steps each)."""
+    config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, 2 * half), segment_model="primitives",
+                            num_primitives=3, primitive_dim=2, basis_degree=4, hidden_size=8,
+                            action_rms=float(td.get("action").std()))
+    posterior = make_tvi_modules(config)[0].double()
+    decoder = posterior.decoder
+    joined = [td.get("action")[n, i : i + 2 * half] for n in range(td.shape[0]) for i in range(0, td.shape[1], 2 * half)]
+    with torch.no_grad():
+        decoder.fit_type(0, joined, source=0)
+        decoder.type_logits.copy_(torch.tensor([0.0, -30.0, -30.0]))
+        decoder.log_scale.fill_(math.log(0.01 * config.action_rms))
+    decoder.refills.zero_()
+    return posterior
+
+
+def test_best_cut_finds_where_a_still_phase_ends():
+    from tvirl.trainers.type_moves import best_cut
+
+    td = _still_then_motion_skills()
+    decoder = _joined_posterior(td).decoder
+    cuts = [best_cut(td.get("action")[n, i : i + 12], decoder.basis, decoder.min_length)
+            for n in range(6) for i in (0, 12, 24)]
+    assert cuts == [6] * 18
+    longer = _still_then_motion_skills(half=8, seed=1)  # the same at another length
+    decoder = _joined_posterior(longer, half=8).decoder
+    assert {best_cut(longer.get("action")[n, i : i + 16], decoder.basis, decoder.min_length)
+            for n in range(6) for i in (0, 16, 32)} == {8}
+
+
+def test_a_cut_move_splits_options_that_hold_two_motions():
+    from tvirl.trainers import TypeCutting
+
+    td = _still_then_motion_skills()
+    posterior = _joined_posterior(td)
+    found = posterior(td.copy())
+    assert found.get(posterior.option_b_key)[:, ::12].all()  # before: one option per joined skill
+    assert found.get(posterior.option_b_key).sum() == 18
+    hook = TypeCutting(posterior, [td], first=0, last=2)
+    hook(0)
+    (epoch, source, target, before, after, kept), = hook.moves
+    assert (epoch, source, kept) == (0, 0, True) and target in (1, 2) and after > before + 100
+    found = posterior(td.copy())
+    starts, kinds = found.get(posterior.option_b_key), found.get(("option", "type"))
+    assert starts[:, ::6].all() and starts.sum() == starts[:, ::6].numel()  # each motion its own option
+    assert bool((kinds[:, 0::12] == 0).all()) and bool((kinds[:, 6::12] == target).all())
+
+
+def test_a_cut_move_is_undone_where_each_option_holds_one_motion():
+    from tvirl.trainers import TypeCutting
+
+    td = _two_cycle_skills()
+    config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, 12), segment_model="primitives", num_primitives=3,
+                            primitive_dim=2, basis_degree=4, basis_harmonics=2, hidden_size=8,
+                            action_rms=float(td.get("action").std()))
+    posterior = make_tvi_modules(config)[0].double()
+    decoder = posterior.decoder
+    whole = [td.get("action")[n, i : i + 10] for n in range(td.shape[0]) for i in range(0, td.shape[1], 10)]
+    with torch.no_grad():
+        decoder.fit_type(0, whole, source=0)  # one type, one option per two-cycle skill
+        decoder.type_logits.copy_(torch.tensor([0.0, -30.0, -30.0]))
+        decoder.log_scale.fill_(math.log(0.01 * config.action_rms))
+    decoder.refills.zero_()
+    saved = {k: v.clone() for k, v in decoder.state_dict().items()}
+    hook = TypeCutting(posterior, [td], first=0, last=2)
+    hook(0)
+    (_, source, _, before, after, kept), = hook.moves
+    assert source == 0 and not kept and after < before - 100  # two halves cost more than they explain
+    for key, value in decoder.state_dict().items():
+        torch.testing.assert_close(value, saved[key])

@@ -115,7 +115,7 @@ def test_exact_annealing_hooks_lower_the_temperature_to_one(data_root: Path, tmp
     assert seen == [5.0, 3.0, 1.0, 1.0]
     plain, _ = tiny_trainer(tmp_path / "plain", "loss.temperature=1", "loss.type_mixing=0",  # primitives mix types too
                             "loss.length_start=null", "loss.type_splitting=null",  # grow options, split types
-                            "loss.type_merging=null")  # and merge them
+                            "loss.type_merging=null", "loss.type_cutting=null")  # merge and cut them
     assert plain.schedules == [] and plain.joint_loss.temperature == 1.0
 
 
@@ -168,6 +168,24 @@ def test_type_merging_hook_is_on_by_default_over_its_epochs_on_the_probe_with_th
     for bad in ("[0.9,0.3]", "[0.5]"):
         with pytest.raises(ValueError, match=r"loss.type_merging must be \[from, until\]"):
             tiny_trainer(tmp_path / "bad", f"loss.type_merging={bad}")
+
+
+def test_type_cutting_hook_is_on_by_default_beside_the_merges(data_root: Path, tmp_path: Path) -> None:
+    from tvirl.trainers import TypeCutting, TypeMerging
+
+    trainer, _ = tiny_trainer(tmp_path / "cut", "train.joint_epochs=10")  # on by default over [0.6, 1.0)
+    (hook,) = [h for h in trainer.schedules if isinstance(h, TypeCutting)]
+    (merge,) = [h for h in trainer.schedules if isinstance(h, TypeMerging)]
+    assert (hook.first, hook.last, hook.stride) == (6, 10, 1) and hook.optimizer is trainer.optimizer
+    assert hook.probe is not merge.probe and len(hook.probe) == len(merge.probe)
+    log_z, counts, long = hook._evaluate()
+    assert math.isfinite(log_z) and counts.sum() > 0
+    for segments in long.values():  # options long enough for two
+        assert all(len(seg) >= 2 * hook.posterior.min_length for seg in segments)
+    assert not [h for h in tiny_trainer(tmp_path / "off", "loss.type_cutting=null")[0].schedules
+                if isinstance(h, TypeCutting)]
+    with pytest.raises(ValueError, match=r"loss.type_cutting must be \[from, until\]"):
+        tiny_trainer(tmp_path / "bad", "loss.type_cutting=[0.9,0.3]")
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(data_root: Path, tmp_path: Path, monkeypatch) -> None:

@@ -70,6 +70,10 @@ loss:
   # the type with most pairs of consecutive MAP options on the probe gives their joined segments to a dead type,
   # kept only if the probe's log Z rises and q's options then draw it (docs/method.md)
   type_merging: [0.6, 1.0]   # null: off
+  # exact estimator with primitives only: cut moves over these fractions of the joint epochs (the same probes) - the
+  # type with most MAP options long enough for two is refitted to their heads and a dead type to their tails, each
+  # option cut where two pieces fit it best; kept on the merge move's test (docs/method.md)
+  type_cutting: [0.6, 1.0]   # null: off
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
   option_warmup_epochs: 5

@@ -75,6 +75,13 @@ def phase_basis(min_length: int, max_length: int, degree: int, harmonics: int = 
     return out.float()
 
 
+def basis_weights(design: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The least-squares weights ``[J, D]`` of ``target [L, D]`` in ``design [L, J]``, minimum-norm
+    where L < J (an option shorter than its basis). By the pseudo-inverse: ``torch.linalg.lstsq``'s
+    CPU default (gelsy) is not deterministic for such systems, and CUDA's solves none."""
+    return torch.linalg.pinv(design) @ target
+
+
 class _SquaredNorm(torch.autograd.Function):
     """|v|² over the last dim, with a one-pass backward (2 v · grad): the explained energy of every
     candidate and type is the largest tensor of the evidence, so its backward is worth fusing."""
@@ -242,7 +249,7 @@ class PrimitiveMixture(nn.Module):
                 raise ValueError(f"fit_type: a segment of {length} steps is outside the option lengths "
                                  f"[{self.min_length}, {self.horizon}]")
             basis = self.basis[length - self.min_length, :length]
-            weights.append(torch.linalg.lstsq(basis, (segment / self.unit).to(basis)).solution.flatten())
+            weights.append(basis_weights(basis, (segment / self.unit).to(basis)).flatten())
         weights = torch.stack(weights)  # [N, J·D]
         mean = weights.mean(0)
         _, singular, vh = torch.linalg.svd(weights - mean, full_matrices=False)

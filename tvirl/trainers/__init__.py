@@ -9,7 +9,7 @@ from tvirl.trainers.distributed import (
     sampling_seed,
 )
 from tvirl.trainers.tvi import NonFiniteLossError, SetCoefficient, TVITrainer
-from tvirl.trainers.type_moves import TypeMerging, TypeSplitting
+from tvirl.trainers.type_moves import TypeCutting, TypeMerging, TypeMove, TypeSplitting
 
 __all__ = ["DistributedTVITrainer", "NonFiniteLossError", "RankFailureError", "SetCoefficient", "TVITrainer",
-           "TypeMerging", "TypeSplitting", "World", "init_world", "loss_state_buffers", "sampling_seed"]
+           "TypeCutting", "TypeMerging", "TypeMove", "TypeSplitting", "World", "init_world", "loss_state_buffers", "sampling_seed"]

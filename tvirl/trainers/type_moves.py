@@ -1,5 +1,6 @@
 """Schedule hooks that move primitive types between skills: splitting a dead type off the heaviest
-one, and merging the options q cuts in two into a dead type (tested against the probe's log Z)."""
+one, merging the options q cuts in two into a dead type, and cutting the options that hold two
+motions (the last two tested against the probe's log Z)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,38 @@ import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
+from tvirl.modules.primitives import basis_weights
 from tvirl.modules.semi_markov import log_partition, viterbi
+
+
+def probe_options(posterior, probe: Sequence[TensorDictBase]) -> tuple[float, torch.Tensor, list[list[tuple[int, torch.Tensor]]]]:
+    """q's MAP segmentation of a fixed ``probe``, for the type moves: the probe's log Z, the MAP
+    options per primitive type ``[K]`` and, per trajectory, its options in time order as (type,
+    action segment ``[L, D]``). Evaluation mode, no gradient; the module's mode is restored."""
+    decoder = posterior.decoder
+    counts = torch.zeros(decoder.num_primitives)
+    options: list[list[tuple[int, torch.Tensor]]] = []
+    log_z = 0.0
+    training = posterior.training
+    posterior.eval()
+    try:
+        with torch.no_grad():
+            for batch in probe:
+                parts = posterior.segment_scores(batch, sample=False)
+                log_z += float(log_partition(parts["score"], parts["rows"], posterior.min_length).sum())
+                # q's MAP options and their types, from the same scores (what q's forward writes)
+                starts, lengths = viterbi(parts["score"], parts["rows"], posterior.min_length)
+                chosen = (lengths - posterior.min_length).clamp_min(0).unsqueeze(-1)
+                kinds = decoder.types(parts, chosen).squeeze(-1).cpu()
+                starts, lengths = starts.cpu(), lengths.cpu()
+                actions = batch.get(posterior.action_key)
+                for row in range(starts.shape[0]):
+                    at = starts[row].nonzero().flatten().tolist()
+                    options.append([(int(kinds[row, i]), actions[row, i : i + int(lengths[row, i])]) for i in at])
+                    counts += torch.bincount(kinds[row, at], minlength=decoder.num_primitives)
+    finally:
+        posterior.train(training)
+    return log_z, counts, options
 
 
 class TypeSplitting:
@@ -66,23 +98,19 @@ class TypeSplitting:
                 share[source] = share[target] = share[source] / 2
 
 
-class TypeMerging:
-    """A schedule hook against skills cut in two (a merge move, as in split-and-merge EM): in joint
-    epochs [``first``, ``last``), on a fixed ``probe`` of the training data, q's MAP segmentation is
-    searched for two consecutive options of one type that together fit an option's length. The
-    type with most such pairs gives its joined segments to a dead type (share of the options below
-    ``threshold`` / K, refilled fewer than ``max_refills`` times), which
-    :meth:`~tvirl.modules.PrimitiveMixture.fit_type` makes their Gaussian. The move is kept only if
-    the probe's log Z rises and q's MAP options then draw the new type (its share at least the dead
-    rule's); otherwise the decoder is restored. (Log Z alone also rises for a type that only adds
-    a little mass to segmentations q does not choose, and the same pairs would then take every dead
-    type in turn.) A type learns its span only from the options it already draws, so without the
-    move the motions every type cuts in two stay cut (docs/method.md).
-
-    It runs about ``calls`` times over its window (every epoch of a short one; on a small dataset,
-    with hundreds of epochs, every few), and keeps one move per call at most; the types with most
-    pairs are tried first, ``max_tries`` of them at most. ``optimizer`` (set by whoever builds the
-    trainer) gives an accepted type the source type's Adam moments."""
+class TypeMove:
+    """A move between primitive types tested on a fixed ``probe`` of the training data, as in
+    split-and-merge EM: in joint epochs [``first``, ``last``), about ``calls`` times over the window
+    (every epoch of a short one; on a small dataset, with hundreds of epochs, every few), q's MAP
+    segmentation of the probe proposes, per source type, segments that a dead type (share of the
+    options below ``threshold`` / K, refilled fewer than ``max_refills`` times) is fitted to
+    (:meth:`_propose`). The move is kept only if the probe's log Z rises and q's MAP options then
+    draw the new type (its share at least the dead rule's); otherwise the decoder is restored. (Log
+    Z alone also rises for a type that only adds a little mass to segmentations q does not choose,
+    and the same proposal would then take every dead type in turn.) One move is kept per call at
+    most; the types with most proposed segments are tried first, ``max_tries`` of them at most.
+    ``optimizer`` (set by whoever builds the trainer) gives an accepted type the source type's Adam
+    moments. Subclasses say what is proposed (:meth:`_evaluate`) and how it is fitted."""
 
     def __init__(self, posterior, probe: Sequence[TensorDictBase], first: int, last: int,
                  threshold: float = 0.25, max_refills: int = 1, max_tries: int = 3, calls: int = 10) -> None:
@@ -96,52 +124,29 @@ class TypeMerging:
         self.moves: list[tuple[int, int, int, float, float, bool]] = []
 
     def _evaluate(self) -> tuple[float, torch.Tensor, dict[int, list[torch.Tensor]]]:
-        """The probe's log Z, its MAP options per type ``[K]`` and, per type, the joined action
-        segments of its consecutive pairs of options."""
-        posterior, decoder = self.posterior, self.posterior.decoder
-        counts = torch.zeros(decoder.num_primitives)
-        pairs: dict[int, list[torch.Tensor]] = {}
-        log_z = 0.0
-        training = posterior.training
-        posterior.eval()
-        try:
-            with torch.no_grad():
-                for batch in self.probe:
-                    parts = posterior.segment_scores(batch, sample=False)
-                    log_z += float(log_partition(parts["score"], parts["rows"], posterior.min_length).sum())
-                    # q's MAP options and their types, from the same scores (what q's forward writes)
-                    starts, lengths = viterbi(parts["score"], parts["rows"], posterior.min_length)
-                    chosen = (lengths - posterior.min_length).clamp_min(0).unsqueeze(-1)
-                    kinds = decoder.types(parts, chosen).squeeze(-1).cpu()
-                    starts, lengths = starts.cpu(), lengths.cpu()
-                    actions = batch.get(posterior.action_key)
-                    for row in range(starts.shape[0]):
-                        at = starts[row].nonzero().flatten().tolist()
-                        for i, j in zip(at, at[1:]):
-                            kind, joined = int(kinds[row, i]), int(lengths[row, i] + lengths[row, j])
-                            if kind == int(kinds[row, j]) and joined <= decoder.horizon:
-                                pairs.setdefault(kind, []).append(actions[row, i : i + joined])
-                        counts += torch.bincount(kinds[row, at], minlength=decoder.num_primitives)
-        finally:
-            posterior.train(training)
-        return log_z, counts, pairs
+        """The probe's log Z, its MAP options per type ``[K]`` and, per source type, its proposed segments."""
+        raise NotImplementedError
+
+    def _propose(self, source: int, target: int, segments: list[torch.Tensor]) -> str:
+        """Fit the decoder's types to type ``source``'s proposed ``segments``; returns the log line."""
+        raise NotImplementedError
 
     def __call__(self, epoch: int) -> None:
         if not self.first <= epoch < self.last or (epoch - self.first) % self.stride:
             return
         decoder = self.posterior.decoder
-        before, counts, pairs = self._evaluate()
+        before, counts, proposals = self._evaluate()
         share = counts / counts.sum().clamp_min(1.0)
         dead = (share < self.threshold / share.numel()) & (decoder.refills.cpu() < self.max_refills)
-        if not dead.any() or not pairs:
+        if not dead.any() or not proposals:
             return
         target = int(torch.where(dead, share, 2.0).argmin())
-        # the types with most pairs first, enough of them to fit a span of the parameters' rank
-        sources = [kind for kind in sorted(pairs, key=lambda kind: -len(pairs[kind]))
-                   if len(pairs[kind]) > decoder.parameter_dim][: self.max_tries]
+        # the types with most proposed segments first, enough of them to fit a span of the parameters' rank
+        sources = [kind for kind in sorted(proposals, key=lambda kind: -len(proposals[kind]))
+                   if len(proposals[kind]) > decoder.parameter_dim][: self.max_tries]
         saved = {name: value.clone() for name, value in decoder.state_dict().items()}
         for source in sources:
-            decoder.fit_type(target, pairs[source], source)
+            proposal = self._propose(source, target, proposals[source])
             after, drawn, _ = self._evaluate()
             # kept if the data's likelihood rises and q's segmentation uses the new type (alive by the dead rule)
             kept = after > before and float(drawn[target]) >= self.threshold / drawn.numel() * float(drawn.sum())
@@ -150,7 +155,112 @@ class TypeMerging:
             else:
                 decoder.load_state_dict(saved)
             self.moves.append((epoch, source, target, before, after, kept))
-            tqdm.write(f"type merging: epoch {epoch}, {len(pairs[source])} pairs of type {source} options joined into "
-                       f"type {target}: probe log Z {before:.1f} -> {after:.1f}, {'kept' if kept else 'undone'}")
+            tqdm.write(f"{proposal} (epoch {epoch}): probe log Z {before:.1f} -> {after:.1f}, {'kept' if kept else 'undone'}")
             if kept:
                 return
+
+
+class TypeMerging(TypeMove):
+    """A schedule hook against skills cut in two (a merge move): the proposals are the joined
+    segments of two consecutive MAP options of one type that together fit an option's length;
+    :meth:`~tvirl.modules.PrimitiveMixture.fit_type` makes a dead type their Gaussian, kept on
+    :class:`TypeMove`'s test. A type learns its span only from the options it already draws, so
+    without the move the motions every type cuts in two stay cut (docs/method.md)."""
+
+    def _evaluate(self) -> tuple[float, torch.Tensor, dict[int, list[torch.Tensor]]]:
+        """The probe's log Z, its MAP options per type ``[K]`` and, per type, the joined action
+        segments of its consecutive pairs of options."""
+        log_z, counts, options = probe_options(self.posterior, self.probe)
+        pairs: dict[int, list[torch.Tensor]] = {}
+        for row in options:
+            for (kind, first), (other, second) in zip(row, row[1:]):
+                if kind == other and first.shape[0] + second.shape[0] <= self.posterior.decoder.horizon:
+                    pairs.setdefault(kind, []).append(torch.cat([first, second]))
+        return log_z, counts, pairs
+
+    def _propose(self, source: int, target: int, segments: list[torch.Tensor]) -> str:
+        """Fit type ``target`` to the joined ``segments`` of type ``source``'s pairs; returns the log line."""
+        self.posterior.decoder.fit_type(target, segments, source)
+        return f"type merging: {len(segments)} pairs of type {source} options joined into type {target}"
+
+
+def best_cut(segment: torch.Tensor, basis: torch.Tensor, min_length: int) -> int:
+    """The step ``c`` (``min_length <= c <= L - min_length``) that best cuts the ``[L, D]`` action
+    ``segment`` in two: the least total squared residual of each piece fitted on its own in the
+    phase basis at its length (``basis [nL, horizon, num_basis]``, per length from ``min_length``),
+    as a type would draw it. One piece smooths over where a still phase ends and a motion begins;
+    two pieces fit best when cut there."""
+    length = segment.shape[0]
+
+    def residual(piece: torch.Tensor) -> torch.Tensor:
+        design = basis[piece.shape[0] - min_length, : piece.shape[0]]
+        piece = piece.to(design)
+        return (piece - design @ basis_weights(design, piece)).pow(2).sum()
+
+    cuts = range(min_length, length - min_length + 1)
+    costs = torch.stack([residual(segment[:c]) + residual(segment[c:]) for c in cuts])
+    return cuts[int(costs.argmin())]
+
+
+class TypeCutting(TypeMove):
+    """A schedule hook against two skills drawn as one option (a cut move, the merge move's inverse):
+    on the same probe and schedule as :class:`TypeMerging`, the type with most MAP options long
+    enough to hold two (``2 · min`` steps or more) has each of them cut where two pieces fit it best
+    (:func:`best_cut`); the type is refitted to the heads and a dead type to the tails
+    (:meth:`~tvirl.modules.PrimitiveMixture.fit_type`), kept on :class:`TypeMove`'s test. Gradient training cannot make
+    this cut by itself: no type learns a motion that starts where no MAP option has started yet
+    (the retreat after a still release on PickPlaceCan, docs/method.md). ``rounds``: the refinements
+    of the cuts under the fitted pair of types (:meth:`_best_cuts`)."""
+
+    rounds = 2
+
+    def _evaluate(self) -> tuple[float, torch.Tensor, dict[int, list[torch.Tensor]]]:
+        """The probe's log Z, its MAP options per type ``[K]`` and, per type, its options long enough to cut."""
+        log_z, counts, options = probe_options(self.posterior, self.probe)
+        long: dict[int, list[torch.Tensor]] = {}
+        for row in options:
+            for kind, segment in row:
+                if segment.shape[0] >= 2 * self.posterior.min_length:
+                    long.setdefault(kind, []).append(segment)
+        return log_z, counts, long
+
+    def _propose(self, source: int, target: int, segments: list[torch.Tensor]) -> str:
+        """Cut each of ``segments`` (type ``source``'s long options), fit ``source`` to the heads and
+        ``target`` to the tails, then move each cut to where the two fitted types score it best and
+        refit (``rounds`` times: hard EM over one cut per option); returns the log line."""
+        decoder = self.posterior.decoder
+        cuts = [best_cut(segment / decoder.unit, decoder.basis, decoder.min_length) for segment in segments]
+        for round_ in range(self.rounds + 1):
+            if round_:
+                cuts = self._best_cuts(segments, source, target)
+            decoder.fit_type(source, [segment[:c] for segment, c in zip(segments, cuts)], source)
+            decoder.fit_type(target, [segment[c:] for segment, c in zip(segments, cuts)], source)
+        decoder.refills[source] -= self.rounds + 1  # refitted, not refilled
+        decoder.refills[target] -= self.rounds
+        return (f"type cutting: {len(segments)} type {source} options cut (median head "
+                f"{sorted(cuts)[len(cuts) // 2]} steps), the tails to type {target}")
+
+    def _best_cuts(self, segments: list[torch.Tensor], source: int, target: int) -> list[int]:
+        """Each segment's cut that maximises log p(head, type ``source``) + log p(tail, type ``target``)
+        under the decoder (its types fitted state-independently, so the start state is immaterial)."""
+        decoder, low = self.posterior.decoder, self.posterior.decoder.min_length
+        horizon, dim = decoder.horizon, segments[0].shape[-1]
+        padded = torch.zeros(len(segments), 2 * horizon, dim, dtype=segments[0].dtype, device=segments[0].device)
+        for n, segment in enumerate(segments):
+            padded[n, : segment.shape[0]] = segment
+        windows = padded.unfold(1, horizon, 1)[:, :horizon].transpose(-1, -2)  # [N, horizon, horizon, D]
+        training = decoder.training
+        decoder.eval()
+        try:
+            with torch.no_grad():
+                parts = decoder.segment_evidence(windows, padded.new_zeros(len(segments), horizon, dim))
+        finally:
+            decoder.train(training)
+        joint = parts["evidence"].unsqueeze(-1) + parts["type_log_posterior"]  # [N, start, length index, K]
+        cuts = []
+        for n, segment in enumerate(segments):
+            length = segment.shape[0]
+            at = torch.arange(low, length - low + 1, device=joint.device)
+            score = joint[n, 0, at - low, source] + joint[n, at, length - at - low, target]
+            cuts.append(int(at[int(score.argmax())]))
+        return cuts
