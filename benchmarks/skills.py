@@ -9,7 +9,8 @@ Each seed is one ``recipes/tvi_offline.py`` run in ``<out>/<name>/seed<k>`` (a r
 configuration, boundary F1 at ±2 and ±5 steps, the median offset of predicted starts from true
 boundaries, options per trajectory, NMI/ARI of the option codes' clusters, open-loop
 reconstruction MSE with q's options, and η's own rollouts (MSE, F1) where the model has them;
-writes ``<out>/training_curves.png`` (π's action scale, KL per option, log π per step and the
+where the data has named phases (the scripted robosuite demos), each expert transition's share
+found within the tolerance, per seed, and ``<out>/transitions.png``; writes ``<out>/training_curves.png`` (π's action scale, KL per option, log π per step and the
 MAP option length per epoch, every run).
 """
 
@@ -79,6 +80,66 @@ def table(out: Path) -> str:
     return "\n".join(lines)
 
 
+def transition_table(out: Path) -> str:
+    """Each expert transition's share found within ±2 steps (``boundary_by_transition``), per
+    configuration: the mean over seeds, the seeds' values, and the median offset of the nearest start;
+    and the false starts (predicted starts near no transition) per phase, mean over seeds."""
+    lines = ["| configuration | transition | found (mean over seeds) | per seed | median offset per seed |",
+             "|---|---|---|---|---|"]
+    for config, (runs, false_starts) in _transitions(out).items():
+        starts = {phase: np.mean([run.get(phase, 0) for run in false_starts]) for run_ in false_starts for phase in run_}
+        lines.append(f"| {config} | false starts (mean over seeds) | "
+                     f"{', '.join(f'{phase} {count:g}' for phase, count in sorted(starts.items())) or 'none'} | | |")
+        for name in runs[0]:
+            found = [run[name]["found"] for run in runs if name in run]
+            offsets = [run[name]["median_offset"] for run in runs if name in run]
+            lines.append(f"| {config} | {name} | {np.mean(found):.2f} | {' / '.join(f'{v:.2f}' for v in found)} | "
+                         f"{' / '.join(f'{v:+.0f}' for v in offsets)} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def _transitions(out: Path) -> dict[str, tuple[list[dict], list[dict]]]:
+    """Per configuration, each finished seed's transitions and false starts per phase (only the runs
+    whose data names its phases)."""
+    found = {}
+    for config in sorted(p for p in out.iterdir() if p.is_dir()):
+        runs = [json.loads(m.read_text()).get("boundary_by_transition") for m in sorted(config.glob("seed*/metrics.json"))]
+        runs = [run for run in runs if run]
+        if runs:
+            found[config.name] = ([run["transitions"] for run in runs], [run.get("false_starts", {}) for run in runs])
+    return found
+
+
+def plot_transitions(out: Path) -> Path | None:
+    """Bars of each transition's share found (mean over seeds, the seeds as dots), one group per
+    configuration: where a configuration finds or misses the expert's phases."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    found = _transitions(out)
+    if not found:
+        return None
+    names = list(next(iter(found.values()))[0][0])
+    width = 0.8 / len(found)
+    fig, ax = plt.subplots(figsize=(1.1 * len(names) + 2, 3.4))
+    for k, (config, (runs, _)) in enumerate(found.items()):
+        x = np.arange(len(names)) + (k - (len(found) - 1) / 2) * width
+        values = np.array([[run.get(name, {}).get("found", np.nan) for name in names] for run in runs])
+        ax.bar(x, np.nanmean(values, 0), width, label=f"{config} ({len(runs)} seeds)")
+        for seed_values in values:
+            ax.plot(x, seed_values, "k.", markersize=3)
+    ax.set_xticks(np.arange(len(names)), [name.replace(" -> ", "→\n") for name in names], fontsize=8)
+    ax.set_ylabel("share found within ±2 steps")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "transitions.png", dpi=110)
+    plt.close(fig)
+    return out / "transitions.png"
+
+
 CURVES = (("action_scale", "π's action scale σ"), ("kl_per_option", "KL per option (nats)"),
           ("log_likelihood_per_step", "log π per step (nats)"), ("map_option_length", "steps per option (MAP)"))
 
@@ -130,6 +191,10 @@ def main(argv: list[str] | None = None) -> None:
         with ThreadPoolExecutor(args.parallel) as pool:
             list(pool.map(lambda s: run_seed(config / f"seed{s}", s, overrides, args.threads), args.seeds))
     print(table(out))
+    transitions = transition_table(out)
+    if transitions:
+        print(transitions)
+        print(f"transitions: {plot_transitions(out)}")
     figure = plot_curves(out)
     if figure is not None:
         print(f"training curves: {figure}")
