@@ -523,13 +523,18 @@ def _joined_posterior(td: TensorDict, half: int = 6):
 
 
 def test_best_cut_finds_where_a_still_phase_ends():
-    from tvirl.trainers.type_moves import best_cut
+    from tvirl.trainers.type_moves import best_cut, rest_points
 
     td = _still_then_motion_skills()
     decoder = _joined_posterior(td).decoder
     cuts = [best_cut(td.get("action")[n, i : i + 12], decoder.basis, decoder.min_length)
             for n in range(6) for i in (0, 12, 24)]
     assert cuts == [6] * 18
+    joined = td.get("action")[0, :12]
+    assert 6 in rest_points(joined, 4, 12)  # the pause between the two bumps
+    assert best_cut(joined, decoder.basis, 4, rest_points(joined, 4, 12)) == 6
+    one_motion = torch.sin(math.pi * (torch.arange(12) + 0.5) / 12).unsqueeze(-1).expand(12, 2)
+    assert rest_points(one_motion, 4, 12) == []  # a single smooth motion never pauses inside
     longer = _still_then_motion_skills(half=8, seed=1)  # the same at another length
     decoder = _joined_posterior(longer, half=8).decoder
     assert {best_cut(longer.get("action")[n, i : i + 16], decoder.basis, decoder.min_length)

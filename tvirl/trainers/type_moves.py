@@ -4,6 +4,7 @@ motions (the last two tested against the probe's log Z)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -184,12 +185,24 @@ class TypeMerging(TypeMove):
         return f"type merging: {len(segments)} pairs of type {source} options joined into type {target}"
 
 
-def best_cut(segment: torch.Tensor, basis: torch.Tensor, min_length: int) -> int:
-    """The step ``c`` (``min_length <= c <= L - min_length``) that best cuts the ``[L, D]`` action
-    ``segment`` in two: the least total squared residual of each piece fitted on its own in the
-    phase basis at its length (``basis [nL, horizon, num_basis]``, per length from ``min_length``),
-    as a type would draw it. One piece smooths over where a still phase ends and a motion begins;
-    two pieces fit best when cut there."""
+def rest_points(segment: torch.Tensor, min_length: int, max_length: int) -> list[int]:
+    """The steps ``c`` (``min_length <= c <= L - min_length``) of the ``[L, D]`` action ``segment``
+    (in each dim's units) where it pauses: the energy |a|² over steps c−1 and c is below half of
+    sin²(π · min / max) times the segment's peak. One smooth motion (a speed profile like sin(π t))
+    spanning an option of at most ``max_length`` steps has at least sin²(π · min / max) of its peak
+    at every such step, so it has no pause; a still phase before a motion has one where it ends.
+    The bound follows from the option lengths, which the recipe derives from the data."""
+    energy = segment.pow(2).sum(-1)
+    pause = torch.cat([energy[:1], (energy[1:] + energy[:-1]) / 2])  # the steps c−1 and c
+    bound = 0.5 * math.sin(math.pi * min_length / max_length) ** 2 * float(energy.max())
+    return [c for c in range(min_length, segment.shape[0] - min_length + 1) if float(pause[c]) < bound]
+
+
+def best_cut(segment: torch.Tensor, basis: torch.Tensor, min_length: int, candidates: Sequence[int] | None = None) -> int:
+    """The step ``c`` among ``candidates`` (default: every ``min_length <= c <= L - min_length``)
+    that best cuts the ``[L, D]`` action ``segment`` in two: the least total squared residual of
+    each piece fitted on its own in the phase basis at its length (``basis [nL, horizon,
+    num_basis]``, per length from ``min_length``), as a type would draw it."""
     length = segment.shape[0]
 
     def residual(piece: torch.Tensor) -> torch.Tensor:
@@ -197,7 +210,7 @@ def best_cut(segment: torch.Tensor, basis: torch.Tensor, min_length: int) -> int
         piece = piece.to(design)
         return (piece - design @ basis_weights(design, piece)).pow(2).sum()
 
-    cuts = range(min_length, length - min_length + 1)
+    cuts = list(range(min_length, length - min_length + 1) if candidates is None else candidates)
     costs = torch.stack([residual(segment[:c]) + residual(segment[c:]) for c in cuts])
     return cuts[int(costs.argmin())]
 
@@ -205,8 +218,9 @@ def best_cut(segment: torch.Tensor, basis: torch.Tensor, min_length: int) -> int
 class TypeCutting(TypeMove):
     """A schedule hook against two skills drawn as one option (a cut move, the merge move's inverse):
     on the same probe and schedule as :class:`TypeMerging`, the type with most MAP options long
-    enough to hold two (``2 · min`` steps or more) has each of them cut where two pieces fit it best
-    (:func:`best_cut`); the type is refitted to the heads and a dead type to the tails
+    enough to hold two (``2 · min`` steps or more) and pausing inside (:func:`rest_points`) has each
+    of them cut at the pause where two pieces fit it best (:func:`best_cut`); the type is refitted
+    to the heads and a dead type to the tails
     (:meth:`~tvirl.modules.PrimitiveMixture.fit_type`), kept on :class:`TypeMove`'s test. Gradient training cannot make
     this cut by itself: no type learns a motion that starts where no MAP option has started yet
     (the retreat after a still release on PickPlaceCan, docs/method.md). ``rounds``: the refinements
@@ -215,12 +229,15 @@ class TypeCutting(TypeMove):
     rounds = 2
 
     def _evaluate(self) -> tuple[float, torch.Tensor, dict[int, list[torch.Tensor]]]:
-        """The probe's log Z, its MAP options per type ``[K]`` and, per type, its options long enough to cut."""
+        """The probe's log Z, its MAP options per type ``[K]`` and, per type, its options long enough
+        to cut that pause inside. (Without the pause, the probe's log Z also rose for cuts of one
+        motion in two: Lift's `lift` and `grasp`, docs/method.md.)"""
         log_z, counts, options = probe_options(self.posterior, self.probe)
         long: dict[int, list[torch.Tensor]] = {}
+        unit, low = self.posterior.decoder.unit, self.posterior.min_length
         for row in options:
             for kind, segment in row:
-                if segment.shape[0] >= 2 * self.posterior.min_length:
+                if segment.shape[0] >= 2 * low and rest_points(segment / unit, low, self.posterior.decoder.horizon):
                     long.setdefault(kind, []).append(segment)
         return log_z, counts, long
 
@@ -229,7 +246,9 @@ class TypeCutting(TypeMove):
         ``target`` to the tails, then move each cut to where the two fitted types score it best and
         refit (``rounds`` times: hard EM over one cut per option); returns the log line."""
         decoder = self.posterior.decoder
-        cuts = [best_cut(segment / decoder.unit, decoder.basis, decoder.min_length) for segment in segments]
+        low = decoder.min_length
+        cuts = [best_cut(segment / decoder.unit, decoder.basis, low, rest_points(segment / decoder.unit, low, decoder.horizon))
+                for segment in segments]
         for round_ in range(self.rounds + 1):
             if round_:
                 cuts = self._best_cuts(segments, source, target)
