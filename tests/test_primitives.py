@@ -556,7 +556,21 @@ def test_a_cut_move_splits_options_that_hold_two_motions():
     found = posterior(td.copy())
     starts, kinds = found.get(posterior.option_b_key), found.get(("option", "type"))
     assert starts[:, ::6].all() and starts.sum() == starts[:, ::6].numel()  # each motion its own option
-    assert bool((kinds[:, 0::12] == 0).all()) and bool((kinds[:, 6::12] == target).all())
+    heads = 3 - target  # the other dead type: type 0 keeps its joined fit
+    assert bool((kinds[:, 0::12] == heads).all()) and bool((kinds[:, 6::12] == target).all())
+    # with a single dead type the source itself is refitted to the heads
+    posterior = _joined_posterior(td)
+    with torch.no_grad():
+        posterior.decoder.type_logits.copy_(torch.tensor([0.0, 0.0, -30.0]))  # type 1 alive (it draws nothing well)
+    posterior.decoder.fit_type(1, [td.get("action")[n, :12] for n in range(6)], source=0)
+    posterior.decoder.refills.zero_()
+    hook = TypeCutting(posterior, [td], first=0, last=2)
+    hook(0)
+    kept = [move for move in hook.moves if move[5]]
+    assert kept and kept[0][2] == 2
+    found = posterior(td.copy())
+    starts, kinds = found.get(posterior.option_b_key), found.get(("option", "type"))
+    assert starts[:, ::6].all() and bool((kinds[:, 6::12] == 2).all())
 
 
 def test_a_cut_move_is_undone_where_each_option_holds_one_motion():

@@ -123,6 +123,7 @@ class TypeMove:
         self.optimizer: torch.optim.Optimizer | None = None
         # (epoch, source, target, probe log Z before, after, kept), for the logs
         self.moves: list[tuple[int, int, int, float, float, bool]] = []
+        self.spare: list[int] = []  # the dead types after the call's target, least used first
 
     def _evaluate(self) -> tuple[float, torch.Tensor, dict[int, list[torch.Tensor]]]:
         """The probe's log Z, its MAP options per type ``[K]`` and, per source type, its proposed segments."""
@@ -141,7 +142,9 @@ class TypeMove:
         dead = (share < self.threshold / share.numel()) & (decoder.refills.cpu() < self.max_refills)
         if not dead.any() or not proposals:
             return
-        target = int(torch.where(dead, share, 2.0).argmin())
+        spare = [int(k) for k in torch.where(dead, share, 2.0).argsort()[: int(dead.sum())]]  # least used first
+        target = spare[0]
+        self.spare = spare[1:]  # further dead types a proposal may use (the cut move's heads)
         # the types with most proposed segments first, enough of them to fit a span of the parameters' rank
         sources = [kind for kind in sorted(proposals, key=lambda kind: -len(proposals[kind]))
                    if len(proposals[kind]) > decoder.parameter_dim][: self.max_tries]
@@ -242,25 +245,27 @@ class TypeCutting(TypeMove):
         return log_z, counts, long
 
     def _propose(self, source: int, target: int, segments: list[torch.Tensor]) -> str:
-        """Cut each of ``segments`` (type ``source``'s long options), fit ``source`` to the heads and
-        ``target`` to the tails, then move each cut to where the two fitted types score it best and
+        """Cut each of ``segments`` (type ``source``'s long options), fit ``target`` to the tails and
+        a second dead type to the heads (``source`` itself where there is none, which then no longer
+        draws its other options), then move each cut to where the two fitted types score it best and
         refit (``rounds`` times: hard EM over one cut per option); returns the log line."""
         decoder = self.posterior.decoder
+        heads = self.spare[0] if self.spare else source
         low = decoder.min_length
         cuts = [best_cut(segment / decoder.unit, decoder.basis, low, rest_points(segment / decoder.unit, low, decoder.horizon))
                 for segment in segments]
         for round_ in range(self.rounds + 1):
             if round_:
-                cuts = self._best_cuts(segments, source, target)
-            decoder.fit_type(source, [segment[:c] for segment, c in zip(segments, cuts)], source)
+                cuts = self._best_cuts(segments, heads, target)
+            decoder.fit_type(heads, [segment[:c] for segment, c in zip(segments, cuts)], source)
             decoder.fit_type(target, [segment[c:] for segment, c in zip(segments, cuts)], source)
-        decoder.refills[source] -= self.rounds + 1  # refitted, not refilled
+        decoder.refills[heads] -= self.rounds + (heads == source)  # refitted, not refilled again
         decoder.refills[target] -= self.rounds
         return (f"type cutting: {len(segments)} type {source} options cut (median head "
-                f"{sorted(cuts)[len(cuts) // 2]} steps), the tails to type {target}")
+                f"{sorted(cuts)[len(cuts) // 2]} steps), the heads to type {heads}, the tails to type {target}")
 
-    def _best_cuts(self, segments: list[torch.Tensor], source: int, target: int) -> list[int]:
-        """Each segment's cut that maximises log p(head, type ``source``) + log p(tail, type ``target``)
+    def _best_cuts(self, segments: list[torch.Tensor], heads: int, target: int) -> list[int]:
+        """Each segment's cut that maximises log p(head, type ``heads``) + log p(tail, type ``target``)
         under the decoder (its types fitted state-independently, so the start state is immaterial)."""
         decoder, low = self.posterior.decoder, self.posterior.decoder.min_length
         horizon, dim = decoder.horizon, segments[0].shape[-1]
@@ -280,6 +285,6 @@ class TypeCutting(TypeMove):
         for n, segment in enumerate(segments):
             length = segment.shape[0]
             at = torch.arange(low, length - low + 1, device=joint.device)
-            score = joint[n, 0, at - low, source] + joint[n, at, length - at - low, target]
+            score = joint[n, 0, at - low, heads] + joint[n, at, length - at - low, target]
             cuts.append(int(at[int(score.argmax())]))
         return cuts
