@@ -425,21 +425,25 @@ def _two_cycle_skills(batch: int = 24, skills: int = 4, length: int = 10) -> Ten
                        ("collector", "mask"): torch.ones(batch, T, dtype=torch.bool)}, [batch, T])
 
 
-def _halves_posterior(td: TensorDict):
-    """A posterior whose only live type (0) is fitted to the skills' one-cycle halves."""
-    config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, 12), segment_model="primitives", num_primitives=3,
-                            primitive_dim=2, basis_degree=4, basis_harmonics=2, hidden_size=8,
-                            action_rms=float(td.get("action").std()))
-    posterior, _, _ = make_tvi_modules(config)
-    posterior = posterior.double()
+def _one_live_type(td: TensorDict, segment: int, max_length: int = 12, harmonics: int = 2):
+    """A posterior whose only live type (0) is fitted to the data's consecutive ``segment``-step pieces."""
+    config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, max_length), segment_model="primitives",
+                            num_primitives=3, primitive_dim=2, basis_degree=4, basis_harmonics=harmonics,
+                            hidden_size=8, action_rms=float(td.get("action").std()))
+    posterior = make_tvi_modules(config)[0].double()
     decoder = posterior.decoder
-    halves = [td.get("action")[n, i : i + 5] for n in range(td.shape[0]) for i in range(0, td.shape[1], 5)]
+    pieces = [td.get("action")[n, i : i + segment] for n in range(td.shape[0]) for i in range(0, td.shape[1], segment)]
     with torch.no_grad():
-        decoder.fit_type(0, halves, source=0)
+        decoder.fit_type(0, pieces, source=0)
         decoder.type_logits.copy_(torch.tensor([0.0, -30.0, -30.0]))
         decoder.log_scale.fill_(math.log(0.01 * config.action_rms))
     decoder.refills.zero_()
     return posterior
+
+
+def _halves_posterior(td: TensorDict):
+    """A posterior whose only live type (0) is fitted to the skills' one-cycle halves."""
+    return _one_live_type(td, 5)
 
 
 def test_fit_type_makes_a_type_the_gaussian_of_its_segments():
@@ -508,18 +512,7 @@ def _still_then_motion_skills(batch: int = 6, skills: int = 3, half: int = 6, se
 
 def _joined_posterior(td: TensorDict, half: int = 6):
     """A posterior whose only live type (0) is fitted to the joined skills (2·half steps each)."""
-    config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, 2 * half), segment_model="primitives",
-                            num_primitives=3, primitive_dim=2, basis_degree=4, hidden_size=8,
-                            action_rms=float(td.get("action").std()))
-    posterior = make_tvi_modules(config)[0].double()
-    decoder = posterior.decoder
-    joined = [td.get("action")[n, i : i + 2 * half] for n in range(td.shape[0]) for i in range(0, td.shape[1], 2 * half)]
-    with torch.no_grad():
-        decoder.fit_type(0, joined, source=0)
-        decoder.type_logits.copy_(torch.tensor([0.0, -30.0, -30.0]))
-        decoder.log_scale.fill_(math.log(0.01 * config.action_rms))
-    decoder.refills.zero_()
-    return posterior
+    return _one_live_type(td, 2 * half, max_length=2 * half, harmonics=0)
 
 
 def test_best_cut_finds_where_a_still_phase_ends():
@@ -577,17 +570,8 @@ def test_a_cut_move_is_undone_where_each_option_holds_one_motion():
     from tvirl.trainers import TypeCutting
 
     td = _two_cycle_skills()
-    config = TVIModelConfig(2, 2, option_lengths=OptionLengths(4, 12), segment_model="primitives", num_primitives=3,
-                            primitive_dim=2, basis_degree=4, basis_harmonics=2, hidden_size=8,
-                            action_rms=float(td.get("action").std()))
-    posterior = make_tvi_modules(config)[0].double()
+    posterior = _one_live_type(td, 10)  # one type, one option per two-cycle skill
     decoder = posterior.decoder
-    whole = [td.get("action")[n, i : i + 10] for n in range(td.shape[0]) for i in range(0, td.shape[1], 10)]
-    with torch.no_grad():
-        decoder.fit_type(0, whole, source=0)  # one type, one option per two-cycle skill
-        decoder.type_logits.copy_(torch.tensor([0.0, -30.0, -30.0]))
-        decoder.log_scale.fill_(math.log(0.01 * config.action_rms))
-    decoder.refills.zero_()
     saved = {k: v.clone() for k, v in decoder.state_dict().items()}
     hook = TypeCutting(posterior, [td], first=0, last=2)
     hook(0)
