@@ -543,6 +543,10 @@ def test_a_cut_move_splits_options_that_hold_two_motions():
     assert found.get(posterior.option_b_key)[:, ::12].all()  # before: one option per joined skill
     assert found.get(posterior.option_b_key).sum() == 18
     hook = TypeCutting(posterior, [td], first=0, last=2)
+    decoder = posterior.decoder
+    hook.optimizer = torch.optim.Adam(decoder.parameters())
+    decoder.spans.pow(2).mul(torch.arange(1.0, 4.0, dtype=torch.float64).view(3, 1, 1, 1)).sum().backward()
+    hook.optimizer.step()  # a moment estimate per type
     hook(0)
     (epoch, source, target, before, after, kept), = hook.moves
     assert (epoch, source, kept) == (0, 0, True) and target in (1, 2) and after > before + 100
@@ -551,6 +555,9 @@ def test_a_cut_move_splits_options_that_hold_two_motions():
     assert starts[:, ::6].all() and starts.sum() == starts[:, ::6].numel()  # each motion its own option
     heads = 3 - target  # the other dead type: type 0 keeps its joined fit
     assert bool((kinds[:, 0::12] == heads).all()) and bool((kinds[:, 6::12] == target).all())
+    moments = hook.optimizer.state[decoder.spans]["exp_avg_sq"]
+    for fitted in (heads, target):  # both new types start with the source's Adam moments
+        torch.testing.assert_close(moments[fitted], moments[0])
     # with a single dead type the source itself is refitted to the heads
     posterior = _joined_posterior(td)
     with torch.no_grad():

@@ -109,9 +109,9 @@ class TypeMove:
     draw the new type (its share at least the dead rule's); otherwise the decoder is restored. (Log
     Z alone also rises for a type that only adds a little mass to segmentations q does not choose,
     and the same proposal would then take every dead type in turn.) One move is kept per call at
-    most; the types with most proposed segments are tried first, ``max_tries`` of them at most.
-    ``optimizer`` (set by whoever builds the trainer) gives an accepted type the source type's Adam
-    moments. Subclasses say what is proposed (:meth:`_evaluate`) and how it is fitted."""
+    most; the types with most proposed segments are tried first (dead ones never), ``max_tries`` of
+    them at most. ``optimizer`` (set by whoever builds the trainer) gives every type an accepted move
+    fitted the source type's Adam moments. Subclasses say what is proposed (:meth:`_evaluate`) and how it is fitted."""
 
     def __init__(self, posterior, probe: Sequence[TensorDictBase], first: int, last: int,
                  threshold: float = 0.25, max_refills: int = 1, max_tries: int = 3, calls: int = 10) -> None:
@@ -124,6 +124,7 @@ class TypeMove:
         # (epoch, source, target, probe log Z before, after, kept), for the logs
         self.moves: list[tuple[int, int, int, float, float, bool]] = []
         self.spare: list[int] = []  # the dead types after the call's target, least used first
+        self._fitted: list[int] = []  # the dead types the last proposal fitted (they take the source's Adam moments)
 
     def _evaluate(self) -> tuple[float, torch.Tensor, dict[int, list[torch.Tensor]]]:
         """The probe's log Z, its MAP options per type ``[K]`` and, per source type, its proposed segments."""
@@ -147,7 +148,7 @@ class TypeMove:
         self.spare = spare[1:]  # further dead types a proposal may use (the cut move's heads)
         # the types with most proposed segments first, enough of them to fit a span of the parameters' rank
         sources = [kind for kind in sorted(proposals, key=lambda kind: -len(proposals[kind]))
-                   if len(proposals[kind]) > decoder.parameter_dim][: self.max_tries]
+                   if len(proposals[kind]) > decoder.parameter_dim and not dead[kind]][: self.max_tries]
         saved = {name: value.clone() for name, value in decoder.state_dict().items()}
         for source in sources:
             proposal = self._propose(source, target, proposals[source])
@@ -155,7 +156,8 @@ class TypeMove:
             # kept if the data's likelihood rises and q's segmentation uses the new type (alive by the dead rule)
             kept = after > before and float(drawn[target]) >= self.threshold / drawn.numel() * float(drawn.sum())
             if kept:
-                decoder.copy_moments(source, target, self.optimizer)
+                for fitted in self._fitted:
+                    decoder.copy_moments(source, fitted, self.optimizer)
             else:
                 decoder.load_state_dict(saved)
             self.moves.append((epoch, source, target, before, after, kept))
@@ -185,6 +187,7 @@ class TypeMerging(TypeMove):
     def _propose(self, source: int, target: int, segments: list[torch.Tensor]) -> str:
         """Fit type ``target`` to the joined ``segments`` of type ``source``'s pairs; returns the log line."""
         self.posterior.decoder.fit_type(target, segments, source)
+        self._fitted = [target]
         return f"type merging: {len(segments)} pairs of type {source} options joined into type {target}"
 
 
@@ -260,6 +263,7 @@ class TypeCutting(TypeMove):
             decoder.fit_type(heads, [segment[:c] for segment, c in zip(segments, cuts)], source)
             decoder.fit_type(target, [segment[c:] for segment, c in zip(segments, cuts)], source)
         decoder.refills[heads] -= self.rounds + (heads == source)  # refitted, not refilled again
+        self._fitted = [target] + ([heads] if heads != source else [])
         decoder.refills[target] -= self.rounds
         return (f"type cutting: {len(segments)} type {source} options cut (median head "
                 f"{sorted(cuts)[len(cuts) // 2]} steps), the heads to type {heads}, the tails to type {target}")
