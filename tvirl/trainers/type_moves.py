@@ -225,10 +225,10 @@ class TypeCutting(TypeMove):
     """A schedule hook against two skills drawn as one option (a cut move, the merge move's inverse):
     on the same probe and schedule as :class:`TypeMerging`, the type with most MAP options long
     enough to hold two (``2 · min`` steps or more) and pausing inside (:func:`rest_points`) has each
-    of them cut at the pause where two pieces fit it best (:func:`best_cut`); the type is refitted
-    to the heads and a dead type to the tails
-    (:meth:`~tvirl.modules.PrimitiveMixture.fit_type`), kept on :class:`TypeMove`'s test. Gradient training cannot make
-    this cut by itself: no type learns a motion that starts where no MAP option has started yet
+    of them cut at the pause where two pieces fit it best (:func:`best_cut`); dead types are fitted
+    to the tails and the heads (:meth:`~tvirl.modules.PrimitiveMixture.fit_type`; the source type
+    itself to the heads where only one type is dead), kept on :class:`TypeMove`'s test. Gradient
+    training cannot make this cut by itself: no type learns a motion that starts where no MAP option has started yet
     (the retreat after a still release on PickPlaceCan, docs/method.md). ``rounds``: the refinements
     of the cuts under the fitted pair of types (:meth:`_best_cuts`)."""
 
