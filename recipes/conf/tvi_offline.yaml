@@ -71,8 +71,8 @@ loss:
   # kept only if the probe's log Z rises and q's options then draw it (docs/method.md)
   type_merging: [0.6, 1.0]   # null: off
   # exact estimator with primitives only: cut moves over these fractions of the joint epochs (the same probes) - the
-  # type with most MAP options long enough for two is refitted to their heads and a dead type to their tails, each
-  # option cut where two pieces fit it best; kept on the merge move's test (docs/method.md)
+  # type with most MAP options that pause inside has each cut at the pause where two pieces fit it best, dead types
+  # fitted to the heads and the tails; kept on the merge move's test (docs/method.md, "Cut moves")
   type_cutting: [0.6, 1.0]   # null: off
   # reinforce estimator only
   option_weight: [0.01, 1.0] # option-likelihood (eta) weight: early, then after warm-up
