@@ -10,8 +10,9 @@ configuration, boundary F1 at ±2 and ±5 steps, the median offset of predicted 
 boundaries, options per trajectory, NMI/ARI of the option codes' clusters, open-loop
 reconstruction MSE with q's options, and η's own rollouts (MSE, F1) where the model has them;
 where the data has named phases (the scripted robosuite demos), each expert transition's share
-found within the tolerance, per seed, and ``<out>/transitions.png``; writes ``<out>/training_curves.png`` (π's action scale, KL per option, log π per step and the
-MAP option length per epoch, every run).
+found within ±2 steps per seed, the false starts per phase and ``<out>/transitions.png``; writes
+``<out>/training_curves.png`` (π's action scale, KL per option, log π per step and the MAP option
+length per epoch, every run).
 """
 
 from __future__ import annotations
@@ -87,9 +88,10 @@ def transition_table(out: Path) -> str:
     lines = ["| configuration | transition | found (mean over seeds) | per seed | median offset per seed |",
              "|---|---|---|---|---|"]
     for config, (runs, false_starts) in _transitions(out).items():
-        starts = {phase: np.mean([run.get(phase, 0) for run in false_starts]) for run_ in false_starts for phase in run_}
+        phases = sorted({phase for run in false_starts for phase in run})
+        starts = {phase: np.mean([run.get(phase, 0) for run in false_starts]) for phase in phases}
         lines.append(f"| {config} | false starts (mean over seeds) | "
-                     f"{', '.join(f'{phase} {count:g}' for phase, count in sorted(starts.items())) or 'none'} | | |")
+                     f"{', '.join(f'{phase} {count:g}' for phase, count in starts.items()) or 'none'} | | |")
         for name in runs[0]:
             found = [run[name]["found"] for run in runs if name in run]
             offsets = [run[name]["median_offset"] for run in runs if name in run]
